@@ -1,0 +1,221 @@
+"""DGNN-GA (section IV of the paper), batched over instances but decentralized by construction.
+
+Every robot i keeps its own copy of everything it reasons about: its node embedding h_i^r, its
+copy h_ij^g of each goal embedding and its edge embeddings h_ij^e, for the K goals it keeps (its
+K cheapest, which it can compute from its own costs). The only operation that reads another
+robot's state is the agent communication convolution (ACC), and it reads only what that robot
+would publish in the round (its H_edges, and with `compare_costs` its log-costs), and only over
+the communication adjacency. `fleet.robot` is the same computation for one robot, in numpy.
+
+Tensor names: B instances, N robots, M goals, K kept goals per robot, F features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+# The cost comparison with a neighbour is clipped to this many nats either way: a neighbour
+# e^4 times cheaper or dearer for a goal is as good as "much cheaper" or "much dearer".
+COMPARE_CLIP = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Hyperparameters of one DGNN-GA model; mirrored by the files in configs/model/."""
+
+    features: int = 32  # F: small enough for < 0.1 ms per robot round, large enough to learn
+    rounds: int = 5  # L: layers = communication rounds
+    edges_per_robot: int = 10  # K: each robot keeps its K cheapest goals (local pruning)
+    message_linear: bool = False  # ablation MFLinear: phi_ac1, phi_ac3 are one linear layer
+    update_linear: bool = False  # ablation UFLinear: phi_ac2, phi_gc, phi_eu are one linear layer
+    edge_features: str = "cost"  # "cost": c_ij / cost_scale (paper); "local": scale-free row features
+    aggregate: str = "mean"  # ACC aggregation: "mean" (paper) or "meanmax"
+    compare_costs: bool = False  # ACC messages also carry log-costs; receivers compare with their own
+    cost_scale: float = 1.0  # fleet-wide constant dividing costs for edge_features="cost"
+
+    def __post_init__(self) -> None:
+        if self.edge_features not in ("cost", "local"):
+            raise ValueError(f"edge_features must be 'cost' or 'local', got {self.edge_features!r}")
+        if self.aggregate not in ("mean", "meanmax"):
+            raise ValueError(f"aggregate must be 'mean' or 'meanmax', got {self.aggregate!r}")
+        if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
+            raise ValueError(f"invalid model configuration {self}")
+
+    @property
+    def edge_inputs(self) -> int:
+        return 1 if self.edge_features == "cost" else 5
+
+    @property
+    def compare_inputs(self) -> int:
+        return 4 if self.compare_costs else 0
+
+    @property
+    def acc_width(self) -> int:
+        return self.features * (2 if self.aggregate == "meanmax" else 1) + self.compare_inputs
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown model configuration keys: {sorted(unknown)}")
+        return cls(**data)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ModelConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+# The named variants. "paper" is section IV as published; the ablations are section V-D.
+VARIANTS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    "paper-mflinear": ModelConfig(message_linear=True),
+    "paper-uflinear": ModelConfig(update_linear=True),
+    "paper-mfulinear": ModelConfig(message_linear=True, update_linear=True),
+    "fleet": ModelConfig(edge_features="local", aggregate="meanmax", compare_costs=True),
+}
+
+# Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.
+# "message" and "update" are the two families the ablations linearize.
+PHI_KINDS = {"ac1": "message", "ac3": "message", "ac2": "update", "gc": "update", "eu": "update"}
+
+
+def log_costs(costs):
+    """The log-cost a robot publishes: log(c + eps), eps absolute so that two robots' log-costs
+    compare exactly; 1e-6 is far below any real cost (squared metres, or the paper's uniform [0, 1])."""
+    if isinstance(costs, torch.Tensor):
+        return torch.log(costs + 1e-6)
+    return np.log(costs + 1e-6)
+
+
+def keep_edges(costs: np.ndarray, k: int) -> np.ndarray:
+    """Each robot's K cheapest goals, cheapest first (ties by goal index): int [..., K]."""
+    k = min(k, costs.shape[-1])
+    return np.argsort(costs, axis=-1, kind="stable")[..., :k]
+
+
+def edge_features(kept_costs: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """Encoder inputs from one robot's own kept costs, [..., K] -> [..., K, edge_inputs].
+
+    "cost" is the paper's input, c_ij (over a fleet-wide constant scale). "local" is scale-free and
+    computed from the robot's own row: the log-gaps to its best and second-best goal, the rank, the
+    log-cost centred on its row and the cost over its row mean (`kept_costs` sorted ascending).
+    """
+    if cfg.edge_features == "cost":
+        return (kept_costs / cfg.cost_scale)[..., None]
+    k = kept_costs.shape[-1]
+    lc = log_costs(kept_costs)
+    second = lc[..., 1:2] if k > 1 else lc[..., :1]
+    rank = (torch.arange(k, dtype=lc.dtype, device=lc.device) / max(k - 1, 1)).expand_as(lc)
+    mean_c = kept_costs.mean(-1, keepdim=True)
+    return torch.stack([lc - lc[..., :1], lc - second, rank, lc - lc.mean(-1, keepdim=True),
+                        kept_costs / (mean_c + 1e-6)], -1)
+
+
+def comparison_features(own_lc: torch.Tensor, nbr_lc: torch.Tensor, others: torch.Tensor,
+                        degree: torch.Tensor) -> torch.Tensor:
+    """How robot i's cost for each kept goal compares with the neighbours that keep it too.
+
+    own_lc [..., K]; nbr_lc [..., K, D] the neighbours' published log-costs for the same goals;
+    others bool [..., K, D] which of them keep it (i itself excluded); degree [...] how many
+    neighbours robot i heard. Returns [..., K, 4]: whether any neighbour keeps the goal, the
+    fraction of those cheaper than i, the clipped log-margin to the cheapest of them, and the
+    fraction of i's neighbours that keep the goal.
+    """
+    of = others.to(own_lc.dtype)
+    cnt = of.sum(-1)
+    diff = nbr_lc - own_lc[..., None]  # > 0: the neighbour is dearer
+    closer = ((diff < 0) & others).to(own_lc.dtype).sum(-1)
+    margin = diff.masked_fill(~others, COMPARE_CLIP).clamp(-COMPARE_CLIP, COMPARE_CLIP).amin(-1)
+    return torch.stack([(cnt > 0).to(own_lc.dtype), closer / cnt.clamp(min=1), margin / COMPARE_CLIP,
+                        cnt / degree.clamp(min=1)[..., None]], -1)
+
+
+def mlp(inp: int, hidden: int, out: int, linear: bool = False) -> nn.Module:
+    """phi_*: Linear-ReLU-Linear, or one Linear for the ablations."""
+    if linear:
+        return nn.Linear(inp, out)
+    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, out))
+
+
+class Layer(nn.Module):
+    """One communication round: AAC (eqs. 4-7), ACC (8-9), GAC (10), AEU (11)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        f = cfg.features
+        ml, ul = cfg.message_linear, cfg.update_linear
+        self.ac1 = mlp(2 * f, f, f, ml)
+        self.ac2 = mlp(2 * f, f, f, ul)
+        self.ac3 = mlp(2 * f, f, f, ml)
+        self.gc = mlp(f + cfg.acc_width, f, f, ul)
+        self.eu = mlp(3 * f, f, f, ul)
+
+
+class DGNNGA(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        f = cfg.features
+        self.enc = mlp(cfg.edge_inputs, f, f)
+        self.layers = nn.ModuleList(Layer(cfg) for _ in range(cfg.rounds))
+        self.dec = mlp(f, f, 1)
+
+    def forward(self, costs: torch.Tensor, adjacency: torch.Tensor, kept: torch.Tensor) -> torch.Tensor:
+        """costs [B, N, M] float, adjacency [B, N, N] bool, kept [B, N, K] long (keep_edges).
+
+        Returns the decoder logits [B, N, K] for each robot's kept edges.
+        """
+        cfg = self.cfg
+        b, n, m = costs.shape
+        k = kept.shape[-1]
+        dev = costs.device
+        kept_costs = torch.gather(costs, 2, kept)  # [B, N, K]
+        he = self.enc(edge_features(kept_costs, cfg))  # [B, N, K, F]
+        hg = torch.zeros_like(he)
+        hr = torch.zeros(b, n, cfg.features, dtype=he.dtype, device=dev)
+
+        # Who robot i hears about its a-th goal: nbr_slot[b, i, a, k] is that goal's position in
+        # robot k's kept list (-1 if k does not keep it); hears adds the adjacency (k = i included).
+        slot = torch.full((b, n, m), -1, dtype=torch.long, device=dev)
+        slot.scatter_(2, kept, torch.arange(k, device=dev).expand(b, n, k))
+        bi = torch.arange(b, device=dev)[:, None, None, None]
+        ki = torch.arange(n, device=dev)[None, None, None, :]
+        nbr_slot = slot.permute(0, 2, 1)[bi[..., 0], kept]  # [B, N, K, N]
+        hears = adjacency[:, :, None, :] & (nbr_slot >= 0)
+        weight = hears.to(he.dtype)[..., None]
+        count = weight.sum(3)  # >= 1: robot i always hears itself
+        at = nbr_slot.clamp(min=0)
+        if cfg.compare_costs:
+            lc = log_costs(kept_costs)  # what each robot publishes besides its embeddings
+            nbr_lc = lc[bi, ki, at]  # [B, N, K, N]
+            others = hears & ~torch.eye(n, dtype=torch.bool, device=dev)[None, :, None, :]
+            degree = adjacency.sum(-1).to(he.dtype) - 1
+            compare = comparison_features(lc, nbr_lc, others, degree)
+        for layer in self.layers:
+            # Step 1, AAC: robot node update (eqs. 4-6) and the edge messages H_edges (eq. 7).
+            msg = layer.ac1(torch.cat([hg, he], -1))
+            hr_new = layer.ac2(torch.cat([hr, msg.mean(2)], -1))
+            h_edges = layer.ac3(torch.cat([hr[:, :, None].expand(-1, -1, k, -1), he], -1))
+            # Step 2, ACC: what the neighbours published about the goals in common (f_map), averaged.
+            nbr_h = h_edges[bi, ki, at]  # [B, N, K, N, F]: robot k's H_edges for i's a-th goal
+            parts = [(nbr_h * weight).sum(3) / count]
+            if cfg.aggregate == "meanmax":
+                parts.append(nbr_h.masked_fill(~hears[..., None], float("-inf")).amax(3))
+            if cfg.compare_costs:
+                parts.append(compare)
+            # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).
+            hg = layer.gc(torch.cat([hg] + parts, -1))
+            # Step 4, AEU: edge embeddings (eq. 11).
+            hr = hr_new
+            he = layer.eu(torch.cat([he, hr[:, :, None].expand(-1, -1, k, -1), hg], -1))
+        return self.dec(he)[..., 0]
