@@ -1,0 +1,78 @@
+"""DGNN-GA hyperparameters and the named variants. No torch here: the agent on a drone reads
+these without importing torch."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+# The cost comparison with a neighbour is clipped to this many nats either way: a neighbour
+# e^4 times cheaper or dearer for a goal is as good as "much cheaper" or "much dearer".
+COMPARE_CLIP = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Hyperparameters of one DGNN-GA model; mirrored by the files in configs/model/."""
+
+    features: int = 32  # F: small enough for < 0.1 ms per robot round, large enough to learn
+    rounds: int = 5  # L: layers = communication rounds
+    edges_per_robot: int = 10  # K: each robot keeps its K cheapest goals (local pruning)
+    message_linear: bool = False  # ablation MFLinear: phi_ac1, phi_ac3 are one linear layer
+    update_linear: bool = False  # ablation UFLinear: phi_ac2, phi_gc, phi_eu are one linear layer
+    edge_features: str = "cost"  # "cost": c_ij / cost_scale (paper); "local": scale-free row features
+    aggregate: str = "mean"  # ACC aggregation: "mean" (paper) or "meanmax"
+    compare_costs: bool = False  # ACC messages also carry log-costs; receivers compare with their own
+    cost_scale: float = 1.0  # fleet-wide constant dividing costs for edge_features="cost"
+
+    def __post_init__(self) -> None:
+        if self.edge_features not in ("cost", "local"):
+            raise ValueError(f"edge_features must be 'cost' or 'local', got {self.edge_features!r}")
+        if self.aggregate not in ("mean", "meanmax"):
+            raise ValueError(f"aggregate must be 'mean' or 'meanmax', got {self.aggregate!r}")
+        if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
+            raise ValueError(f"invalid model configuration {self}")
+
+    @property
+    def edge_inputs(self) -> int:
+        return 1 if self.edge_features == "cost" else 5
+
+    @property
+    def compare_inputs(self) -> int:
+        return 4 if self.compare_costs else 0
+
+    @property
+    def acc_width(self) -> int:
+        return self.features * (2 if self.aggregate == "meanmax" else 1) + self.compare_inputs
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown model configuration keys: {sorted(unknown)}")
+        return cls(**data)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> ModelConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+# The named variants. "paper" is section IV as published; the ablations are section V-D.
+VARIANTS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    "paper-mflinear": ModelConfig(message_linear=True),
+    "paper-uflinear": ModelConfig(update_linear=True),
+    "paper-mfulinear": ModelConfig(message_linear=True, update_linear=True),
+    "fleet": ModelConfig(edge_features="local", aggregate="meanmax", compare_costs=True),
+}
+
+# Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.
+# "message" and "update" are the two families the ablations linearize.
+PHI_KINDS = {"ac1": "message", "ac3": "message", "ac2": "update", "gc": "update", "eu": "update"}
+
+
