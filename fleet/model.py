@@ -17,20 +17,12 @@ import torch
 from torch import nn
 
 from fleet.modelconfig import COMPARE_CLIP, ModelConfig
+from fleet.modelfile import ModelFile, read_model_file
 
 
-def log_costs(costs):
-    """The log-cost a robot publishes: log(c + eps), eps absolute so that two robots' log-costs
-    compare exactly; 1e-6 is far below any real cost (squared metres, or the paper's uniform [0, 1])."""
-    if isinstance(costs, torch.Tensor):
-        return torch.log(costs + 1e-6)
-    return np.log(costs + 1e-6)
-
-
-def keep_edges(costs: np.ndarray, k: int) -> np.ndarray:
-    """Each robot's K cheapest goals, cheapest first (ties by goal index): int [..., K]."""
-    k = min(k, costs.shape[-1])
-    return np.argsort(costs, axis=-1, kind="stable")[..., :k]
+def log_costs(costs: torch.Tensor) -> torch.Tensor:
+    """torch twin of fleet.robot.log_costs."""
+    return torch.log(costs + 1e-6)
 
 
 def edge_features(kept_costs: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
@@ -149,3 +141,25 @@ class DGNNGA(nn.Module):
             hr = hr_new
             he = layer.eu(torch.cat([he, hr[:, :, None].expand(-1, -1, k, -1), hg], -1))
         return self.dec(he)[..., 0]
+
+
+def to_model_file(model: DGNNGA, meta: dict | None = None) -> ModelFile:
+    weights = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    return ModelFile(model.cfg, weights, dict(meta or {}))
+
+
+def from_model_file(mf: ModelFile) -> DGNNGA:
+    model = DGNNGA(mf.config)
+    state = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in mf.weights.items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        from fleet.modelfile import ModelFileError
+
+        raise ModelFileError(f"model file does not fit its configuration (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
+    return model
+
+
+def load_model(path=None) -> DGNNGA:
+    """A model from a model file (None: the one shipped with the package), in eval mode."""
+    return from_model_file(read_model_file(path)).eval()

@@ -1,0 +1,70 @@
+"""The model file: DGNN-GA weights with their configuration, as one `.npz` (no pickle).
+
+Layout: `config` (JSON of ModelConfig), `meta` (JSON: how it was trained, its evaluation), and one
+array `w:<name>` per parameter, named as in the torch module's state_dict. numpy reads it on a
+drone without torch; torch reads it through `fleet.model.load_model`. It is loaded with
+`allow_pickle=False`, so a model file cannot run code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import zipfile
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from fleet.errors import FleetError
+from fleet.modelconfig import ModelConfig
+
+DEFAULT_MODEL = "default.npz"
+
+
+class ModelFileError(FleetError):
+    pass
+
+
+@dataclasses.dataclass
+class ModelFile:
+    config: ModelConfig
+    weights: dict[str, np.ndarray]
+    meta: dict
+
+    def save(self, path: str | Path) -> None:
+        arrays = {f"w:{k}": np.asarray(v, dtype=np.float32) for k, v in self.weights.items()}
+        arrays["config"] = np.array(json.dumps(self.config.to_dict()))
+        arrays["meta"] = np.array(json.dumps(self.meta))
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as fh:  # keep the exact name (np.savez would append .npz)
+            np.savez_compressed(fh, **arrays)
+
+
+def default_model_path() -> Path:
+    return Path(str(resources.files("fleet") / "models" / DEFAULT_MODEL))
+
+
+def shipped_models() -> dict[str, Path]:
+    folder = Path(str(resources.files("fleet") / "models"))
+    return {p.stem: p for p in sorted(folder.glob("*.npz"))}
+
+
+def read_model_file(path: str | Path | None = None) -> ModelFile:
+    """Read a model file; None means the model shipped with the package."""
+    path = default_model_path() if path is None else Path(path)
+    if not path.exists():
+        raise ModelFileError(f"no such model file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "config" not in data.files:
+                raise ModelFileError(f"{path} is not a fleet model file (no 'config' entry)")
+            config = ModelConfig.from_dict(json.loads(str(data["config"])))
+            meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+            weights = {k[2:]: data[k].astype(np.float64) for k in data.files if k.startswith("w:")}
+    except ModelFileError:
+        raise
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, TypeError) as exc:
+        raise ModelFileError(f"{path} is not a readable fleet model file ({exc})") from None
+    return ModelFile(config, weights, meta)

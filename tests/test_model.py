@@ -1,0 +1,153 @@
+"""The decentralization contract: the batched model is exactly what robots compute apart."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fleet.instances import generate, hops
+from fleet.model import DGNNGA, from_model_file, to_model_file
+from fleet.modelconfig import VARIANTS, ModelConfig
+from fleet.robot import RobotDGNN, Weights, keep_edges
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
+
+
+def make_model(cfg: ModelConfig, seed: int = 0) -> DGNNGA:
+    torch.manual_seed(seed)
+    model = DGNNGA(cfg).double().eval()
+    # Random init leaves many units dead at zero inputs; a wider spread exercises every path.
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+            p.copy_(p.float().double())  # model files store float32: make the weights exactly that
+    return model
+
+
+def batched_logits(model: DGNNGA, inst) -> np.ndarray:
+    kept = torch.from_numpy(keep_edges(inst.costs, model.cfg.edges_per_robot))
+    with torch.no_grad():
+        return model(torch.from_numpy(inst.costs), torch.from_numpy(inst.adjacency), kept).numpy()
+
+
+def per_robot_logits(weights: Weights, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Each robot runs alone and only reads the messages of its neighbours, round by round."""
+    n = costs.shape[0]
+    robots = [RobotDGNN(weights, costs[i]) for i in range(n)]
+    for _ in range(weights.config.rounds):
+        published = [r.message() for r in robots]
+        for i, r in enumerate(robots):
+            r.step([published[k] for k in range(n) if adjacency[i, k] and k != i])
+    return np.stack([r.logits() for r in robots])
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("robots,goals,k", [(6, 6, 10), (8, 11, 5)])
+def test_batched_equals_per_robot(variant, robots, goals, k):
+    for cost, scale in (("sqdist", 50.0), ("uniform", 1.0)):
+        # Messages travel as float32 (the wire format): keep activations O(1) like a trained model's.
+        cfg = ModelConfig(**{**VARIANTS[variant].to_dict(), "edges_per_robot": k, "rounds": 3, "cost_scale": scale})
+        model = make_model(cfg)
+        weights = Weights(to_model_file(model))
+        inst, _ = generate(3, robots, goals, cost=cost, density=(0.2, 0.7), seed=3)
+        batched = batched_logits(model, inst)
+        for b in range(inst.batch):
+            alone = per_robot_logits(weights, inst.costs[b], inst.adjacency[b])
+            np.testing.assert_allclose(batched[b], alone, atol=1e-5, rtol=0)
+
+
+def test_locality_far_robots_do_not_matter_but_neighbours_do():
+    cfg = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "rounds": 2})
+    model = make_model(cfg, seed=1)
+    # A path graph 0-1-2-3-4-5: robot 0 is 3+ hops from robots 3, 4, 5.
+    n = 6
+    adj = np.eye(n, dtype=bool)
+    for i in range(n - 1):
+        adj[i, i + 1] = adj[i + 1, i] = True
+    rng = np.random.default_rng(0)
+    costs = rng.uniform(1, 10, size=(1, n, n))
+    from fleet.instances import Instances
+
+    base = batched_logits(model, Instances(costs, adj[None]))[0, 0]
+    far = costs.copy()
+    far[0, 3:] = rng.uniform(1, 10, size=(3, n))
+    assert hops(adj[None])[0, 0, 3] > cfg.rounds
+    np.testing.assert_allclose(batched_logits(model, Instances(far, adj[None]))[0, 0], base, atol=1e-12)
+    near = costs.copy()
+    near[0, 1] = rng.uniform(1, 10, size=n)
+    assert np.abs(batched_logits(model, Instances(near, adj[None]))[0, 0] - base).max() > 1e-6
+
+
+@pytest.mark.parametrize("variant", ["paper", "fleet"])
+def test_permutation_equivariance(variant):
+    cfg = VARIANTS[variant]
+    model = make_model(cfg, seed=2)
+    inst, _ = generate(2, 7, cost="uniform", density=0.5, seed=5)
+    kept = keep_edges(inst.costs, cfg.edges_per_robot)
+    logits = batched_logits(model, inst)
+    dense = np.full(inst.costs.shape, np.nan)
+    np.put_along_axis(dense, kept, logits, axis=2)
+    rng = np.random.default_rng(1)
+    pr, pg = rng.permutation(7), rng.permutation(7)
+    from fleet.instances import Instances
+
+    perm = Instances(inst.costs[:, pr][:, :, pg], inst.adjacency[:, pr][:, :, pr])
+    logits_p = batched_logits(model, perm)
+    dense_p = np.full(perm.costs.shape, np.nan)
+    np.put_along_axis(dense_p, keep_edges(perm.costs, cfg.edges_per_robot), logits_p, axis=2)
+    np.testing.assert_allclose(dense_p, dense[:, pr][:, :, pg], atol=1e-9)
+
+
+@pytest.mark.parametrize("shape", [(1, 5, 5), (4, 10, 10), (3, 12, 20)])
+def test_shapes_hold_for_several_batch_shapes(shape):
+    b, n, m = shape
+    for cfg in VARIANTS.values():
+        model = DGNNGA(cfg)
+        costs = torch.rand(b, n, m)
+        adj = torch.ones(b, n, n, dtype=torch.bool)
+        kept = torch.from_numpy(keep_edges(costs.numpy(), cfg.edges_per_robot))
+        assert model(costs, adj, kept).shape == (b, n, min(m, cfg.edges_per_robot))
+
+
+def test_dropped_link_is_a_smaller_neighbourhood():
+    """A round where a neighbour's message is missing equals the batched model on a graph without
+    that link, for that robot in that round (here: a single-round model)."""
+    cfg = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "rounds": 1})
+    model = make_model(cfg, seed=4)
+    weights = Weights(to_model_file(model))
+    inst, _ = generate(1, 5, density=1.0, seed=9)
+    robot = RobotDGNN(weights, inst.costs[0, 0])
+    others = [RobotDGNN(weights, inst.costs[0, i]) for i in range(1, 5)]
+    robot.message()
+    robot.step([o.message() for o in others[1:]])  # robot 1's message was lost
+    adj = inst.adjacency.copy()
+    adj[0, 0, 1] = adj[0, 1, 0] = False
+    from fleet.instances import Instances
+
+    expected = batched_logits(model, Instances(inst.costs, adj))[0, 0]
+    np.testing.assert_allclose(robot.logits(), expected, atol=1e-9)
+
+
+def test_model_file_round_trip(tmp_path):
+    model = make_model(VARIANTS["fleet"], seed=3).float()
+    to_model_file(model, {"note": "x"}).save(tmp_path / "m.npz")
+    from fleet.modelfile import read_model_file
+
+    again = from_model_file(read_model_file(tmp_path / "m.npz"))
+    for (k, a), (_, b) in zip(model.state_dict().items(), again.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_config_files_mirror_the_dataclass(name):
+    data = json.loads((CONFIG_DIR / f"{name}.json").read_text())
+    assert ModelConfig.from_dict(data) == VARIANTS[name]
+
+
+def test_unknown_config_key_is_rejected():
+    with pytest.raises(ValueError, match="unknown"):
+        ModelConfig.from_dict({"features": 8, "colour": "red"})
