@@ -84,3 +84,37 @@ def resolve(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray,
             break
         rounds += changed
     return Resolution(choice, rounds, count_conflicts(choice))
+
+
+class RobotResolver:
+    """One robot's side of `resolve`, for an agent: the same rule, from its neighbours' claims."""
+
+    def __init__(self, robot_id: int, costs: np.ndarray, choice: int):
+        self.robot_id = robot_id
+        self.costs = np.asarray(costs, dtype=np.float64)
+        self.choice = int(choice)
+        self.lost = np.zeros(self.costs.shape[0], dtype=bool)
+
+    def claim(self) -> tuple[int, float]:
+        """What this robot tells its neighbours: its goal (-1 none) and what it costs it."""
+        return self.choice, float(self.costs[self.choice]) if self.choice >= 0 else float("inf")
+
+    def step(self, claims: dict[int, tuple[int, float]]) -> bool:
+        """One round with the neighbours' claims {robot id: (goal, cost)}; True if the choice changed."""
+        goal, cost = self.claim()
+        loses = goal >= 0 and any(
+            g == goal and (c < cost or (c == cost and k < self.robot_id)) for k, (g, c) in claims.items())
+        if not loses and goal >= 0:
+            return False
+        if loses:
+            self.lost[goal] = True
+        blocked = self.lost.copy()
+        for g, _ in claims.values():
+            if 0 <= g < blocked.shape[0]:
+                blocked[g] = True
+        masked = np.where(blocked, np.inf, self.costs)
+        best = int(masked.argmin())
+        new = best if np.isfinite(masked[best]) else -1
+        changed = new != self.choice
+        self.choice = new
+        return changed
