@@ -61,24 +61,28 @@ def sim(
     from fleet import sim as fsim
 
     motion = fsim.Motion(duration=duration, dt=dt, speed=speed)
+    rounds_list = _ints(rounds, "--rounds") if rounds else (fsim.QUICK_ROUNDS if quick else fsim.DEFAULT_ROUNDS)
+    if min(rounds_list) < 0:
+        raise FleetError(f"--rounds must be >= 0, got {list(rounds_list)}")
     if methods is None:
-        chosen, missing = fsim.available_methods()
+        chosen, skip, missing = fsim.available_methods(fsim.ALL_METHODS, rounds_list)
     else:
         wanted = [m.strip() for m in methods.split(",") if m.strip()]
         unknown = [m for m in wanted if m not in fsim.ALL_METHODS]
-        if unknown:
-            raise FleetError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(fsim.ALL_METHODS)}")
-        chosen, missing = fsim.available_methods(wanted)
-        if missing:
-            raise FleetError("; ".join(f"method {k} cannot run: {v}" for k, v in missing.items()))
+        if unknown or not wanted:
+            raise FleetError(f"unknown method(s) {', '.join(unknown) or repr(methods)}; "
+                             f"choose from {', '.join(fsim.ALL_METHODS)}")
+        chosen, skip, missing = fsim.available_methods(wanted, rounds_list)
+        if missing:  # asked for by name: do not quietly leave it out
+            raise FleetError("; ".join(f"{k} cannot run: {v}" for k, v in missing.items()))
     grid = fsim.Grid(
         methods=tuple(chosen),
         robots=_ints(robots, "--robots") if robots else (fsim.QUICK_ROBOTS if quick else fsim.DEFAULT_ROBOTS),
-        rounds=_ints(rounds, "--rounds") if rounds else (fsim.QUICK_ROUNDS if quick else fsim.DEFAULT_ROUNDS),
+        rounds=rounds_list,
         densities=(_floats(densities, "--densities") if densities
                    else (fsim.QUICK_DENSITIES if quick else fsim.DEFAULT_DENSITIES)),
         runs=runs if runs is not None else (fsim.QUICK_RUNS if quick else 100),
-        seed=seed, motion=motion)
+        seed=seed, motion=motion, skip=skip)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

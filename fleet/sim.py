@@ -269,8 +269,12 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
 # ----------------------------------------------------------------------------- methods
 
 
-def method_unavailable(name: str) -> str | None:
-    """Why a method cannot run in this tree (None: it can)."""
+def method_unavailable(name: str, rounds: int | None = None) -> str | None:
+    """Why a method cannot run in this tree with L = `rounds` (None: it can).
+
+    The methods are written in parallel and DGNN-GA needs a model file per L, so this tries the
+    real thing on a tiny instance rather than guessing from file names.
+    """
     if name in MOVING_METHODS:
         for module, attr in ((MOVING_METHODS[name], "improve_round"), (INITIAL_ASSIGNMENT, "initial_assignment")):
             try:
@@ -280,30 +284,45 @@ def method_unavailable(name: str) -> str | None:
             if not hasattr(mod, attr):
                 return f"{module} has no {attr}()"
         return None
-    from fleet.methods import REGISTRY, UnknownMethod
+    from fleet.methods import REGISTRY
 
     if name not in REGISTRY:
         return f"unknown method {name!r}"
     try:
-        _method(name)
-    except UnknownMethod as exc:
-        return str(exc)
+        inst, _ = generate(1, 3, density=1.0, seed=0)
+        _method(name).assign(inst, 1 if rounds is None else int(rounds), seed=0)
     except ModuleNotFoundError as exc:
         return f"its module is not there yet ({exc})"
-    except (FleetError, OSError) as exc:  # e.g. a model file that is not there
-        return f"it cannot be loaded ({exc})"
+    except FleetError as exc:  # e.g. no model file for this L
+        return str(exc)
+    except Exception as exc:  # noqa: BLE001 -- a method being edited must not stop the others; the reason is shown
+        return f"it fails on a 3-robot instance ({type(exc).__name__}: {exc})"
     return None
 
 
-def available_methods(names: Iterable[str] = ALL_METHODS) -> tuple[list[str], dict[str, str]]:
-    ok, missing = [], {}
+def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] = DEFAULT_ROUNDS
+                      ) -> tuple[list[str], frozenset[tuple[str, int]], dict[str, str]]:
+    """The methods that run for at least one L, the (method, L) pairs that do not, and why."""
+    ok, skip, missing = [], set(), {}
     for name in names:
-        reason = method_unavailable(name)
-        if reason is None:
+        if name in MOVING_METHODS:  # no L: one round per time step
+            reason = method_unavailable(name)
+            if reason is None:
+                ok.append(name)
+            else:
+                missing[name] = reason
+            continue
+        reasons = {}
+        for r in rounds:
+            reason = method_unavailable(name, r)
+            if reason is not None:
+                reasons[r] = reason
+                skip.add((name, r))
+        if len(reasons) < len(tuple(rounds)):
             ok.append(name)
-        else:
-            missing[name] = reason
-    return ok, missing
+        for r, reason in reasons.items():
+            missing[f"{name} L={r}"] = reason
+    return ok, frozenset(skip), missing
 
 
 @functools.cache
@@ -343,6 +362,7 @@ class Grid:
     runs: int = 100
     seed: int = 0
     motion: Motion = Motion()
+    skip: frozenset[tuple[str, int]] = frozenset()  # (method, L) that cannot run here
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -418,7 +438,9 @@ def run_task(task: Task) -> list[dict]:
 def tasks_for(grid: Grid) -> list[Task]:
     tasks = []
     for method in grid.methods:
-        rounds = (None,) if method in MOVING_METHODS else tuple(grid.rounds)
+        rounds = (None,) if method in MOVING_METHODS else tuple(r for r in grid.rounds if (method, r) not in grid.skip)
+        if not rounds:
+            continue
         for robots in grid.robots:
             for k, density in enumerate(grid.densities):
                 tasks.append(Task(method, robots, float(density), k, rounds, grid.runs, grid.seed, grid.motion))
