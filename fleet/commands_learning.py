@@ -93,9 +93,145 @@ def generate(
                f"{100 * d.min():.0f}-{100 * d.max():.0f} % (mean {100 * d.mean():.0f} %)")
 
 
-def train(*args, **kwargs):  # replaced below once the training module exists
-    raise FleetError("training is not available in this build")
+def train(
+    out: Path = typer.Option(..., "--out", help="model file to write (.npz); beside it .metrics.jsonl and .ckpt"),
+    variant: str = typer.Option("fleet", help="paper, paper-mflinear, paper-uflinear, paper-mfulinear or fleet"),
+    config: Path | None = typer.Option(None, help="model configuration file (JSON, configs/model/); "
+                                                  "overrides --variant"),
+    robots: str = typer.Option("10", help="team size(s) to train on, e.g. 10 or 5,10,20"),
+    rounds: int = typer.Option(5, "--rounds", "-L", help="communication rounds L"),
+    graphs: int = typer.Option(22000, help="training graphs (split evenly over the team sizes)"),
+    epochs: int = typer.Option(40),
+    batch: int = typer.Option(200),
+    seed: int = typer.Option(1215),
+    cost: str = typer.Option("uniform", help="uniform (the paper's learning sets) or sqdist (squared distances)"),
+    density_min: float = typer.Option(0.2),
+    density_max: float = typer.Option(1.0),
+    lr: float = typer.Option(2e-3, help="Adam learning rate (cosine decay to 5 %)"),
+    alpha: float = typer.Option(0.9, help="positive weight of the balanced cross-entropy (eq. 13)"),
+    beta: float = typer.Option(0.8, help="weight of the edge loss against the matching loss (eq. 15)"),
+    matching: str = typer.Option("rms", help="matching loss: paper (eq. 14 as printed), rms or none"),
+    row_ce: float = typer.Option(0.0, help="weight of a row-wise softmax cross-entropy (0: the paper)"),
+    features: int | None = typer.Option(None, help="feature size F (default: the variant's)"),
+    edges: int | None = typer.Option(None, help="goals kept per robot K (default: the variant's)"),
+    resume: bool = typer.Option(False, help="continue from the checkpoint beside --out"),
+    as_json: bool = typer.Option(False, "--json", help="print the final metrics as JSON"),
+) -> None:
+    """Train DGNN-GA by imitating the Hungarian assignment (the paper's set-up as defaults)."""
+    import dataclasses
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from fleet.modelconfig import VARIANTS, ModelConfig
+    from fleet.train import TrainConfig, parse_sizes
+    from fleet.train import train as run_training
+
+    if config is not None:
+        try:
+            model_cfg = ModelConfig.from_file(config)
+        except (OSError, ValueError, TypeError) as exc:
+            raise FleetError(f"cannot read model configuration {config}: {exc}") from None
+    elif variant in VARIANTS:
+        model_cfg = VARIANTS[variant]
+    else:
+        raise FleetError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    overrides = {"rounds": rounds}
+    if features is not None:
+        overrides["features"] = features
+    if edges is not None:
+        overrides["edges_per_robot"] = edges
+    try:
+        model_cfg = dataclasses.replace(model_cfg, **overrides)
+    except ValueError as exc:
+        raise FleetError(str(exc)) from None
+    if cost not in ("uniform", "sqdist"):
+        raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
+    cfg = TrainConfig(robots=parse_sizes(robots), graphs=graphs, epochs=epochs, batch=batch, seed=seed, lr=lr,
+                      density=(density_min, density_max), cost=cost, alpha=alpha, beta=beta, matching=matching,
+                      row_ce=row_ce)
+    with Progress(TextColumn("[bold]training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
+                  TextColumn("epoch {task.fields[epoch]}"), TimeRemainingColumn(), transient=as_json) as bar:
+        task = bar.add_task("train", total=None, epoch=0)
+
+        def progress(done: int, total: int, info: dict) -> None:
+            bar.update(task, completed=done, total=total, epoch=info["epoch"])
+
+        meta = run_training(model_cfg, cfg, out, resume=resume, progress=progress)
+    if as_json:
+        typer.echo(json.dumps(meta))
+    else:
+        final = meta["final"]
+        vals = ", ".join(f"{k}={v}" for k, v in final.items() if k.startswith("val_"))
+        typer.echo(f"trained {meta['epochs_done']} epochs in {meta['train_seconds']:.0f} s; {vals} -> {out}")
 
 
-def evaluate(*args, **kwargs):
-    raise FleetError("evaluation is not available in this build")
+def evaluate(
+    checkpoint: list[Path] = typer.Option(None, "--checkpoint", "-c",
+                                          help="model file(s) to evaluate (repeatable; default: shipped)"),
+    robots: str = typer.Option("5,10,15,20,50", help="test team sizes"),
+    graphs: int = typer.Option(1000, help="graphs per (N, density bin) test set"),
+    cost: str = typer.Option("uniform", help="uniform (the paper's test sets) or sqdist"),
+    bins: str = typer.Option("paper", help="'paper' (15-99 % in 10 % bins) or edges like 0.15,0.25,0.55,0.99"),
+    seed: int = typer.Option(2024, help="seed of the test sets"),
+    limit: bool = typer.Option(True, help="also compute the information limit (exact assignment within L hops)"),
+    out: Path | None = typer.Option(None, "--out", help="folder for the PNG plot and results.json"),
+    as_json: bool = typer.Option(False, "--json", help="print the cells as JSON"),
+) -> None:
+    """Evaluate DGNN-GA models as the paper does: F1 per team size and density, E %, conflict-free share."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from fleet.evaluate import DEFAULT_BINS, PAPER_TABLE1_NT10, evaluate_models, make_test_sets, plot_cells, summarize
+    from fleet.modelfile import read_model_file
+    from fleet.train import parse_sizes
+
+    sizes = parse_sizes(robots)
+    if bins == "paper":
+        bin_list = DEFAULT_BINS
+    else:
+        try:
+            edges = [float(v) for v in bins.split(",")]
+        except ValueError:
+            raise FleetError(f"--bins takes 'paper' or increasing edges like 0.15,0.5,0.99; got {bins!r}") from None
+        if len(edges) < 2 or sorted(edges) != edges or edges[0] < 0 or edges[-1] > 1:
+            raise FleetError(f"--bins edges must increase within [0, 1]; got {bins!r}")
+        bin_list = tuple(zip(edges[:-1], edges[1:], strict=True))
+    if cost not in ("uniform", "sqdist"):
+        raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
+    models = {p.stem: p for p in checkpoint} if checkpoint else {"default": None}
+    for p in models.values():
+        if p is not None:
+            read_model_file(p)  # a clear error before minutes of test-set generation
+    sets = make_test_sets(sizes, bin_list, graphs, cost, seed)
+    err = Console(stderr=True)
+    with err.status("evaluating") as status:
+        cells = evaluate_models(models, sets, with_limit=limit, progress=lambda s: status.update(s))
+    summary = summarize(cells)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary},
+                                                     indent=1))
+        plot_cells(cells, out / f"f1_{cost}.png", f"DGNN-GA test F1 ({cost} costs)")
+    if as_json:
+        typer.echo(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary}))
+        return
+    console = Console()
+    for model, per in summary.items():
+        table = Table(title=f"{model}: {cost} costs, {graphs} graphs per cell")
+        for col in ("N", "density %", "F1 %", "limit F1 %", "decoded F1 %", "E %", "limit E %", "conflict-free %"):
+            table.add_column(col, justify="right")
+        for c in (c for c in cells if c.model == model):
+            table.add_row(str(c.robots), f"{100 * c.density:.0f}", f"{100 * c.f1:.1f}",
+                          "-" if c.limit_f1 is None else f"{100 * c.limit_f1:.1f}", f"{100 * c.decoded_f1:.1f}",
+                          f"{c.gap_percent:.1f}", "-" if c.limit_gap_percent is None else f"{c.limit_gap_percent:.1f}",
+                          f"{100 * c.conflict_free:.0f}")
+        console.print(table)
+        t1 = Table(title=f"{model}: Table I (min F1 over densities) beside the paper's N_T = 10 column")
+        for col in ("N_E", "min F1 %", "mean F1 %", "paper min F1 %", "mean limit F1 %"):
+            t1.add_column(col, justify="right")
+        for n, v in per.items():
+            paper = PAPER_TABLE1_NT10.get(n)
+            t1.add_row(str(n), f"{100 * v['min_f1']:.1f}", f"{100 * v['mean_f1']:.1f}",
+                       "-" if paper is None else f"{paper:.1f}",
+                       "-" if v["mean_limit_f1"] is None else f"{100 * v['mean_limit_f1']:.1f}")
+        console.print(t1)

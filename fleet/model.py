@@ -69,6 +69,35 @@ def mlp(inp: int, hidden: int, out: int, linear: bool = False) -> nn.Module:
     return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, out))
 
 
+def neighbour_max(dense: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
+    """max over robots k heard by robot i of dense[b, k, j]: [B, N, M, F] with absent [B, N(i), N(k), M, 1].
+
+    Training materializes [B, N, N, M, F] (autograd needs it); inference loops over k so that a
+    batch of 50-robot instances fits in memory.
+    """
+    if torch.is_grad_enabled():
+        return dense[:, None].masked_fill(absent, float("-inf")).amax(2)
+    top = torch.full_like(dense, float("-inf"))
+    for k in range(dense.shape[1]):
+        top = torch.maximum(top, dense[:, None, k].masked_fill(absent[:, :, k], float("-inf")))
+    return top
+
+
+def phi(module: nn.Module, *inputs: torch.Tensor) -> torch.Tensor:
+    """module(cat(inputs, -1)) without building the concatenation: the first linear layer is applied
+    to each input with its slice of the weights, so a robot-level input [B, N, 1, F] is multiplied
+    once per robot instead of once per edge. Same function, same state_dict."""
+    first = module[0] if isinstance(module, nn.Sequential) else module
+    out, start = first.bias, 0
+    for x in inputs:
+        width = x.shape[-1]
+        out = out + x @ first.weight[:, start:start + width].T
+        start += width
+    if isinstance(module, nn.Sequential):
+        out = module[2](torch.relu(out))
+    return out
+
+
 class Layer(nn.Module):
     """One communication round: AAC (eqs. 4-7), ACC (8-9), GAC (10), AEU (11)."""
 
@@ -106,41 +135,54 @@ class DGNNGA(nn.Module):
         hg = torch.zeros_like(he)
         hr = torch.zeros(b, n, cfg.features, dtype=he.dtype, device=dev)
 
-        # Who robot i hears about its a-th goal: nbr_slot[b, i, a, k] is that goal's position in
-        # robot k's kept list (-1 if k does not keep it); hears adds the adjacency (k = i included).
-        slot = torch.full((b, n, m), -1, dtype=torch.long, device=dev)
-        slot.scatter_(2, kept, torch.arange(k, device=dev).expand(b, n, k))
-        bi = torch.arange(b, device=dev)[:, None, None, None]
-        ki = torch.arange(n, device=dev)[None, None, None, :]
-        nbr_slot = slot.permute(0, 2, 1)[bi[..., 0], kept]  # [B, N, K, N]
-        hears = adjacency[:, :, None, :] & (nbr_slot >= 0)
-        weight = hears.to(he.dtype)[..., None]
-        count = weight.sum(3)  # >= 1: robot i always hears itself
-        at = nbr_slot.clamp(min=0)
+        # Who robot i hears about its a-th goal: robot k does when they are linked and k keeps the
+        # goal too (k = i included). In dense goal space: present[b, k, j] = k keeps goal j.
+        present = torch.zeros(b, n, m, dtype=he.dtype, device=dev).scatter_(2, kept, 1.0)
+        link = adjacency.to(he.dtype)
+        count = torch.gather(link @ present, 2, kept)[..., None]  # [B, N, K, 1], >= 1
+        slot_index = kept[..., None].expand(b, n, k, cfg.features)
+        if cfg.aggregate == "meanmax":
+            # -inf where robot k is not heard or does not keep goal j: [B, N(i), N(k), M, 1].
+            absent = (adjacency[:, :, :, None] & (present[:, None] > 0)).logical_not()[..., None]
         if cfg.compare_costs:
-            lc = log_costs(kept_costs)  # what each robot publishes besides its embeddings
-            nbr_lc = lc[bi, ki, at]  # [B, N, K, N]
-            others = hears & ~torch.eye(n, dtype=torch.bool, device=dev)[None, :, None, :]
-            degree = adjacency.sum(-1).to(he.dtype) - 1
-            compare = comparison_features(lc, nbr_lc, others, degree)
+            compare = self._compare(kept_costs, kept, adjacency, present)
         for layer in self.layers:
             # Step 1, AAC: robot node update (eqs. 4-6) and the edge messages H_edges (eq. 7).
-            msg = layer.ac1(torch.cat([hg, he], -1))
-            hr_new = layer.ac2(torch.cat([hr, msg.mean(2)], -1))
-            h_edges = layer.ac3(torch.cat([hr[:, :, None].expand(-1, -1, k, -1), he], -1))
-            # Step 2, ACC: what the neighbours published about the goals in common (f_map), averaged.
-            nbr_h = h_edges[bi, ki, at]  # [B, N, K, N, F]: robot k's H_edges for i's a-th goal
-            parts = [(nbr_h * weight).sum(3) / count]
+            msg = phi(layer.ac1, hg, he)
+            hr_new = phi(layer.ac2, hr, msg.mean(2))
+            h_edges = phi(layer.ac3, hr[:, :, None], he)
+            # Step 2, ACC: f_map puts each robot's H_edges at its goals; robot i averages, over its
+            # links, what was published for the goals it keeps.
+            dense = h_edges.new_zeros(b, n, m, cfg.features).scatter(2, slot_index, h_edges)
+            summed = (link @ dense.reshape(b, n, m * cfg.features)).reshape(b, n, m, cfg.features)
+            parts = [torch.gather(summed, 2, slot_index) / count]
             if cfg.aggregate == "meanmax":
-                parts.append(nbr_h.masked_fill(~hears[..., None], float("-inf")).amax(3))
+                top = neighbour_max(dense, absent)  # [B, N, M, F]
+                parts.append(torch.gather(top, 2, slot_index))
             if cfg.compare_costs:
                 parts.append(compare)
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).
-            hg = layer.gc(torch.cat([hg] + parts, -1))
+            hg = phi(layer.gc, hg, *parts)
             # Step 4, AEU: edge embeddings (eq. 11).
             hr = hr_new
-            he = layer.eu(torch.cat([he, hr[:, :, None].expand(-1, -1, k, -1), hg], -1))
+            he = phi(layer.eu, he, hr[:, :, None], hg)
         return self.dec(he)[..., 0]
+
+    @staticmethod
+    def _compare(kept_costs, kept, adjacency, present) -> torch.Tensor:
+        """comparison_features for every robot from its neighbours' published log-costs."""
+        b, n, k = kept.shape
+        m = present.shape[2]
+        lc = log_costs(kept_costs)
+        dense_lc = lc.new_zeros(b, n, m).scatter(2, kept, lc)  # [B, N(k), M]
+        nbr_lc = torch.gather(dense_lc[:, :, None].expand(b, n, n, m).transpose(1, 2), 3,
+                              kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)  # [B, N(i), K, N(k)]
+        keeps = torch.gather(present[:, None].expand(b, n, n, m), 3,
+                             kept[:, :, None].expand(b, n, n, k)).transpose(2, 3) > 0
+        eye = torch.eye(n, dtype=torch.bool, device=kept.device)
+        others = keeps & (adjacency & ~eye)[:, :, None, :]
+        degree = adjacency.sum(-1).to(lc.dtype) - 1
+        return comparison_features(lc, nbr_lc, others, degree)
 
 
 def to_model_file(model: DGNNGA, meta: dict | None = None) -> ModelFile:

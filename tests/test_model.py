@@ -151,3 +151,16 @@ def test_config_files_mirror_the_dataclass(name):
 def test_unknown_config_key_is_rejected():
     with pytest.raises(ValueError, match="unknown"):
         ModelConfig.from_dict({"features": 8, "colour": "red"})
+
+
+def test_training_and_inference_paths_agree():
+    """neighbour_max has a memory-lean inference path; both must compute the same thing."""
+    model = make_model(VARIANTS["fleet"], seed=5)
+    inst, _ = generate(3, 9, cost="uniform", density=0.4, seed=2)
+    kept = torch.from_numpy(keep_edges(inst.costs, model.cfg.edges_per_robot))
+    args = (torch.from_numpy(inst.costs), torch.from_numpy(inst.adjacency), kept)
+    with torch.no_grad():
+        lean = model(*args)
+    full = model(*args)
+    assert full.requires_grad
+    np.testing.assert_allclose(full.detach().numpy(), lean.numpy(), atol=1e-10)

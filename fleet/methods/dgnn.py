@@ -1,0 +1,78 @@
+"""DGNN-GA as an assignment method: L rounds of the model, each robot takes its best goal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fleet.errors import FleetError
+from fleet.instances import Instances
+from fleet.methods import Choice, Method
+from fleet.model import from_model_file
+from fleet.modelfile import read_model_file, shipped_models
+from fleet.robot import keep_edges
+
+# Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
+CHUNK_FLOATS = 1e8
+
+
+def model_for_rounds(rounds: int) -> Path:
+    """The shipped model trained for this many rounds ("default" first)."""
+    found = {}
+    for name, path in shipped_models().items():
+        found.setdefault(read_model_file(path).config.rounds, []).append((name != "default", name, path))
+    if rounds not in found:
+        have = ", ".join(str(r) for r in sorted(found)) or "none"
+        raise FleetError(f"no shipped DGNN-GA model for L = {rounds} rounds (shipped: L = {have}); "
+                         f"train one with `fleet train --rounds {rounds}` and pass --checkpoint")
+    return sorted(found[rounds])[0][2]
+
+
+class DGNNMethod(Method):
+    name = "dgnn"
+
+    def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None):
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.threads = threads
+        self._models: dict[Path, torch.nn.Module] = {}
+
+    def model_rounds(self) -> int:
+        """L of the model this method uses when no rounds are imposed (the checkpoint, or the default)."""
+        from fleet.modelfile import default_model_path
+
+        return read_model_file(self.checkpoint or default_model_path()).config.rounds
+
+    def model(self, rounds: int):
+        path = self.checkpoint if self.checkpoint is not None else model_for_rounds(rounds)
+        if path not in self._models:
+            self._models[path] = from_model_file(read_model_file(path)).eval()
+        model = self._models[path]
+        if model.cfg.rounds != rounds:
+            raise FleetError(f"{path} is a model for L = {model.cfg.rounds} rounds, not {rounds}")
+        return model
+
+    def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
+        model = self.model(rounds)
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        cfg = model.cfg
+        b, n, m = inst.costs.shape
+        kept = keep_edges(inst.costs, cfg.edges_per_robot)
+        k = kept.shape[-1]
+        per_instance = n * m * cfg.features * 4  # the dense [N, M, F] tensors of one round
+        chunk = max(1, int(CHUNK_FLOATS // per_instance))
+        logits = np.empty((b, n, k), dtype=np.float32)
+        costs = torch.from_numpy(inst.costs.astype(np.float32))
+        adjacency = torch.from_numpy(inst.adjacency)
+        kept_t = torch.from_numpy(kept)
+        with torch.no_grad():
+            for s in range(0, b, chunk):
+                sl = slice(s, s + chunk)
+                logits[sl] = model(costs[sl], adjacency[sl], kept_t[sl]).numpy()
+        scores = np.zeros((b, n, m), dtype=np.float32)
+        np.put_along_axis(scores, kept, 1.0 / (1.0 + np.exp(-logits)), axis=2)
+        choice = np.take_along_axis(kept, logits.argmax(-1)[..., None], axis=2)[..., 0]
+        return Choice(choice.astype(np.int64), np.full(b, rounds, dtype=np.int64), np.zeros(b, dtype=bool),
+                      scores)

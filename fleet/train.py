@@ -1,0 +1,242 @@
+"""Training DGNN-GA by imitating the Hungarian assignment (section V-A), with the losses of eqs. 13-15.
+
+The matching loss L_m of eq. (14) sums vector norms, so at the paper's weight (1 - beta = 0.2) it
+grows with sqrt(N) and pulls every score towards 1/N: all scores stay below 0.5 and F1 sits at
+0 for many epochs. `matching="rms"` (the default) uses root-mean-square norms instead, which keeps
+L_m the same size as the edge loss at any N; `matching="paper"` is eq. (14) exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as tf
+
+from fleet.errors import FleetError
+from fleet.instances import Instances, generate, hungarian, one_hot
+from fleet.metrics import f1_score
+from fleet.model import DGNNGA, to_model_file
+from fleet.modelconfig import ModelConfig
+from fleet.robot import keep_edges
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The paper's set-up as defaults (22 000 graphs, batch 200, 40 epochs, seed 1215, D 20-100 %)."""
+
+    robots: tuple[int, ...] = (10,)  # several sizes: each batch is drawn from one of them
+    graphs: int = 22000
+    epochs: int = 40
+    batch: int = 200
+    seed: int = 1215
+    lr: float = 2e-3
+    density: tuple[float, float] = (0.2, 1.0)
+    cost: str = "uniform"  # the paper's learning results use random costs; fleets fly squared distances
+    alpha: float = 0.9  # eq. 13
+    beta: float = 0.8  # eq. 15
+    matching: str = "rms"  # "paper" (eq. 14 as printed), "rms" or "none"
+    row_ce: float = 0.0  # weight of a row-wise softmax cross-entropy on the logits (0: paper)
+    val_graphs: int = 500  # per training size, drawn with another seed
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.matching not in ("paper", "rms", "none"):
+            raise FleetError(f"matching must be paper, rms or none, got {self.matching!r}")
+        if min(self.robots) < 2 or self.graphs < 1 or self.epochs < 0 or self.batch < 1:
+            raise FleetError(f"invalid training configuration {self}")
+        if not 0 <= self.alpha <= 1 or not 0 <= self.beta <= 1:
+            raise FleetError("alpha and beta must lie in [0, 1]")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        data = dict(data)
+        data["robots"] = tuple(data.get("robots", (10,)))
+        data["density"] = tuple(data.get("density", (0.2, 1.0)))
+        return cls(**data)
+
+
+@dataclasses.dataclass
+class Dataset:
+    """One team size: tensors ready for the model."""
+
+    costs: torch.Tensor  # [G, N, N]
+    adjacency: torch.Tensor  # [G, N, N] bool
+    kept: torch.Tensor  # [G, N, K]
+    label: torch.Tensor  # [G, N, M] bool, the Hungarian assignment
+
+    @classmethod
+    def build(cls, inst: Instances, k: int) -> Dataset:
+        label = one_hot(hungarian(inst.costs), inst.goals)
+        return cls(torch.from_numpy(inst.costs.astype(np.float32)), torch.from_numpy(inst.adjacency),
+                   torch.from_numpy(keep_edges(inst.costs, k)), torch.from_numpy(label))
+
+    def __len__(self) -> int:
+        return self.costs.shape[0]
+
+    def slice(self, index) -> Dataset:
+        return Dataset(self.costs[index], self.adjacency[index], self.kept[index], self.label[index])
+
+
+def make_datasets(cfg: TrainConfig, k: int, count: int, seed: int) -> list[Dataset]:
+    per_size = max(1, count // len(cfg.robots))
+    return [Dataset.build(generate(per_size, n, cost=cfg.cost, density=cfg.density, seed=seed + 7919 * n)[0], k)
+            for n in cfg.robots]
+
+
+def dense_scores(scores: torch.Tensor, kept: torch.Tensor, goals: int) -> torch.Tensor:
+    """[B, N, K] scores on kept edges -> [B, N, M] with 0 on pruned edges."""
+    out = scores.new_zeros(scores.shape[:2] + (goals,))
+    return out.scatter(2, kept, scores)
+
+
+def matching_loss(s: torch.Tensor, kind: str) -> torch.Tensor:
+    """Eq. (14) on dense scores [B, N, M]: rows and columns should sum to 1 and have norm 1."""
+    if kind == "none":
+        return s.new_zeros(())
+
+    def norm(x: torch.Tensor) -> torch.Tensor:  # per graph, over the last axis
+        n = x.pow(2).sum(-1).add(1e-12).sqrt()
+        return n if kind == "paper" else n / math.sqrt(x.shape[-1])
+
+    col_sums, row_sums = s.sum(1), s.sum(2)
+    col_norms, row_norms = s.pow(2).sum(1).add(1e-12).sqrt(), s.pow(2).sum(2).add(1e-12).sqrt()
+    lm = 0.5 * (norm(1 - col_sums) + norm(1 - row_sums)) + 0.5 * (norm(1 - row_norms) + norm(1 - col_norms))
+    return lm.mean()
+
+
+def loss_terms(logits: torch.Tensor, data: Dataset, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    y = torch.gather(data.label, 2, data.kept).to(logits.dtype)  # [B, N, K]
+    # Balanced cross-entropy of eq. (13) on the logits (log-sigmoid is the stable form).
+    bce = -(cfg.alpha * y * tf.logsigmoid(logits) + (1 - cfg.alpha) * (1 - y) * tf.logsigmoid(-logits)).mean()
+    s = dense_scores(torch.sigmoid(logits), data.kept, data.label.shape[2])
+    lm = matching_loss(s, cfg.matching)
+    total = cfg.beta * bce + (1 - cfg.beta) * lm
+    terms = {"bce": bce, "matching": lm}
+    if cfg.row_ce > 0:
+        has = y.sum(-1) > 0  # the optimal goal is among the robot's kept goals
+        if has.any():
+            ce = tf.cross_entropy(logits[has], y[has].argmax(-1))
+            total = total + cfg.row_ce * ce
+            terms["row_ce"] = ce
+    terms["loss"] = total
+    return terms
+
+
+@torch.no_grad()
+def predict(model: DGNNGA, data: Dataset, chunk: int = 500) -> torch.Tensor:
+    """Decoder logits [G, N, K] in chunks (memory stays bounded at N = 50)."""
+    model.eval()
+    outs = [model(d.costs, d.adjacency, d.kept) for d in (data.slice(slice(i, i + chunk))
+                                                          for i in range(0, len(data), chunk))]
+    return torch.cat(outs)
+
+
+def edge_f1(logits: torch.Tensor, data: Dataset) -> float:
+    """The paper's metric: binary F1 of (s_ij > 0.5) against the Hungarian labels, all edges."""
+    pred = dense_scores((logits > 0).to(torch.float32), data.kept, data.label.shape[2]) > 0
+    return f1_score(pred.numpy(), data.label.numpy())
+
+
+def decoded_accuracy(logits: torch.Tensor, data: Dataset) -> float:
+    """Fraction of robots whose best goal is their optimal goal (before any resolution)."""
+    choice = torch.gather(data.kept, 2, logits.argmax(-1, keepdim=True))[..., 0]
+    return float((data.label.gather(2, choice[..., None])[..., 0]).float().mean())
+
+
+def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = False,
+          progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Train and write the model file `out`, `out`.metrics.jsonl and the checkpoint `out`.ckpt."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    ckpt_path = out.with_suffix(".ckpt")
+    metrics_path = out.with_suffix(".metrics.jsonl")
+    torch.manual_seed(cfg.seed)
+    t_data = time.perf_counter()
+    train_sets = make_datasets(cfg, model_cfg.edges_per_robot, cfg.graphs, cfg.seed)
+    val_sets = make_datasets(cfg, model_cfg.edges_per_robot, cfg.val_graphs * len(cfg.robots), cfg.seed + 1)
+    if model_cfg.edge_features == "cost" and model_cfg.cost_scale == 1.0 and cfg.cost != "uniform":
+        # A fleet-wide constant that every robot knows (it ships in the model file), not per instance.
+        scale = float(np.mean([d.costs.mean().item() for d in train_sets]))
+        model_cfg = dataclasses.replace(model_cfg, cost_scale=round(scale, 3))
+    data_seconds = time.perf_counter() - t_data
+    model = DGNNGA(model_cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    batches_per_epoch = sum(math.ceil(len(d) / cfg.batch) for d in train_sets)
+    total_steps = max(1, batches_per_epoch * cfg.epochs)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda step: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / total_steps)))
+    start_epoch, history, train_seconds = 0, [], 0.0
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, weights_only=True)
+        if state["model_config"] != model_cfg.to_dict() or state["train_config"] != json.loads(
+                json.dumps(cfg.to_dict())):
+            raise FleetError(f"{ckpt_path} was made with another configuration; remove it or drop --resume")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optim"])
+        sched.load_state_dict(state["sched"])
+        start_epoch, history, train_seconds = state["epoch"], state["history"], state["train_seconds"]
+    elif not resume and metrics_path.exists():
+        metrics_path.unlink()
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)  # per epoch: resumable shuffles
+        order = [(si, idx) for si, d in enumerate(train_sets)
+                 for idx in torch.randperm(len(d), generator=gen).split(cfg.batch)]
+        perm = torch.randperm(len(order), generator=gen).tolist()
+        sums: dict[str, float] = {}
+        for step, oi in enumerate(perm):
+            si, idx = order[oi]
+            batch = train_sets[si].slice(idx)
+            terms = loss_terms(model(batch.costs, batch.adjacency, batch.kept), batch, cfg)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            opt.step()
+            sched.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if progress:
+                progress(epoch * len(perm) + step + 1, cfg.epochs * len(perm), {"epoch": epoch + 1})
+        train_seconds += time.perf_counter() - t0
+        record = {"epoch": epoch + 1, "seconds": round(train_seconds, 2),
+                  **{k: round(v / len(perm), 5) for k, v in sums.items()}}
+        for n, vd in zip(cfg.robots, val_sets, strict=True):
+            logits = predict(model, vd)
+            record[f"val_f1_n{n}"] = round(edge_f1(logits, vd), 4)
+            record[f"val_acc_n{n}"] = round(decoded_accuracy(logits, vd), 4)
+        history.append(record)
+        with open(metrics_path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
+                    "epoch": epoch + 1, "history": history, "train_seconds": train_seconds,
+                    "model_config": model_cfg.to_dict(), "train_config": json.loads(json.dumps(cfg.to_dict()))},
+                   ckpt_path)
+    # Training F1 on (a slice of) the training set, as the paper reports.
+    train_f1 = {f"train_f1_n{n}": round(edge_f1(predict(model, d.slice(slice(0, 2000))), d.slice(slice(0, 2000))), 4)
+                for n, d in zip(cfg.robots, train_sets, strict=True)}
+    meta = {"train_config": cfg.to_dict(), "epochs_done": len(history), "train_seconds": round(train_seconds, 1),
+            "data_seconds": round(data_seconds, 1), "final": history[-1] if history else {}, **train_f1}
+    to_model_file(model, meta).save(out)
+    return meta
+
+
+def parse_sizes(text: str | Sequence[int]) -> tuple[int, ...]:
+    if not isinstance(text, str):
+        return tuple(int(v) for v in text)
+    try:
+        sizes = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise FleetError(f"--robots takes team sizes like 10 or 5,10,20; got {text!r}") from None
+    if not sizes:
+        raise FleetError("--robots needs at least one team size")
+    return sizes
