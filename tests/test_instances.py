@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from fleet.instances import Instances, InstanceError, generate, hops, hungarian, load
+from fleet.instances import InstanceError, Instances, generate, hops, hungarian, load
 
 
 @pytest.mark.parametrize("target", [0.15, 0.2, 0.5, 0.9, 1.0])
