@@ -1,0 +1,109 @@
+"""Every assignment method, through the one interface and through `fleet assign`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from fleet.instances import Instances, generate, hops
+from fleet.methods import get_method, method_names
+from fleet.model import DGNNGA, to_model_file
+from fleet.modelconfig import VARIANTS, ModelConfig
+
+# LH and D-CAPT start from a random one-to-one assignment, which the paper assumes is given to the
+# whole team: their choice depends on it, so locality is checked for them with that start fixed
+# (in tests/test_baselines.py).
+GLOBAL_START = {"lh", "dcapt"}
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "tiny.npz"
+    cfg = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "features": 16, "rounds": 2})
+    to_model_file(DGNNGA(cfg)).save(path)
+    return path
+
+
+def method(name, small_model):
+    return get_method(name, checkpoint=small_model) if name == "dgnn" else get_method(name)
+
+
+ROUNDS = 2
+
+
+@pytest.mark.parametrize("name", method_names())
+def test_output_is_a_valid_assignment(name, small_model):
+    inst, _ = generate(6, 8, density=(0.2, 1.0), seed=11)
+    res = method(name, small_model).assign(inst, ROUNDS, seed=3)
+    a = res.assignment
+    assert a.shape == (6, 8) and np.issubdtype(a.dtype, np.integer)
+    assert ((a >= -1) & (a < 8)).all()
+    assert res.choice.rounds_used.shape == (6,) and (res.choice.rounds_used <= max(ROUNDS, 0)).all()
+    assert res.conflicts.shape == (6,)
+    # Conflicts reported are real: robots sharing a goal.
+    for b in range(6):
+        taken = a[b][a[b] >= 0]
+        dup = len(taken) - len(set(taken.tolist()))
+        assert (dup == 0) == (res.conflicts[b] == 0)
+
+
+@pytest.mark.parametrize("name", method_names())
+def test_same_seed_same_result(name, small_model):
+    inst, _ = generate(4, 7, density=0.5, seed=12)
+    m = method(name, small_model)
+    a = m.assign(inst, ROUNDS, seed=5).assignment
+    b = m.assign(inst, ROUNDS, seed=5).assignment
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", [n for n in method_names() if n not in GLOBAL_START | {"hungarian"}])
+def test_choice_does_not_depend_on_robots_beyond_L_hops(name, small_model):
+    # A path graph: robot 0 cannot know anything of robots 3 hops or more away after 2 rounds.
+    n = 7
+    adj = np.eye(n, dtype=bool)
+    for i in range(n - 1):
+        adj[i, i + 1] = adj[i + 1, i] = True
+    rng = np.random.default_rng(4)
+    costs = rng.uniform(1, 10, size=(5, n, n))
+    far = costs.copy()
+    far[:, 3:] = rng.uniform(1, 10, size=(5, n - 3, n))
+    assert (hops(adj[None])[0, 0, 3:] > ROUNDS).all()
+    m = method(name, small_model)
+    base = m.assign(Instances(costs, np.repeat(adj[None], 5, 0)), ROUNDS, seed=1, resolve_conflicts=False)
+    moved = m.assign(Instances(far, np.repeat(adj[None], 5, 0)), ROUNDS, seed=1, resolve_conflicts=False)
+    np.testing.assert_array_equal(base.assignment[:, 0], moved.assignment[:, 0])
+
+
+def test_hungarian_is_optimal_and_conflict_free():
+    inst, _ = generate(20, 10, seed=2)
+    res = get_method("hungarian").assign(inst, 0)
+    assert res.conflict_free.all()
+    from scipy.optimize import linear_sum_assignment
+
+    for b in range(20):
+        r, c = linear_sum_assignment(inst.costs[b])
+        assert inst.costs[b, np.arange(10), res.assignment[b]].sum() == pytest.approx(inst.costs[b, r, c].sum())
+
+
+def test_fleet_assign_cli_writes_the_contract(tmp_path, small_model):
+    inst, _ = generate(5, 6, seed=1)
+    inst.save(tmp_path / "x.npz")
+    run = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--rounds", "2",
+                          "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "y.npz"), "--checkpoint",
+                          str(small_model), "--json"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    with np.load(tmp_path / "y.npz") as out:
+        assert out["assignment"].shape == (5, 6) and out["assignment"].dtype == np.int64
+        scores = out["scores"]
+        assert scores.shape == (5, 6, 6) and scores.dtype == np.float32
+        assert ((scores >= 0) & (scores <= 1)).all()
+    # A model for another number of rounds is a clear error.
+    run = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--rounds", "3",
+                          "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz"), "--checkpoint",
+                          str(small_model)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "L = 2" in run.stderr and "Traceback" not in run.stderr
