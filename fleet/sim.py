@@ -18,9 +18,10 @@ Conflicts still unmet at T are settled as if the robots met (the same greedy rul
 range), so a goal is never counted twice.
 
 Everything is vectorized over the Monte Carlo runs: a step is numpy work on [B, N, ...] arrays.
-Conflicts are found by sorting claims (O(N log N) per run), and the dense graph and costs are
-only built for the runs where something has to be decided, so a step is near-linear in N unless
-a method needs the whole graph every step (LH, D-CAPT).
+Conflicts are found by sorting claims (O(N log N) per run), and the graph and costs are only
+built around the robots that have something to decide, so a step is near-linear in N at a fixed
+graph degree, unless a method needs the whole graph every step (LH, D-CAPT: O(N^2) for the graph,
+plus what their round costs).
 """
 
 from __future__ import annotations
@@ -143,15 +144,57 @@ def shared_goal_pairs(choice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.concatenate(runs), np.concatenate(first), np.concatenate(second)
 
 
-def _runs_with_met_conflict(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray) -> np.ndarray:
-    """bool [R]: some two robots in range claim the same goal (the test disk_graph would give)."""
+def _has_shared_goal(choice: np.ndarray) -> np.ndarray:
+    """bool [R]: two robots claim the same goal (count_conflicts != 0, by sorting instead of N^2)."""
+    claims = np.sort(choice, axis=1)
+    return ((claims[:, 1:] == claims[:, :-1]) & (claims[:, 1:] >= 0)).any(axis=1)
+
+
+def _met_conflicts(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray) -> np.ndarray:
+    """bool [R, N]: robots claiming the same goal as a robot in range (the test disk_graph makes)."""
     r, a, b = shared_goal_pairs(choice)
-    met = np.zeros(choice.shape[0], dtype=bool)
+    met = np.zeros(choice.shape, dtype=bool)
     if r.size:
         # Same arithmetic as disk_graph, so the decision is identical at the range boundary.
-        d = np.linalg.norm(pos[r, a] - pos[r, b], axis=-1)
-        met[r[d <= comm_range[r]]] = True
+        close = np.linalg.norm(pos[r, a] - pos[r, b], axis=-1) <= comm_range[r]
+        met[r[close], a[close]] = True
+        met[r[close], b[close]] = True
     return met
+
+
+def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray, goal_pos: np.ndarray,
+                    lost: np.ndarray, involved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """resolve_step on the robots that can change (`involved`: in a met conflict or without a goal)
+    and their neighbours only; everyone else would keep their goal anyway. Same result as
+    resolve_step on the whole team, at a cost that grows with the conflicts, not with N^2.
+
+    pos [R, N, d], choice [R, N], comm_range [R], goal_pos [R, M, d], lost [R, N, M] (updated in
+    place). Returns the new choices and a bool [R, N] of robots that moved.
+    """
+    r, n = choice.shape
+    ri, ci = np.nonzero(involved)
+    near = np.linalg.norm(pos[ri, ci][:, None, :] - pos[ri], axis=-1) <= comm_range[ri, None]  # [P, N]
+    keep = involved.copy()
+    np.logical_or.at(keep, ri, near)
+    k = int(keep.sum(axis=1).max())
+    # The kept robots first, in increasing id (resolve_step breaks ties by index), then padding.
+    order = np.argsort(~keep, axis=1, kind="stable")[:, :k]
+    real = np.take_along_axis(keep, order, axis=1)
+    rows = np.arange(r)[:, None]
+    sub_pos = pos[rows, order]
+    # Padding robots hear no one and hold goal 0: they neither lose nor block anything.
+    sub_adj = disk_graph(sub_pos, comm_range) & real[:, :, None] & real[:, None, :]
+    sub_adj[:, np.arange(k), np.arange(k)] = True
+    sub_choice = np.where(real, choice[rows, order], 0)
+    sub_lost = lost[rows, order]
+    new, moved = resolve_step(sub_choice, squared_distances(sub_pos, goal_pos), sub_adj, sub_lost)
+    out = choice.copy()
+    moved_all = np.zeros_like(involved)
+    rs, ks = np.nonzero(real)
+    out[rs, order[rs, ks]] = new[rs, ks]
+    lost[rs, order[rs, ks]] = sub_lost[rs, ks]
+    moved_all[rs, order[rs, ks]] = moved[rs, ks]
+    return out, moved_all
 
 
 def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray, assignment: np.ndarray,
@@ -206,22 +249,27 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
                 raise FleetError(f"improve_round returned an invalid assignment of shape {new.shape}")
             improve_switches[rows] += (new != c).sum(axis=1)
             c = new
-        # Conflicts met on the way: one synchronous resolution round, only where it can change
-        # something (two robots in range on one goal, or a robot without a goal); elsewhere
+        # Conflicts met on the way: one synchronous resolution round. The fast path runs it only
+        # in runs where it can change something (two robots in range on one goal, or a robot
+        # without a goal) and only among those robots and their neighbours; everywhere else
         # resolve_step would return its input unchanged.
         if reference:
-            need = np.ones(rows.size, dtype=bool)
+            lost_rows = lost[rows]
+            resolved, moved = resolve_step(c, costs, adjacency, lost_rows)
+            lost[rows] = lost_rows
+            c = resolved
+            met_switches[rows] += moved.sum(axis=1)
         else:
-            need = _runs_with_met_conflict(p, c, ranges) | (c < 0).any(axis=1)
-        if need.any():
-            sub = rows[need]
-            sub_adj = adjacency[need] if adjacency is not None else disk_graph(pos[sub], comm_range[sub])
-            sub_costs = costs[need] if costs is not None else squared_distances(pos[sub], goal_pos[sub])
-            sub_lost = lost[sub]
-            resolved, moved = resolve_step(c[need], sub_costs, sub_adj, sub_lost)
-            lost[sub] = sub_lost
-            c[need] = resolved
-            met_switches[sub] += moved.sum(axis=1)
+            involved = _met_conflicts(p, c, ranges) | (c < 0)
+            need = involved.any(axis=1)
+            if need.any():
+                sub = rows[need]
+                sub_lost = lost[sub]
+                resolved, moved = _resolve_around(p[need], c[need], ranges[need], goal_pos[sub], sub_lost,
+                                                  involved[need])
+                lost[sub] = sub_lost
+                c[need] = resolved
+                met_switches[sub] += moved.sum(axis=1)
         changed = c != choice[rows]
         choice[rows] = c
         arrival_rows = arrival[rows]
@@ -246,7 +294,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         # A run is settled when every robot sits on its own goal: a robot on its goal costs 0 so
         # it never loses it, and no per-step round can lower a total that is already 0.
         at_goal = has_goal & lands
-        settled = at_goal.all(axis=1) & (count_conflicts(c) == 0)
+        settled = at_goal.all(axis=1) & ~_has_shared_goal(c)
         active[rows] = ~settled
 
     # Conflicts never met within T: settle them as the robots would when they meet (everyone in

@@ -10,6 +10,8 @@ from typer.testing import CliRunner
 
 from fleet import sim
 from fleet.errors import FleetError
+from fleet.instances import disk_graph
+from fleet.resolve import resolve_step
 
 METHODS = list(sim.ALL_METHODS)
 
@@ -117,16 +119,50 @@ def test_robot_without_a_goal_gets_one():
     assert out.gap[0] == 0.0
 
 
-def test_fast_path_equals_the_plain_loop():
-    """The sparse conflict search and early stop must not change anything the robots do."""
-    inst, comm_range = sim.make_instances(12, 8, 0.2, seed=3)
-    assignment = np.random.default_rng(0).integers(0, 8, size=(12, 8))  # many conflicts, some unmet
+@pytest.mark.parametrize("robots,density,seed", [(8, 0.2, 3), (15, 0.5, 4), (6, 1.0, 5)])
+def test_fast_path_equals_the_plain_loop(robots, density, seed):
+    """The sparse conflict search, the local resolution and the early stop must not change
+    anything the robots do."""
+    inst, comm_range = sim.make_instances(12, robots, density, seed=seed)
+    rng = np.random.default_rng(seed)
+    assignment = rng.integers(0, robots, size=(12, robots))  # many conflicts, some unmet
+    assignment[rng.random(assignment.shape) < 0.1] = -1
     fast = sim.simulate(inst.robot_pos, inst.goal_pos, comm_range, assignment)
     plain = sim.simulate(inst.robot_pos, inst.goal_pos, comm_range, assignment, reference=True)
     assert fast.met_switches.sum() > 0
     for field in ("cost", "goal", "driven", "left", "met_switches", "unmet_at_end"):
         np.testing.assert_array_equal(getattr(fast, field), getattr(plain, field), err_msg=field)
     np.testing.assert_array_equal(np.isnan(fast.arrival), np.isnan(plain.arrival))
+
+
+def test_local_resolution_equals_resolve_step_on_the_whole_team():
+    rng = np.random.default_rng(0)
+    smaller = 0
+    for trial in range(40):
+        b, n = 6, int(rng.integers(3, 16))
+        # Every other trial on a coarse integer grid: equal costs, so the ties by robot id count.
+        if trial % 2:
+            pos, goal_pos = rng.uniform(0, 10, size=(2, b, n, 2))
+        else:
+            pos, goal_pos = rng.integers(0, 4, size=(2, b, n, 2)).astype(float)
+        ranges = rng.uniform(0.5, 6.0, size=b)
+        choice = rng.integers(-1, n, size=(b, n))
+        lost = rng.random((b, n, n)) < 0.1
+        involved = sim._met_conflicts(pos, choice, ranges) | (choice < 0)
+        need = involved.any(axis=1)
+        if not need.any():
+            continue
+        lost_full = lost[need].copy()
+        expected, moved_expected = resolve_step(choice[need], sim.squared_distances(pos[need], goal_pos[need]),
+                                                disk_graph(pos[need], ranges[need]), lost_full)
+        lost_local = lost[need].copy()
+        got, moved = sim._resolve_around(pos[need], choice[need], ranges[need], goal_pos[need], lost_local,
+                                         involved[need])
+        np.testing.assert_array_equal(got, expected, err_msg=f"trial {trial}")
+        np.testing.assert_array_equal(moved, moved_expected)
+        np.testing.assert_array_equal(lost_local, lost_full)
+        smaller += int((involved[need].sum(axis=1) < n).sum())
+    assert smaller > 20  # the local problem really was smaller than the team, often
 
 
 @pytest.mark.parametrize("method", sorted(sim.MOVING_METHODS))
