@@ -1,0 +1,150 @@
+"""Helpers shared by the decentralized baselines (CBAA, DHBA, LH, D-CAPT).
+
+Everything here is either a robot-local computation (the priority hashes any robot can compute from
+ids and the round number) or bookkeeping of the batched simulation (running synchronous rounds and
+noting when each instance reached its fixed point), never information a robot would not have.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+# Relative margin a reassignment must win by before LH or D-CAPT applies it: float noise must never
+# trade two equally good goals back and forth.
+IMPROVEMENT_TOLERANCE = 1e-12
+
+# The splitmix64 constants; any robot computes the same priority from (round, id) with no message.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+
+
+def initial_assignment(batch: int, robots: int, goals: int, rng: np.random.Generator) -> np.ndarray:
+    """A random one-to-one assignment per instance, int [B, N]: the first N goals of a random permutation.
+
+    LH and D-CAPT assume this start (the paper's "initial random one-to-one assignment"); it is the
+    one piece of global knowledge those two methods are given.
+    """
+    if goals < robots:
+        raise ValueError(f"a one-to-one assignment needs goals >= robots, got {goals} < {robots}")
+    perm = rng.permuted(np.tile(np.arange(goals, dtype=np.int64), (batch, 1)), axis=1)
+    return perm[:, :robots].copy()
+
+
+def splitmix64(values: np.ndarray) -> np.ndarray:
+    """A well-mixed 64-bit hash, elementwise (uint64 arithmetic wraps, as intended)."""
+    z = np.atleast_1d(np.asarray(values, dtype=np.uint64))
+    with np.errstate(over="ignore"):
+        z = z + _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _MIX1
+        z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+def robot_priority(round_index: int, robots: int) -> np.ndarray:
+    """Per-round pseudo-random priority of each robot id, uint64 [N]; lower value = higher priority.
+
+    Rotating the priorities each round gives every robot its turn to lead; the id in the low bits
+    keeps them distinct, so ties cannot happen.
+    """
+    ids = np.arange(robots, dtype=np.uint64)
+    mixed = splitmix64(splitmix64(np.uint64(round_index)) ^ ids)
+    return _with_code(mixed, ids, robots)
+
+
+def edge_priority(round_index: int, robots: int) -> np.ndarray:
+    """Per-round pseudo-random priority of each pair {i, j}, uint64 [N, N], symmetric, distinct per pair."""
+    ids = np.arange(robots, dtype=np.uint64)
+    lo = np.minimum(ids[:, None], ids[None, :])
+    hi = np.maximum(ids[:, None], ids[None, :])
+    pair = lo * np.uint64(robots) + hi
+    mixed = splitmix64(splitmix64(np.uint64(round_index)) ^ pair)
+    return _with_code(mixed, pair, robots * robots)
+
+
+def _with_code(mixed: np.ndarray, code: np.ndarray, codes: int) -> np.ndarray:
+    """Replace the low bits of a hash by a unique code, so that priorities are distinct."""
+    low = np.uint64((1 << max(1, (codes - 1).bit_length())) - 1)
+    return (mixed & ~low) | code
+
+
+def own_costs(costs: np.ndarray, assignment: np.ndarray) -> np.ndarray:
+    """Cost of each robot's current goal, float [B, N]; a robot holding no goal (-1) costs 0."""
+    b, n = assignment.shape
+    held = costs[np.arange(b)[:, None], np.arange(n)[None, :], np.maximum(assignment, 0)]
+    return np.where(assignment >= 0, held, 0.0)
+
+
+def cross_costs(costs: np.ndarray, assignment: np.ndarray) -> np.ndarray:
+    """cross[b, i, k] = cost for robot i of robot k's current goal (0 when k holds none), float [B, N, N]."""
+    b, n = assignment.shape
+    held = np.take_along_axis(costs, np.maximum(assignment, 0)[:, None, :].repeat(n, axis=1), axis=2)
+    return np.where(assignment[:, None, :] >= 0, held, 0.0)
+
+
+def pair_improvable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Per instance: some two neighbours would lower their cost by swapping goals (D-CAPT is not done)."""
+    own = own_costs(costs, assignment)
+    cross = cross_costs(costs, assignment)
+    before = own[:, :, None] + own[:, None, :]
+    after = cross + cross.transpose(0, 2, 1)
+    n = assignment.shape[1]
+    return (adjacency & ~np.eye(n, dtype=bool) & improves(before, after)).any(axis=(1, 2))
+
+
+def improves(before: np.ndarray | float, after: np.ndarray | float) -> np.ndarray | bool:
+    """A strict improvement by more than float noise."""
+    return before - after > IMPROVEMENT_TOLERANCE * np.maximum(np.abs(before), np.abs(after))
+
+
+def run_until_fixed(state: tuple[np.ndarray, ...], step: Callable[[tuple[np.ndarray, ...]], tuple[np.ndarray, ...]],
+                    rounds: int) -> tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray]:
+    """Run up to `rounds` synchronous rounds of a deterministic, round-independent `step`.
+
+    `state` is a tuple of arrays with the batch first. Returns the state after the rounds, the round
+    at which each instance reached a fixed point (step(state) == state) or `rounds`, and whether it did.
+    An instance that reached its fixed point is left out of later steps (it would not change); one
+    extra step after the last round only checks whether the final state is a fixed point.
+    """
+    batch = state[0].shape[0]
+    state = tuple(a.copy() for a in state)
+    rounds_used = np.full(batch, rounds, dtype=np.int64)
+    fixed = np.zeros(batch, dtype=bool)
+    for l in range(rounds + 1):
+        active = np.nonzero(~fixed)[0]
+        if active.size == 0:
+            break
+        sub = tuple(a[active] for a in state)
+        new = step(sub)
+        unchanged = np.ones(active.size, dtype=bool)
+        for old_a, new_a in zip(sub, new, strict=True):
+            unchanged &= (old_a == new_a).reshape(active.size, -1).all(axis=1)
+        fixed[active[unchanged]] = True
+        rounds_used[active[unchanged]] = l
+        if l == rounds:
+            break  # the check step only: its result is not a round the robots ran
+        for a, new_a in zip(state, new, strict=True):
+            a[active] = new_a
+    return state, rounds_used, fixed
+
+
+def run_improvement(costs: np.ndarray, adjacency: np.ndarray, rounds: int, rng: np.random.Generator,
+                    improve_round: Callable[[np.ndarray, np.ndarray, np.ndarray, int], np.ndarray],
+                    stable: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]):
+    """LH and D-CAPT on a fixed graph: a random one-to-one start, then `rounds` improvement rounds.
+
+    Both only ever apply strict improvements, so a state that no round can improve (`stable`) never
+    changes again: an instance whose final state is stable reached its fixed point at the last round
+    that changed it. Returns (assignment, rounds_used, converged).
+    """
+    b, n, m = costs.shape
+    assignment = initial_assignment(b, n, m, rng)
+    last_change = np.zeros(b, dtype=np.int64)
+    for r in range(rounds):
+        new = improve_round(assignment, costs, adjacency, r)
+        last_change[(new != assignment).any(axis=1)] = r + 1
+        assignment = new
+    converged = stable(assignment, costs, adjacency)
+    return assignment, np.where(converged, last_change, rounds), converged

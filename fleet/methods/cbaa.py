@@ -1,0 +1,178 @@
+"""CBAA, the Consensus-Based Auction Algorithm (Choi, Brunet, How, IEEE T-RO 2009), single assignment.
+
+Each robot i keeps a winning-bid vector y_i (one entry per goal), a winner vector z_i and its own
+choice x_i. A round is the paper's two phases:
+- auction (local): a robot without a goal bids on its best goal among those where its score beats
+  the winning bid it knows (ties: the lower robot id wins), and records itself as the winner;
+- consensus (one message): it sends (y_i, z_i) to its neighbours and takes, goal by goal, the best
+  (highest bid, then lowest winner id) over itself and its neighbours, all from the same snapshot.
+  A robot whose goal now has another winner has been outbid: it releases the goal and bids again in
+  the next round's auction.
+
+Scores are s_ij = -c_ij and "no bid" is -inf. This is the same order as the paper's positive
+scores c_max - c_ij against a 0 initial bid, for any c_max: every real bid beats "no bid", no robot
+needs a common c_max (which would be global knowledge), and no two different costs round to the same
+score. "No winner" is N, never a robot id, so it cannot win a tie against robot 0.
+
+How the batch simulation stores the tables: as the list of bids made so far and, per bid, which
+robots have heard it; robot i's (y_i, z_i) is the best bid it has heard on each goal. That is the
+max-consensus exactly (the max over one's neighbours' maxima is the max over what they heard), and
+one exchange of tables is one step of flooding: robot i hears a bid in round l+1 if it or a
+neighbour had heard it after round l. Flooding is a boolean matrix product, far cheaper than a
+per-goal maximum over every neighbour.
+
+After the last round each robot runs the auction phase once more (no message needed), so a robot
+outbid in the last round still names a goal; leftover conflicts go to the shared resolution. With
+enough rounds (at most N x diameter) on a connected graph the result is the sequential greedy
+assignment, conflict-free.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.instances import Instances
+from fleet.methods import Choice, Method
+
+
+class BidLog:
+    """The bids made so far in a batch of instances and which robots have heard each one."""
+
+    def __init__(self, batch: int, robots: int) -> None:
+        self.robots = robots
+        self.goal = np.zeros((batch, 0), dtype=np.int64)  # -1 = padding (no bid in this slot)
+        self.score = np.zeros((batch, 0))
+        self.bidder = np.zeros((batch, 0), dtype=np.int64)
+        self.heard = np.zeros((batch, 0, robots), dtype=bool)  # [B, E, N]
+
+    def add(self, batch_index: np.ndarray, robot: np.ndarray, goal: np.ndarray, score: np.ndarray) -> None:
+        """Append bids; the bidder has heard its own bid (it is in its own table before it sends)."""
+        if batch_index.size == 0:
+            return
+        b = self.goal.shape[0]
+        per_instance = np.bincount(batch_index, minlength=b)
+        width = int(per_instance.max())
+        # Slot of each new bid among its instance's new bids (bids arrive sorted by instance).
+        first = np.cumsum(per_instance) - per_instance
+        slot = np.arange(batch_index.size) - first[batch_index]
+        goal_new = np.full((b, width), -1, dtype=np.int64)
+        score_new = np.full((b, width), -np.inf)
+        bidder_new = np.full((b, width), self.robots, dtype=np.int64)
+        heard_new = np.zeros((b, width, self.robots), dtype=bool)
+        goal_new[batch_index, slot] = goal
+        score_new[batch_index, slot] = score
+        bidder_new[batch_index, slot] = robot
+        heard_new[batch_index, slot, robot] = True
+        self.goal = np.concatenate([self.goal, goal_new], axis=1)
+        self.score = np.concatenate([self.score, score_new], axis=1)
+        self.bidder = np.concatenate([self.bidder, bidder_new], axis=1)
+        self.heard = np.concatenate([self.heard, heard_new], axis=1)
+        self.keep(self.goal >= 0)
+
+    def keep(self, slots: np.ndarray) -> None:
+        """Keep only the given slots [B, E] (bool), packed to the front so that padding stays small."""
+        order = np.argsort(~slots, axis=1, kind="stable")
+        width = int(slots.sum(axis=1).max())
+        order = order[:, :width]
+        kept = np.take_along_axis(slots, order, axis=1)
+        self.goal = np.where(kept, np.take_along_axis(self.goal, order, axis=1), -1)
+        self.score = np.where(kept, np.take_along_axis(self.score, order, axis=1), -np.inf)
+        self.bidder = np.where(kept, np.take_along_axis(self.bidder, order, axis=1), self.robots)
+        self.heard = np.take_along_axis(self.heard, order[:, :, None], axis=1) & kept[:, :, None]
+
+    def prune(self, winners: np.ndarray) -> None:
+        """Forget the bids that are no robot's winning bid (winners [B, N, M]).
+
+        Such a bid can never become one: everyone who heard it holds a better bid on the same goal,
+        and that better bid travels along every path the dominated one would take, as fast.
+        """
+        bi = np.arange(self.goal.shape[0])
+        winners_by_goal = winners.transpose(0, 2, 1)  # [B, M, N]
+        alive = np.zeros(self.goal.shape, dtype=bool)
+        for slot in range(self.goal.shape[1]):
+            goal = self.goal[:, slot]
+            shown = winners_by_goal[bi, np.maximum(goal, 0)] == self.bidder[:, slot, None]
+            alive[:, slot] = (goal >= 0) & (shown & self.heard[:, slot, :]).any(axis=1)
+        self.keep(alive)
+
+    def exchange(self, adjacency: np.ndarray) -> None:
+        """One round of messages: i now holds what it or a neighbour held in the previous snapshot."""
+        if self.heard.shape[1] == 0:
+            return
+        # heard[b, e, k] and adjacency[b, k, i]: some k in N[i] had bid e.
+        self.heard = (self.heard.astype(np.float32) @ adjacency.astype(np.float32)) > 0
+
+    def tables(self, goals: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each robot's winning bids y [B, N, M] and winners z [B, N, M]: the best bid it has heard."""
+        b, e, n = self.heard.shape
+        # Goal-major [B, M, N] so that one bid touches one contiguous row per instance.
+        bids = np.full((b, goals, n), -np.inf)
+        winners = np.full((b, goals, n), n, dtype=np.int64)
+        bi = np.arange(b)
+        for slot in range(e):
+            goal = self.goal[:, slot]
+            col = np.maximum(goal, 0)
+            cur_bid, cur_winner = bids[bi, col], winners[bi, col]
+            score, bidder = self.score[:, slot, None], self.bidder[:, slot, None]
+            better = (score > cur_bid) | ((score == cur_bid) & (bidder < cur_winner))
+            take = self.heard[:, slot, :] & (goal >= 0)[:, None] & better
+            bids[bi, col] = np.where(take, score, cur_bid)
+            winners[bi, col] = np.where(take, bidder, cur_winner)
+        return bids.transpose(0, 2, 1), winners.transpose(0, 2, 1)
+
+
+def auction(score: np.ndarray, bids: np.ndarray, winners: np.ndarray,
+            choice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The local phase: which robots without a goal bid, and on what. Returns (batch, robot, goal) indices."""
+    n = score.shape[1]
+    ids = np.arange(n)[None, :, None]
+    # i can win goal j if its score beats the winning bid, or ties it with a lower id than the winner.
+    can_win = (score > bids) | ((score == bids) & (ids < winners))
+    best = np.where(can_win, score, -np.inf).argmax(axis=2)
+    wins_best = np.take_along_axis(can_win, best[:, :, None], axis=2)[:, :, 0]
+    bi, ri = np.nonzero((choice < 0) & wins_best)
+    return bi, ri, best[bi, ri]
+
+
+def released(choice: np.ndarray, winners: np.ndarray) -> np.ndarray:
+    """The choices after the outbid robots released their goals."""
+    held = np.take_along_axis(winners, np.maximum(choice, 0)[:, :, None], axis=2)[:, :, 0]
+    outbid = (choice >= 0) & (held != np.arange(choice.shape[1])[None, :])
+    return np.where(outbid, -1, choice)
+
+
+class CBAAMethod(Method):
+    """Consensus-Based Auction Algorithm: one auction and one consensus exchange per round."""
+
+    name = "cbaa"
+
+    def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
+        score = -inst.costs
+        b, n, m = score.shape
+        log = BidLog(b, n)
+        choice = np.full((b, n), -1, dtype=np.int64)
+        bids, winners = log.tables(m)
+        rounds_used = np.full(b, rounds, dtype=np.int64)
+        fixed = np.zeros(b, dtype=bool)
+        # Round l runs on the state after l - 1 rounds; round rounds + 1 only checks for a fixed point.
+        for l in range(rounds + 1):
+            bi, ri, goal = auction(score, bids, winners, choice)
+            log.add(bi, ri, goal, score[bi, ri, goal])
+            new_choice = choice.copy()
+            new_choice[bi, ri] = goal
+            log.exchange(inst.adjacency)
+            new_bids, new_winners = log.tables(m)
+            log.prune(new_winners)
+            new_choice = released(new_choice, new_winners)
+            unchanged = ((new_choice == choice).all(axis=1) & (new_bids == bids).all(axis=(1, 2))
+                         & (new_winners == winners).all(axis=(1, 2)))
+            newly = unchanged & ~fixed
+            rounds_used[newly] = l
+            fixed |= unchanged
+            if l == rounds or fixed.all():
+                break
+            bids, winners, choice = new_bids, new_winners, new_choice
+        bi, ri, goal = auction(score, bids, winners, choice)
+        final = choice.copy()
+        final[bi, ri] = goal
+        return Choice(final, rounds_used, fixed)
