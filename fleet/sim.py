@@ -611,11 +611,11 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 
 
 def step_cost(robots: Iterable[int], method: str = "hungarian", runs: int = 20, comm_range: float = 3.0,
-              steps: tuple[int, int] = (5, 25), seed: int = 0, repeats: int = 3) -> list[tuple[int, float]]:
+              steps: tuple[int, int] = (1, 31), seed: int = 0, repeats: int = 3) -> list[tuple[int, float]]:
     """Seconds per simulation step (all `runs` together) against N at a fixed graph degree: the
     arena grows with N at a fixed area per point and the range is fixed. The method's start is
     outside the timing, and so is the per-run setup: a step is the difference between two run
-    lengths, divided by the extra steps (robots are still driving at that point for N >= 5)."""
+    lengths, divided by the extra steps (3 s of driving: at N = 5 some runs have settled by then)."""
     out = []
     for n in robots:
         inst, _ = generate(runs, n, density=1.0, seed=seed)
