@@ -300,3 +300,16 @@ def test_sim_quick_end_to_end(tmp_path):
                                   densities=(0.2, 1.0), runs=3, seed=7))
     assert [s["mean"] for s in data["settings"]] == [r["mean"] for r in local]
     assert "5" in data["table2"]["random"]
+
+
+def test_sim_runs_every_available_method_by_default(tmp_path):
+    result = CliRunner().invoke(_app(), ["sim", "--quick", "--runs", "2", "--robots", "5", "--densities", "0.5",
+                                         "--rounds", "1", "--out", str(tmp_path), "--json", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    expected = [m for m in sim.ALL_METHODS if sim.method_unavailable(m, 1) is None]
+    assert data["methods"] == expected and "random" in expected and "hungarian" in expected
+    assert sorted({s["method"] for s in data["settings"]}) == sorted(expected)
+    assert all(s["rounds"] is None for s in data["settings"] if s["method"] in sim.MOVING_METHODS)
+    assert set(data["unavailable"]) == {f"{m} L=1" if m not in sim.MOVING_METHODS else m
+                                        for m in sim.ALL_METHODS if m not in expected}
