@@ -77,9 +77,15 @@ class Weights:
         return cls(read_model_file(path))
 
 
-def apply(phi, x: np.ndarray) -> np.ndarray:
+def apply(phi, *inputs: np.ndarray) -> np.ndarray:
+    """phi(cat(inputs)) without the concatenation (as fleet.model.phi): each input meets its slice of
+    the first weight matrix, so a per-robot vector [F] is multiplied once, not once per goal."""
     (w1, b1), *rest = phi
-    y = x @ w1 + b1
+    y, start = b1, 0
+    for x in inputs:
+        width = x.shape[-1]
+        y = y + x @ w1[start:start + width]
+        start += width
     if rest:
         (w2, b2), = rest
         y = np.maximum(y, 0.0) @ w2 + b2
@@ -118,9 +124,7 @@ class RobotDGNN:
         if self.done:
             raise RuntimeError("all rounds are done")
         layer = self.w.layers[self.round]
-        k = self.he.shape[0]
-        self._h_edges = apply(layer["ac3"], np.concatenate([np.broadcast_to(self.hr, (k, self.cfg.features)),
-                                                             self.he], 1))
+        self._h_edges = apply(layer["ac3"], self.hr, self.he)
         return RoundMessage(self.kept.astype(np.int32), self._h_edges.astype(np.float32),
                             self.lc.astype(np.float32))
 
@@ -132,35 +136,39 @@ class RobotDGNN:
         layer = self.w.layers[self.round]
         k, f = self.he.shape
         own_h = self._h_edges
-        # f_map: for each of our goals, the slot a neighbour has it at (-1: it does not keep it).
+        # f_map: for each of our goals, where a neighbour published it (-1: it does not keep it).
         d = len(received)
-        nbr_h = np.zeros((d, k, f))
-        nbr_lc = np.zeros((d, k))
-        hears = np.zeros((d, k), dtype=bool)
-        lookup = np.full(self.goal_count, -1, dtype=np.int64)
-        for n, msg in enumerate(received):
-            goals = np.asarray(msg.goals, dtype=np.int64)
-            if goals.ndim != 1 or msg.embedding.shape != (goals.shape[0], f) or msg.log_costs.shape != goals.shape:
-                raise ValueError("a neighbour's message does not fit this model (shapes)")
-            if ((goals < 0) | (goals >= self.goal_count)).any():
+        if d:
+            goals = [np.asarray(m.goals, dtype=np.int64) for m in received]
+            sizes = [g.shape[0] for g in goals]
+            for g, m in zip(goals, received, strict=True):
+                if g.ndim != 1 or m.embedding.shape != (g.shape[0], f) or m.log_costs.shape != g.shape:
+                    raise ValueError("a neighbour's message does not fit this model (shapes)")
+            flat_goals = np.concatenate(goals)
+            if ((flat_goals < 0) | (flat_goals >= self.goal_count)).any():
                 raise ValueError("a neighbour's message names a goal outside this goal set")
-            lookup[goals] = np.arange(goals.shape[0])
-            at = lookup[self.kept]
-            hears[n] = at >= 0
-            nbr_h[n, hears[n]] = msg.embedding[at[hears[n]]]
-            nbr_lc[n, hears[n]] = msg.log_costs[at[hears[n]]]
-            lookup[goals] = -1
-        weight = hears[..., None]
-        parts = [(own_h + (nbr_h * weight).sum(0)) / (1.0 + hears.sum(0))[:, None]]
+            owner = np.repeat(np.arange(d), sizes)
+            lookup = np.full((d, self.goal_count), -1, dtype=np.int64)
+            lookup[owner, flat_goals] = np.arange(flat_goals.shape[0])
+            at = lookup[:, self.kept]  # [D, K]
+            hears = at >= 0
+            nbr_h = np.concatenate([m.embedding for m in received])[at]  # [D, K, F]; -1 rows masked below
+            nbr_h[~hears] = 0.0
+            nbr_lc = np.concatenate([m.log_costs for m in received])[at]
+        else:
+            hears = np.zeros((0, k), dtype=bool)
+            nbr_h = np.zeros((0, k, f))
+            nbr_lc = np.zeros((0, k))
+        parts = [(own_h + nbr_h.sum(0)) / (1.0 + hears.sum(0))[:, None]]
         if cfg.aggregate == "meanmax":
-            parts.append(np.maximum(own_h, np.where(weight, nbr_h, -np.inf).max(0)) if d else own_h)
+            parts.append(np.maximum(own_h, np.where(hears[..., None], nbr_h, -np.inf).max(0)) if d else own_h)
         if cfg.compare_costs:
             parts.append(comparison_features(self.lc, nbr_lc.T, hears.T, d))
-        msg = apply(layer["ac1"], np.concatenate([self.hg, self.he], 1))
-        hr_new = apply(layer["ac2"], np.concatenate([self.hr, msg.mean(0)]))
-        self.hg = apply(layer["gc"], np.concatenate([self.hg] + parts, 1))
+        msg = apply(layer["ac1"], self.hg, self.he)
+        hr_new = apply(layer["ac2"], self.hr, msg.mean(0))
+        self.hg = apply(layer["gc"], self.hg, *parts)
         self.hr = hr_new
-        self.he = apply(layer["eu"], np.concatenate([self.he, np.broadcast_to(self.hr, (k, f)), self.hg], 1))
+        self.he = apply(layer["eu"], self.he, self.hr, self.hg)
         self.round += 1
         self._h_edges = None
 
