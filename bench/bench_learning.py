@@ -103,7 +103,8 @@ def main() -> None:
         print("   paper variant, test F1 (%) per N: min over densities [mean]  beside the paper's Table I (N_T = 10)")
         for n in DEFAULT_SIZES:
             f1s = [c.f1 for c in cells if c.robots == n]
-            print(f"     N = {n:>2}: {100 * min(f1s):5.1f} [{100 * np.mean(f1s):5.1f}]   paper {PAPER_TABLE1_NT10[n]:.2f}")
+            print(f"     N = {n:>2}: {100 * min(f1s):5.1f} [{100 * np.mean(f1s):5.1f}]"
+                  f"   paper {PAPER_TABLE1_NT10[n]:.2f}")
         results["paper_cells"] = [c.to_dict() for c in cells]
 
     # 2. The shipped model on the paper's family.
