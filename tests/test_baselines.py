@@ -1,0 +1,375 @@
+"""The four decentralized baselines of section V-E: CBAA, DHBA, Local Hungarian, D-CAPT."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from fleet.instances import Instances, generate, hops, hungarian
+from fleet.methods import dcapt, get_method, lh
+from fleet.methods._common import initial_assignment
+from fleet.resolve import count_conflicts
+
+FULL3 = np.ones((3, 3), dtype=bool)
+PATH3 = np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]], dtype=bool)
+
+
+def one(costs, adjacency) -> Instances:
+    return Instances(np.asarray(costs, dtype=float)[None], np.asarray(adjacency, dtype=bool)[None])
+
+
+def choose(name, inst, rounds, seed=0):
+    return get_method(name).choose(inst, rounds, np.random.default_rng(seed))
+
+
+def total_cost(costs, assignment):
+    b, n = assignment.shape
+    return costs[np.arange(b)[:, None], np.arange(n)[None, :], assignment].sum(axis=1)
+
+
+def connected(inst):
+    h = hops(inst.adjacency)
+    n = inst.robots
+    return (h < n).all(axis=(1, 2)), h.max(axis=(1, 2))
+
+
+def assert_one_to_one(assignment):
+    for row in assignment:
+        held = row[row >= 0]
+        assert len(held) == len(set(held.tolist())), row
+
+
+# ---------------------------------------------------------------- references written for the tests
+
+
+def sequential_greedy(costs):
+    """Repeatedly take the globally cheapest remaining (robot, goal); ties: lower robot, then goal."""
+    n, m = costs.shape
+    left = costs.astype(float).copy()
+    out = np.full(n, -1)
+    for _ in range(n):
+        i, j = np.unravel_index(np.argmin(left), left.shape)  # row-major: lower robot id first
+        out[i] = j
+        left[i, :] = np.inf
+        left[:, j] = np.inf
+    return out
+
+
+def cbaa_by_the_paper(costs, adjacency, rounds):
+    """CBAA written robot by robot from Choi et al.'s two phases, with explicit per-robot tables."""
+    n, m = costs.shape
+    score = -costs
+    y = np.full((n, m), -np.inf)
+    z = np.full((n, m), n)
+    x = np.full(n, -1)
+
+    def auction():
+        for i in range(n):
+            if x[i] >= 0:
+                continue
+            options = [j for j in range(m) if score[i, j] > y[i, j] or (score[i, j] == y[i, j] and i < z[i, j])]
+            if options:
+                j = max(options, key=lambda g: (score[i, g], -g))
+                x[i], y[i, j], z[i, j] = j, score[i, j], i
+
+    used = rounds
+    for l in range(rounds + 1):
+        before = (y.copy(), z.copy(), x.copy())
+        auction()
+        sent_y, sent_z = y.copy(), z.copy()  # the snapshot every robot sends
+        for i in range(n):
+            for j in range(m):
+                heard = [k for k in range(n) if adjacency[i, k]]
+                best = max(heard, key=lambda k: (sent_y[k, j], -sent_z[k, j]))
+                y[i, j], z[i, j] = sent_y[best, j], sent_z[best, j]
+            if x[i] >= 0 and z[i, x[i]] != i:
+                x[i] = -1
+        if (y == before[0]).all() and (z == before[1]).all() and (x == before[2]).all():
+            used = l
+            y, z, x = before
+            break
+        if l == rounds:
+            y, z, x = before  # that round only checked for a fixed point
+    auction()
+    return x, used
+
+
+# ---------------------------------------------------------------- CBAA
+
+
+def test_cbaa_hand_checked_complete_graph():
+    # Round 1: all bid on goal 0, robot 0 (cost 1) wins. Round 2: robots 1 and 2 bid on goal 1,
+    # robot 1 wins. Round 3: robot 2 takes goal 2. Round 4 changes nothing.
+    costs = [[1, 4, 9], [2, 3, 9], [5, 6, 7]]
+    expected = {0: ([0, 0, 0], 0, False), 1: ([0, 1, 1], 1, False), 2: ([0, 1, 2], 2, False),
+                3: ([0, 1, 2], 3, True), 6: ([0, 1, 2], 3, True)}
+    for rounds, (assignment, used, done) in expected.items():
+        ch = choose("cbaa", one(costs, FULL3), rounds)
+        assert ch.assignment[0].tolist() == assignment, rounds
+        assert (ch.rounds_used[0], ch.converged[0]) == (used, done), rounds
+
+
+def test_cbaa_hand_checked_path_needs_one_more_round():
+    # On the path 0-1-2 the same bids settle as fast, but robot 0 hears robot 2's bid on goal 2
+    # only in round 4 (through robot 1): the fixed point is reached one round later.
+    costs = [[1, 4, 9], [2, 3, 9], [5, 6, 7]]
+    ch = choose("cbaa", one(costs, PATH3), 3)
+    assert ch.assignment[0].tolist() == [0, 1, 2] and not ch.converged[0]
+    ch = choose("cbaa", one(costs, PATH3), 10)
+    assert ch.assignment[0].tolist() == [0, 1, 2]
+    assert (ch.rounds_used[0], ch.converged[0]) == (4, True)
+
+
+def test_cbaa_ties_go_to_the_lower_robot_id_and_no_winner_is_not_robot_0():
+    # Robots 0 and 1 bid the same on goal 0; robot 0 must win it, and robot 1 must not mistake the
+    # initial "no winner" for robot 0 on goal 1.
+    costs = [[0, 5, 5], [0, 1, 5], [5, 5, 0]]
+    ch = choose("cbaa", one(costs, FULL3), 5)
+    assert ch.assignment[0].tolist() == [0, 1, 2] and ch.converged[0]
+    # Zero costs are fine: the bid -0 still beats "no bid".
+    ch = choose("cbaa", one(np.zeros((3, 3)), FULL3), 5)
+    assert ch.assignment[0].tolist() == [0, 1, 2]
+
+
+def test_cbaa_with_enough_rounds_is_the_sequential_greedy_assignment():
+    n = 9
+    inst, _ = generate(60, n, density=(0.15, 1.0), seed=21)
+    ok, diameter = connected(inst)
+    assert ok.sum() >= 30
+    ch = choose("cbaa", inst, n * n)
+    assert ch.converged[ok].all()
+    assert (ch.rounds_used[ok] <= n * diameter[ok]).all()
+    assert (count_conflicts(ch.assignment)[ok] == 0).all()
+    for b in np.flatnonzero(ok):
+        np.testing.assert_array_equal(ch.assignment[b], sequential_greedy(inst.costs[b]))
+
+
+@pytest.mark.parametrize("rounds", [0, 1, 2, 3, 5])
+def test_cbaa_batch_equals_the_robot_by_robot_algorithm(rounds):
+    # The batch keeps bids as a log of who heard what; it must be the paper's table exchange exactly,
+    # including the round of the fixed point. Ties are frequent with integer costs.
+    inst, _ = generate(12, 7, density=(0.2, 0.7), seed=30 + rounds)
+    inst = Instances(np.round(inst.costs / 20.0), inst.adjacency)
+    ch = choose("cbaa", inst, rounds)
+    for b in range(inst.batch):
+        x, used = cbaa_by_the_paper(inst.costs[b], inst.adjacency[b], rounds)
+        np.testing.assert_array_equal(ch.assignment[b], x)
+        assert ch.rounds_used[b] == used
+
+
+# ---------------------------------------------------------------- DHBA
+
+
+def test_dhba_hand_checked_path():
+    # Path 0-1-2. Alone, all three want goal 0. After one round robot 0 knows rows {0, 1}
+    # (optimum 0->0, 1->2), robot 1 knows everything (optimum 0->1, 1->2, 2->0), robot 2 knows
+    # {1, 2} (1->2, 2->0): robots 0 and 2 collide on goal 0. After two rounds (the diameter) all
+    # solve the full problem.
+    costs = [[1, 3, 8], [2, 9, 3], [1, 4, 9]]
+    expected = {0: ([0, 0, 0], 0, False), 1: ([0, 2, 0], 1, False), 2: ([1, 2, 0], 2, True),
+                5: ([1, 2, 0], 2, True)}
+    for rounds, (assignment, used, done) in expected.items():
+        ch = choose("dhba", one(costs, PATH3), rounds)
+        assert ch.assignment[0].tolist() == assignment, rounds
+        assert (ch.rounds_used[0], ch.converged[0]) == (used, done), rounds
+
+
+def test_dhba_with_diameter_rounds_is_the_hungarian_optimum():
+    inst, _ = generate(40, 10, density=(0.15, 1.0), seed=22)
+    ok, diameter = connected(inst)
+    assert ok.sum() >= 20
+    optimum = hungarian(inst.costs)
+    for rounds in sorted(set(diameter[ok].tolist())):
+        rows = np.flatnonzero(ok & (diameter == rounds))
+        ch = choose("dhba", inst.subset(rows), rounds)
+        np.testing.assert_array_equal(ch.assignment, optimum[rows])
+        np.testing.assert_array_equal(ch.rounds_used, diameter[rows])
+        assert ch.converged.all()
+
+
+def test_dhba_robot_solves_exactly_its_L_hop_ball():
+    inst, _ = generate(10, 9, density=0.3, seed=23)
+    rounds = 2
+    ch = choose("dhba", inst, rounds)
+    h = hops(inst.adjacency)
+    for b in range(inst.batch):
+        for i in range(inst.robots):
+            ball = np.flatnonzero(h[b, i] <= rounds)
+            r, c = linear_sum_assignment(inst.costs[b, ball])
+            assert ch.assignment[b, i] == c[list(ball[r]).index(i)]
+
+
+# ---------------------------------------------------------------- locality (costs beyond L hops)
+
+
+@pytest.mark.parametrize("name", ["cbaa", "dhba", "lh", "dcapt"])
+@pytest.mark.parametrize("rounds", [1, 3])
+def test_choice_ignores_costs_beyond_L_hops(name, rounds):
+    # For LH and D-CAPT the random start is global by the paper's assumption: the same seed gives
+    # the same start, and then only costs within L hops may matter.
+    inst, _ = generate(16, 14, density=0.2, seed=24 + rounds)
+    h = hops(inst.adjacency)
+    rng = np.random.default_rng(7)
+    base = choose(name, inst, rounds, seed=3).assignment
+    checked = 0
+    for i in (0, 5, 13):
+        far = h[:, i, :] > rounds  # [B, N]
+        if not far.any():
+            continue
+        costs = inst.costs.copy()
+        costs[far] = rng.uniform(0, costs.max(), size=(int(far.sum()), inst.goals))
+        moved = choose(name, Instances(costs, inst.adjacency), rounds, seed=3).assignment
+        np.testing.assert_array_equal(base[:, i], moved[:, i])
+        checked += int(far.any(axis=1).sum())
+        # The test can fail: costs of robots that are near do change the choices somewhere.
+        near = ~far
+        near[:, i] = False
+        costs = inst.costs.copy()
+        costs[near] = rng.uniform(0, costs.max(), size=(int(near.sum()), inst.goals))
+        assert (choose(name, Instances(costs, inst.adjacency), rounds, seed=3).assignment != base).any()
+    assert checked >= 10
+
+
+# ---------------------------------------------------------------- LH
+
+
+def test_initial_assignment_is_one_to_one_and_reproducible():
+    a = initial_assignment(50, 6, 9, np.random.default_rng(1))
+    assert a.shape == (50, 6) and ((a >= 0) & (a < 9)).all()
+    assert_one_to_one(a)
+    np.testing.assert_array_equal(a, initial_assignment(50, 6, 9, np.random.default_rng(1)))
+    assert len({tuple(row) for row in a.tolist()}) > 40  # really random per instance
+    with pytest.raises(ValueError):
+        initial_assignment(1, 4, 3, np.random.default_rng(0))
+
+
+def test_lh_hand_checked_complete_graph_solves_in_one_round():
+    # One group, the whole team: the optimum of [[1,3,8],[2,9,3],[1,4,9]] is 0->1, 1->2, 2->0 (cost 7).
+    costs = np.array([[1, 3, 8], [2, 9, 3], [1, 4, 9]], dtype=float)[None]
+    new = lh.improve_round(np.array([[2, 0, 1]]), costs, FULL3[None], round_index=0)
+    assert new.tolist() == [[1, 2, 0]]
+    # Already optimal: nothing moves.
+    assert lh.improve_round(new, costs, FULL3[None], round_index=1).tolist() == [[1, 2, 0]]
+
+
+def test_lh_hand_checked_path_trades_within_one_pair():
+    # On the path 0-1-2 the only cliques are {0, 1} and {1, 2}: each round exactly one of them acts.
+    costs = np.array([[1, 3, 8], [2, 9, 3], [1, 4, 9]], dtype=float)[None]
+    start = np.array([[2, 0, 1]])  # costs 8, 2, 4
+    # Group {0, 1} trades (1 + 3 < 8 + 2); group {1, 2} keeps its goals (9 + 1 > 2 + 4).
+    outcomes = {(0, 1): [[0, 2, 1]], (1, 2): [[2, 0, 1]]}
+    seen = set()
+    for r in range(12):
+        members = lh.groups(PATH3[None], r)[0]
+        group = tuple(np.flatnonzero(members[members.sum(axis=1) >= 2][0]).tolist())
+        assert (members.sum(axis=1) >= 2).sum() == 1 and group in outcomes
+        seen.add(group)
+        assert lh.improve_round(start, costs, PATH3[None], r).tolist() == outcomes[group]
+    assert seen == {(0, 1), (1, 2)}  # the priorities rotate
+
+
+def test_lh_groups_are_disjoint_cliques():
+    inst, _ = generate(20, 15, density=(0.2, 0.9), seed=25)
+    for r in range(5):
+        members = lh.groups(inst.adjacency, r)
+        assert (members.sum(axis=1) <= 1).all()  # no robot in two groups
+        for b, g in zip(*np.nonzero(members.sum(axis=2) >= 2), strict=True):
+            group = np.flatnonzero(members[b, g])
+            assert members[b, g, g] and inst.adjacency[b][np.ix_(group, group)].all()
+
+
+def test_lh_with_full_communication_reaches_the_optimum():
+    inst, _ = generate(30, 12, density=1.0, seed=26)
+    ch = choose("lh", inst, 1)
+    np.testing.assert_array_equal(ch.assignment, hungarian(inst.costs))
+    assert ch.converged.all() and (ch.rounds_used <= 1).all()
+
+
+def test_lh_on_sparse_graphs_never_raises_cost_nor_duplicates_and_converges():
+    inst, _ = generate(20, 10, density=(0.2, 0.6), seed=27)
+    ch = choose("lh", inst, 60)
+    assert_one_to_one(ch.assignment)
+    assert ch.converged.mean() > 0.8
+    assert lh.stable(ch.assignment, inst.costs, inst.adjacency)[ch.converged].all()
+    start = initial_assignment(inst.batch, inst.robots, inst.goals, np.random.default_rng(0))
+    np.testing.assert_array_equal(  # same seed, same start: the method starts from it
+        lh.improve_round(start, inst.costs, inst.adjacency, 0),
+        choose("lh", inst, 1).assignment)
+
+
+# ---------------------------------------------------------------- D-CAPT
+
+
+def test_dcapt_hand_checked_swaps():
+    # Start 0->2, 1->0, 2->1 (costs 8, 2, 4). Pair {0,1} swaps (1 + 3 < 8 + 2); pair {0,2} does not
+    # (3 + 9 = 8 + 4, no gain); pair {1,2} does not (9 + 1 > 2 + 4). Three robots: one pair a round.
+    costs = np.array([[1, 3, 8], [2, 9, 3], [1, 4, 9]], dtype=float)[None]
+    start = np.array([[2, 0, 1]])
+    outcomes = {(0, 1): [[0, 2, 1]], (0, 2): [[2, 0, 1]], (1, 2): [[2, 0, 1]]}
+    seen = set()
+    for r in range(12):
+        partner = dcapt.partners(FULL3[None], r)[0]
+        pair = tuple(int(i) for i in np.flatnonzero(partner >= 0))
+        assert len(pair) == 2 and partner[pair[0]] == pair[1] and partner[pair[1]] == pair[0]
+        seen.add(pair)
+        assert dcapt.improve_round(start, costs, FULL3[None], r).tolist() == outcomes[pair]
+    assert seen == {(0, 1), (0, 2), (1, 2)}
+
+
+def test_dcapt_partners_are_a_matching_on_the_graph():
+    inst, _ = generate(20, 15, density=(0.1, 0.9), seed=28)
+    for r in range(5):
+        partner = dcapt.partners(inst.adjacency, r)
+        b, i = np.nonzero(partner >= 0)
+        assert (partner[b, partner[b, i]] == i).all()
+        assert inst.adjacency[b, i, partner[b, i]].all() and (partner[b, i] != i).all()
+        assert (partner >= 0).any(axis=1)[inst.adjacency.sum(axis=(1, 2)) > inst.robots].all()
+
+
+@pytest.mark.parametrize("module", [dcapt, lh])
+def test_cost_never_increases_and_goals_never_duplicate_while_the_graph_changes(module):
+    # As in the motion simulation: one round per time step on a different graph each time.
+    inst, _ = generate(15, 10, density=(0.1, 0.8), seed=29)
+    rng = np.random.default_rng(2)
+    a = initial_assignment(inst.batch, inst.robots, inst.goals, rng)
+    cost = total_cost(inst.costs, a)
+    start_cost = cost.copy()
+    for r in range(40):
+        links = np.triu(rng.uniform(size=inst.adjacency.shape) < 0.3, 1)
+        adjacency = links | links.transpose(0, 2, 1) | np.eye(inst.robots, dtype=bool)
+        given = a.copy()
+        new = module.improve_round(a, inst.costs, adjacency, r)
+        np.testing.assert_array_equal(a, given)  # the input is left alone
+        assert_one_to_one(new)
+        np.testing.assert_array_equal(np.sort(new, axis=1), np.sort(a, axis=1))  # goals are only traded
+        new_cost = total_cost(inst.costs, new)
+        assert (new_cost <= cost * (1 + 1e-12)).all()
+        a, cost = new, new_cost
+    assert (cost < start_cost).all()
+
+
+def test_dcapt_converges_to_a_swap_stable_assignment():
+    inst, _ = generate(20, 8, density=(0.3, 1.0), seed=31)
+    ch = choose("dcapt", inst, 80)
+    assert_one_to_one(ch.assignment)
+    assert ch.converged.mean() > 0.9
+    assert dcapt.stable(ch.assignment, inst.costs, inst.adjacency)[ch.converged].all()
+    # No neighbouring pair of a converged instance gains by swapping, checked pair by pair.
+    for b in np.flatnonzero(ch.converged):
+        a = ch.assignment[b]
+        for i, j in itertools.combinations(range(inst.robots), 2):
+            if inst.adjacency[b, i, j]:
+                c = inst.costs[b]
+                assert c[i, a[j]] + c[j, a[i]] >= (c[i, a[i]] + c[j, a[j]]) * (1 - 1e-12)
+
+
+def test_unassigned_robots_take_part_with_no_goal():
+    # A robot holding no goal (-1) takes a neighbour's goal when it is cheaper for it.
+    costs = np.array([[5, 9, 9], [1, 9, 9], [9, 9, 9]], dtype=float)[None]
+    both = np.array([[1, 1, 0], [1, 1, 0], [0, 0, 1]], dtype=bool)[None]
+    start = np.array([[0, -1, 2]])
+    assert dcapt.improve_round(start, costs, both, 0).tolist() == [[-1, 0, 2]]
+    assert lh.improve_round(start, costs, both, 0).tolist() == [[-1, 0, 2]]
