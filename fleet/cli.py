@@ -27,7 +27,7 @@ def _register_all() -> None:
     from fleet import commands_learning
 
     commands_learning.register(app)
-    for module in ("fleet.commands_sim", "agent.commands", "groundstation.commands"):
+    for module in ("fleet.commands_sim", "agent.commands", "agent.vehicle_commands", "groundstation.commands"):
         try:
             mod = __import__(module, fromlist=["register"])
         except ModuleNotFoundError as exc:

@@ -1,0 +1,90 @@
+"""`fleet sim-vehicle`: run simulated PX4 / ArduPilot multicopters that speak MAVLink on the SITL ports."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import typer
+
+from fleet.errors import FleetError
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sim-vehicle")(sim_vehicle_command)
+
+
+def _parse_origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise FleetError(f"--origin must be LAT,LON,ALT (degrees, degrees, metres), got {text!r}") from None
+    return lat, lon, alt
+
+
+def sim_vehicle_command(
+    autopilot: str = typer.Option("px4", "--autopilot", help="px4 (UDP, OFFBOARD) or ardupilot (TCP, GUIDED)"),
+    instances: int = typer.Option(1, "--instances", "-n", help="how many vehicles (system ids 1..N)"),
+    base_port: int | None = typer.Option(
+        None, "--base-port",
+        help="PX4: vehicle i sends to UDP base+i (default 14540); ArduPilot: serves TCP base+10*i (default 5760); "
+             "0: free ports (see the printed agent urls)"),
+    host: str = typer.Option("127.0.0.1", help="address to send to (PX4) or listen on (ArduPilot)"),
+    speed: float = typer.Option(5.0, help="max horizontal speed, m/s"),
+    rate: float = typer.Option(20.0, help="LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate, Hz"),
+    origin: str = typer.Option("47.397742,8.545594,488.0", help="home of vehicle 0: LAT,LON,ALT (m AMSL)"),
+    spacing: float = typer.Option(5.0, help="vehicle i starts i*spacing metres east of vehicle 0"),
+    ekf_delay: float = typer.Option(0.0, "--ekf-delay", help="seconds until the EKF is ready (arming refused before)"),
+    duration: float = typer.Option(0.0, help="stop after this many seconds (0: until Ctrl-C)"),
+    status_every: float = typer.Option(5.0, "--status-every", help="print a status line every N s (0: never)"),
+    as_json: bool = typer.Option(False, "--json", help="JSON lines: the vehicles at start, their status at exit"),
+) -> None:
+    """Simulated multicopters speaking real MAVLink, on the usual per-instance SITL ports.
+
+    Point each agent at its vehicle with the printed agent url (PX4: udpin:HOST:14540+i; ArduPilot:
+    tcp:HOST:5760+10*i) and system id i+1.
+    """
+    from agent.vehicle_sim import start_vehicles
+
+    if autopilot not in ("px4", "ardupilot"):
+        raise FleetError(f"--autopilot must be px4 or ardupilot, got {autopilot!r}")
+    if not 1 <= instances <= 250:
+        raise FleetError(f"--instances must be in 1..250, got {instances}")
+    if base_port is not None and base_port != 0 and not 1 <= base_port <= 65535 - 10 * instances:
+        raise FleetError(f"--base-port {base_port} leaves no room for {instances} instances")
+    if not speed > 0 or not rate > 0:
+        raise FleetError("--speed and --rate must be > 0")
+    if duration < 0 or ekf_delay < 0 or status_every < 0:
+        raise FleetError("--duration, --ekf-delay and --status-every must be >= 0")
+    vehicles = start_vehicles(instances, autopilot, base_port=base_port, host=host, origin=_parse_origin(origin),
+                              spacing=spacing, speed=speed, telemetry_hz=rate, ekf_ready_after=ekf_delay)
+    try:
+        started = [{"instance": v.config.instance, "system_id": v.system_id, "autopilot": autopilot,
+                    "sim_url": v.config.url, "agent_url": v.agent_url, "home": list(v.config.home)}
+                   for v in vehicles]
+        if as_json:
+            typer.echo(json.dumps({"vehicles": started}), nl=True)
+        else:
+            for v in started:
+                typer.echo(f"vehicle {v['instance']}: {autopilot} system {v['system_id']}, agent url "
+                           f"{v['agent_url']}, home {v['home'][0]:.6f},{v['home'][1]:.6f},{v['home'][2]:.1f}")
+            typer.echo("running; Ctrl-C to stop")
+        t0 = time.monotonic()
+        next_status = t0 + status_every
+        try:
+            while duration == 0 or time.monotonic() - t0 < duration:
+                time.sleep(0.2)
+                if status_every and not as_json and time.monotonic() >= next_status:
+                    next_status += status_every
+                    for v in vehicles:
+                        s = v.status()
+                        n, e, d = s["position_ned"]
+                        typer.echo(f"  system {s['system_id']}: {s['mode']:<12} {'armed' if s['armed'] else 'disarmed'}"
+                                   f"  NED {n:7.1f} {e:7.1f} {d:6.1f}  setpoints {s['setpoints_received']}")
+        except KeyboardInterrupt:
+            pass
+    finally:
+        for v in vehicles:
+            v.stop()
+    if as_json:
+        typer.echo(json.dumps({"vehicles": [v.status() for v in vehicles]}))
