@@ -1,0 +1,221 @@
+"""The fleet configuration file: who is in the fleet, how they talk, and the round parameters.
+
+One YAML (or JSON) file is shared by every robot and the ground station; `fleet agent start
+--config FILE --id ID` picks the robot. Relative paths in it are relative to the file. See
+configs/fleet.yaml for an annotated example.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+from fleet.errors import FleetError
+from fleet.wire import ID_PATTERN
+
+NEIGHBOUR_MODES = ("all", "range", "list")
+
+
+class ConfigError(FleetError):
+    pass
+
+
+def check_id(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not re.fullmatch(ID_PATTERN, value):
+        raise ConfigError(f"{what} {value!r} must be 1-32 letters, digits, '_' or '-'")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotEntry:
+    id: str
+    index: int  # position in the fleet list: the tie-break order of conflict resolution
+    listen: tuple[str, ...] = ()  # Zenoh endpoints this robot listens on
+    autopilot: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Neighbours:
+    mode: str = "all"  # all: everyone reachable; range: disk graph; list: explicit links
+    range: float = math.inf
+    links: dict[str, frozenset[str]] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class FleetConfig:
+    fleet: str
+    robots: tuple[RobotEntry, ...]
+    neighbours: Neighbours
+    ground_station: str = "ground-station"
+    ground_station_listen: tuple[str, ...] = ()
+    rounds: int | None = None  # L; None = the model's
+    round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
+    barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
+    state_period: float = 0.25  # s between state messages
+    model: Path | None = None  # None = the model shipped with the package
+    zenoh: Path | None = None  # a Zenoh json5 file (None = built-in loopback peer settings)
+    certs: Path | None = None  # mTLS certificate folder (agent.certs layout); None = no TLS
+    geofence_min: tuple[float, float, float] | None = None
+    geofence_max: tuple[float, float, float] | None = None
+    path: Path | None = None
+
+    @property
+    def robot_ids(self) -> list[str]:
+        return [r.id for r in self.robots]
+
+    def robot(self, robot_id: str) -> RobotEntry:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise ConfigError(f"robot {robot_id!r} is not in the fleet {self.fleet!r} "
+                          f"(robots: {', '.join(self.robot_ids)})")
+
+    def index(self, robot_id: str) -> int:
+        return self.robot(robot_id).index
+
+    def endpoints(self, exclude: str | None = None) -> list[str]:
+        """Every listen endpoint of the fleet but those of `exclude`: what a node connects to."""
+        out = [] if exclude == self.ground_station else list(self.ground_station_listen)
+        for r in self.robots:
+            if r.id != exclude:
+                out.extend(r.listen)
+        return out
+
+    def inside_geofence(self, pos) -> bool:
+        if self.geofence_min is None or self.geofence_max is None:
+            return True
+        return all(lo <= float(p) <= hi for p, lo, hi in zip(pos, self.geofence_min, self.geofence_max, strict=False))
+
+
+def _endpoints(value: Any, where: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) and "/" in v for v in value):
+        raise ConfigError(f"{where}: listen must be an endpoint such as tcp/127.0.0.1:7447 or a list of them")
+    return tuple(value)
+
+
+def _number(data: dict, key: str, default: float, where: str, positive: bool = True) -> float:
+    value = data.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or (
+            positive and value <= 0):
+        raise ConfigError(f"{where}: {key} must be a positive number, got {value!r}")
+    return float(value)
+
+
+def _path(base: Path, value: Any, key: str) -> Path | None:
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise ConfigError(f"{key} must be a path, got {value!r}")
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "round_timeout", "barrier_timeout",
+              "state_period", "model", "zenoh", "certs", "geofence", "schema"}
+
+
+def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> FleetConfig:
+    where = str(path) if path else "fleet config"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level")
+    unknown = set(data) - KNOWN_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(KNOWN_KEYS)})")
+    fleet = check_id(data.get("fleet"), f"{where}: fleet name")
+    raw_robots = data.get("robots")
+    if not isinstance(raw_robots, list) or len(raw_robots) < 1:
+        raise ConfigError(f"{where}: robots must be a non-empty list")
+    robots = []
+    for i, item in enumerate(raw_robots):
+        if isinstance(item, str):
+            item = {"id": item}
+        if not isinstance(item, dict):
+            raise ConfigError(f"{where}: robots[{i}] must be an id or a mapping with an id")
+        extra = set(item) - {"id", "listen", "autopilot"}
+        if extra:
+            raise ConfigError(f"{where}: robots[{i}] has unknown keys {sorted(extra)}")
+        rid = check_id(item.get("id"), f"{where}: robots[{i}].id")
+        autopilot = item.get("autopilot") or {}
+        if not isinstance(autopilot, dict):
+            raise ConfigError(f"{where}: robots[{i}].autopilot must be a mapping")
+        robots.append(RobotEntry(rid, i, _endpoints(item.get("listen"), f"{where}: robots[{i}]"), dict(autopilot)))
+    ids = [r.id for r in robots]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{where}: duplicate robot ids")
+    gs = data.get("ground_station") or {}
+    if isinstance(gs, str):
+        gs = {"id": gs}
+    if not isinstance(gs, dict):
+        raise ConfigError(f"{where}: ground_station must be a mapping with id and listen")
+    gs_id = check_id(gs.get("id", "ground-station"), f"{where}: ground_station.id")
+    if gs_id in ids:
+        raise ConfigError(f"{where}: the ground station id {gs_id!r} is also a robot id")
+    nb = data.get("neighbours") or {"mode": "all"}
+    if not isinstance(nb, dict) or nb.get("mode", "all") not in NEIGHBOUR_MODES:
+        raise ConfigError(f"{where}: neighbours.mode must be one of {NEIGHBOUR_MODES}")
+    mode = nb.get("mode", "all")
+    if mode == "range":
+        neighbours = Neighbours("range", range=_number(nb, "range", math.inf, f"{where}: neighbours"))
+    elif mode == "list":
+        raw = nb.get("links")
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{where}: neighbours.links must map robot ids to lists of robot ids")
+        links: dict[str, set[str]] = {r: set() for r in ids}
+        for a, others in raw.items():
+            if a not in links or not isinstance(others, list) or any(o not in links or o == a for o in others):
+                raise ConfigError(f"{where}: neighbours.links[{a!r}] must be a list of other robots of the fleet")
+            for o in others:  # radio links go both ways
+                links[a].add(o)
+                links[o].add(a)
+        neighbours = Neighbours("list", links={k: frozenset(v) for k, v in links.items()})
+    else:
+        neighbours = Neighbours("all")
+    rounds = data.get("rounds")
+    if rounds is not None and (isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1):
+        raise ConfigError(f"{where}: rounds must be a positive integer (or left out: the model's L)")
+    fence = data.get("geofence")
+    fmin = fmax = None
+    if fence is not None:
+        try:
+            fmin = tuple(float(v) for v in fence["min"])
+            fmax = tuple(float(v) for v in fence["max"])
+        except (TypeError, KeyError, ValueError):
+            raise ConfigError(f"{where}: geofence must be {{min: [x, y, z], max: [x, y, z]}}") from None
+        if len(fmin) != 3 or len(fmax) != 3 or any(a > b for a, b in zip(fmin, fmax, strict=True)):
+            raise ConfigError(f"{where}: geofence min and max must be 3 values each, min <= max")
+    return FleetConfig(
+        fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
+        ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
+        round_timeout=_number(data, "round_timeout", 0.5, where),
+        barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
+        state_period=_number(data, "state_period", 0.25, where),
+        model=_path(base, data.get("model"), "model"), zenoh=_path(base, data.get("zenoh"), "zenoh"),
+        certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax, path=path)
+
+
+def load(path: str | Path) -> FleetConfig:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read the fleet config {path}: {exc.strerror or exc}") from None
+    try:
+        if path.suffix == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except (ValueError, ImportError) as exc:
+        raise ConfigError(f"{path} is not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}") from None
+    except Exception as exc:  # yaml.YAMLError without importing yaml up front
+        raise ConfigError(f"{path} is not valid YAML: {exc}") from None
+    return from_dict(data, path.parent, path)

@@ -1,0 +1,612 @@
+"""The agent daemon: one per drone. It takes part in every mission the ground station starts.
+
+One thread runs the missions, as plain sequential code:
+
+    goal set -> join (start barrier) -> L DGNN-GA rounds -> resolution rounds -> done -> autopilot
+
+Each wait is bounded: the barrier by `barrier_timeout`, each round by `round_timeout` (a
+neighbour that did not speak is left out of that round, logged and counted; a neighbour whose
+liveliness token is gone is not waited for at all). A newer goal set aborts the running mission
+wherever it is (`Superseded`), and messages of missions that are not the current one are dropped.
+Every message is validated by fleet.wire first; an invalid one is dropped and counted by reason.
+
+Threads: the Zenoh callbacks decode what arrives and file mission messages under `_wake`'s lock,
+and wake the agent thread only when the predicate it waits for holds (a wake-up per message cost
+a quarter of a bare round's CPU on two cores). Goal sets, commands and query replies are queued
+for the agent thread. The agent thread never calls Zenoh while holding the lock.
+
+No torch here: the model runs through fleet.robot in numpy.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import signal
+import threading
+import time
+
+import numpy as np
+
+from agent.config import FleetConfig
+from agent.mission import clique_settled, diameter, neighbour_graph, resolution_done, sq_distances
+from fleet import wire
+from fleet.resolve import RobotResolver
+from fleet.robot import RobotDGNN, RoundMessage, Weights
+
+log = logging.getLogger("fleet.agent")
+
+MAX_EARLY = 4096  # messages kept for missions whose goal set has not arrived yet
+SIT_OUT_GRACE = 0.3  # s: a mission we hear of but never got the goal set of is sat out after this
+
+
+class Superseded(Exception):
+    """A newer goal set arrived: the running mission stops where it is."""
+
+
+class Stopped(Exception):
+    """The daemon was asked to stop (SIGTERM, SIGINT)."""
+
+
+class Counters:
+    def __init__(self):
+        self.invalid: collections.Counter = collections.Counter()
+        self.dropped: collections.Counter = collections.Counter()  # valid but not for us now
+        self.timeouts = 0  # neighbour messages that did not arrive before a round's deadline
+        self.missions = 0
+        self._logged: collections.Counter = collections.Counter()
+
+    def reject(self, reason: str, key: str, detail: str) -> None:
+        self.invalid[reason] += 1
+        n = self._logged[reason] = self._logged[reason] + 1
+        if n <= 5 or n % 1000 == 0:  # a flood of bad packets must not flood the log
+            log.warning("dropped an invalid message on %s: %s (%d %s so far)", key, detail, n, reason)
+
+    def as_info(self) -> dict:
+        return {"invalid": sum(self.invalid.values()), "invalid_by_reason": dict(self.invalid),
+                "dropped": dict(self.dropped), "timeouts": self.timeouts, "missions": self.missions}
+
+
+class Mission:
+    def __init__(self, goals: wire.GoalSet, expected: set[str], rounds: int):
+        self.goals = goals
+        self.id = goals.mission
+        self.arrived = time.time()
+        self.arrived_mono = time.monotonic()
+        self.expected = expected
+        self.joins: dict[str, wire.Join] = {}
+        self.rounds: dict[int, dict[str, wire.Round]] = {r: {} for r in range(rounds)}
+        self.claims: dict[int, dict[str, wire.Claim]] = {}  # filled under the lock
+        self.done: dict[str, wire.Done] = {}
+        self.participants: list[str] = []
+
+
+class Agent:
+    def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, weights: Weights):
+        self.cfg = cfg
+        self.id = robot_id
+        self.index = cfg.index(robot_id)
+        self.fleet_ids = set(cfg.robot_ids)
+        self.autopilot = autopilot
+        self.weights = weights
+        self.rounds = weights.config.rounds
+        if cfg.rounds is not None and cfg.rounds != self.rounds:
+            from fleet.errors import FleetError
+
+            raise FleetError(f"the fleet config asks for L = {cfg.rounds} rounds but the model has {self.rounds}")
+        self.counters = Counters()
+        self._inbox: collections.deque = collections.deque()
+        self._wake = threading.Condition()
+        self._stop = threading.Event()
+        self.ready_robots: set[str] = set()  # robots with a ready token (fleet members only)
+        self.alive_robots: set[str] = set()
+        self.mission: Mission | None = None
+        self._pending: wire.GoalSet | None = None
+        self._last_order: tuple[float, str] = (-math.inf, "")  # newest goal set seen
+        self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
+        self._early: dict[str, list] = collections.OrderedDict()
+        self._early_seen: dict[str, float] = {}
+        self._early_count = 0
+        self.status = "starting"
+        self.goal: int | None = None
+        self.goal_id: str | None = None
+        self.held_by: str | None = None  # a fleet command (land/hold/rtl) that keeps the vehicle put
+        self.last_timings: dict = {}
+        self.last_assignment: bytes = wire.encode_assignment(cfg.fleet, robot_id, None, {})
+        self._assignment_table: dict[str, dict] = {}
+        self._next_state = 0.0
+        self._until = None  # what the agent thread waits for (evaluated under the lock)
+        self.session = None
+
+    # ------------------------------------------------------------------ plumbing
+
+    def stop(self, *_args) -> None:
+        self._stop.set()
+        with self._wake:
+            self._wake.notify()
+
+    def _push(self, item) -> None:
+        """Queue work for the agent thread and wake it (runs on a zenoh thread)."""
+        with self._wake:
+            self._inbox.append(item)
+            self._wake.notify()
+
+    def _on_control(self, sample) -> None:
+        """Goal sets and fleet commands: handled by the agent thread."""
+        self._push(("msg", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_mission(self, sample) -> None:
+        """Joins, rounds, claims and decisions: decoded and filed here, on the zenoh thread."""
+        key = str(sample.key_expr)
+        try:
+            msg = wire.decode(key, sample.payload.to_bytes())
+        except wire.WireError as exc:
+            with self._wake:
+                self.counters.reject(exc.reason, key, str(exc))
+            return
+        if not isinstance(msg, wire.Join | wire.Round | wire.Claim | wire.Done):
+            with self._wake:
+                self.counters.reject("mismatch", key, "not a mission message")
+            return
+        with self._wake:
+            self._on_mission_message(key, msg)
+            if self._until is not None and self._until():
+                self._wake.notify()
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        robot = key.rsplit("/", 1)[-1]
+        if robot not in self.fleet_ids:
+            return
+        group = self.ready_robots if key.split("/")[-2] == "ready" else self.alive_robots
+        with self._wake:
+            if sample.kind == zenoh.SampleKind.PUT:
+                group.add(robot)
+            else:
+                group.discard(robot)
+                if group is self.ready_robots and robot != self.id:
+                    log.info("robot %s left (liveliness token gone)", robot)
+            self._wake.notify()
+
+    def _on_query(self, query) -> None:
+        # The reply is a snapshot encoded by the agent thread: no state is read half-updated.
+        query.reply(wire.assignment_key(self.cfg.fleet, self.id), self.last_assignment)
+
+    def _on_reply(self, reply) -> None:
+        try:
+            self._push(("reply", reply.ok.payload.to_bytes()))
+        except Exception:  # an error reply: nothing to learn from it
+            pass
+
+    def _publish(self, key: str, msg, realtime: bool = True) -> None:
+        import zenoh
+
+        if realtime:  # mission traffic: reliable, never dropped on congestion, sent at once
+            self.session.put(key, wire.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK,
+                             priority=zenoh.Priority.REAL_TIME, express=True)
+        else:  # state: best effort
+            self.session.put(key, wire.encode(msg), congestion_control=zenoh.CongestionControl.DROP,
+                             priority=zenoh.Priority.DATA_LOW)
+
+    def _pump(self, deadline: float, until=None) -> bool:
+        """Handle what arrives until `until()` holds (True) or the monotonic deadline passes (False).
+
+        `until` is evaluated under the lock, also by the zenoh threads. Raises Superseded when a
+        newer goal set arrived during a mission, Stopped on stop()."""
+        while True:
+            while self._inbox:
+                self._handle(self._inbox.popleft())
+            if self._stop.is_set():
+                raise Stopped()
+            with self._wake:
+                if self.mission is not None and self._pending is not None:
+                    raise Superseded()
+                if until is not None and until():
+                    return True
+                now = time.monotonic()
+                if now < deadline and now < self._next_state:
+                    if not self._inbox:
+                        self._until = until
+                        try:
+                            self._wake.wait(min(deadline, self._next_state) - now)
+                        finally:
+                            self._until = None
+                    continue
+            if now >= self._next_state:
+                self._publish_state()
+                self._check_early(now)
+            if now >= deadline:
+                return False
+
+    # ------------------------------------------------------------------ incoming
+
+    def _handle(self, item) -> None:
+        """Work queued for the agent thread: goal sets, commands, assignment replies."""
+        if item[0] == "reply":
+            self._catch_up(item[1])
+            return
+        _, key, payload = item
+        try:
+            msg = wire.decode(key, payload)
+        except wire.WireError as exc:
+            with self._wake:
+                self.counters.reject(exc.reason, key, str(exc))
+            return
+        if isinstance(msg, wire.GoalSet):
+            with self._wake:
+                self._on_goals(msg)
+        elif isinstance(msg, wire.Command):
+            self._on_command(msg)
+        else:
+            with self._wake:
+                self.counters.reject("mismatch", key, "not a goal set or command")
+
+    def _on_goals(self, goals: wire.GoalSet) -> None:
+        if goals.fleet != self.cfg.fleet:
+            self.counters.reject("foreign", "goals", f"fleet {goals.fleet}")
+            return
+        if goals.order <= self._last_order:
+            self.counters.dropped["stale_goals"] += 1
+            log.info("ignored goal set %s: not newer than %s", goals.mission, self._last_order[1])
+            return
+        self._last_order = goals.order
+        self._pending = goals
+
+    def _on_command(self, cmd: wire.Command) -> None:
+        if cmd.robots is not None and self.id not in cmd.robots:
+            return
+        log.info("fleet command %s (%s)", cmd.command, cmd.id)
+        try:
+            getattr(self.autopilot, cmd.command)()
+        except Exception as exc:  # the autopilot link reports its own failures; the agent goes on
+            log.error("autopilot refused %s: %s", cmd.command, exc)
+            return
+        self.held_by = cmd.command
+        self.status = {"land": "landing", "hold": "holding", "rtl": "returning"}[cmd.command]
+
+    def _on_mission_message(self, key: str, msg) -> None:
+        if msg.robot == self.id:
+            return  # our own publication, looped back by the session
+        if msg.robot not in self.fleet_ids:
+            self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
+            return
+        m = self.mission
+        if m is not None and msg.mission == m.id:
+            self._file(m, key, msg)
+        elif msg.mission in self._finished:
+            self.counters.dropped["stale"] += 1
+        else:
+            # A mission whose goal set we have not seen (yet): keep it for when it comes.
+            if self._early_count >= MAX_EARLY:
+                self.counters.dropped["early_overflow"] += 1
+                return
+            if msg.mission not in self._early:
+                self._early[msg.mission] = []
+                self._early_seen[msg.mission] = time.monotonic()
+                while len(self._early) > 4:
+                    old, msgs = self._early.popitem(last=False)
+                    self._early_seen.pop(old, None)
+                    self._early_count -= len(msgs)
+            self._early[msg.mission].append((key, msg))
+            self._early_count += 1
+
+    def _file(self, m: Mission, key: str, msg) -> None:
+        if isinstance(msg, wire.Join):
+            m.joins.setdefault(msg.robot, msg)
+            return
+        if msg.robot not in m.participants and m.participants:
+            self.counters.dropped["not_participant"] += 1
+            return
+        if isinstance(msg, wire.Round):
+            if msg.round >= self.rounds:
+                self.counters.reject("range", key, f"round {msg.round} >= L = {self.rounds}")
+                return
+            try:
+                wire.check_round(msg, len(m.goals.ids), self.weights.config.features,
+                                 self.weights.config.edges_per_robot)
+            except wire.WireError as exc:
+                self.counters.reject(exc.reason, key, str(exc))
+                return
+            m.rounds[msg.round].setdefault(msg.robot, msg)
+        elif isinstance(msg, wire.Claim):
+            if msg.goal >= len(m.goals.ids):
+                self.counters.reject("range", key, f"goal {msg.goal} outside the goal set")
+                return
+            if msg.round >= len(self.fleet_ids):
+                self.counters.reject("range", key, f"resolution round {msg.round} >= N")
+                return
+            m.claims.setdefault(msg.round, {}).setdefault(msg.robot, msg)
+        elif isinstance(msg, wire.Done):
+            m.done.setdefault(msg.robot, msg)
+            self._record_assignment(msg)
+
+    def _check_early(self, now: float) -> None:
+        """Missions others run whose goal set never reached us: tell them we sit out."""
+        sit_out = []
+        with self._wake:
+            for mission, seen in list(self._early_seen.items()):
+                if now - seen < SIT_OUT_GRACE or (self._pending is not None and self._pending.mission == mission):
+                    continue
+                self._early_seen.pop(mission)
+                msgs = self._early.pop(mission, [])
+                self._early_count -= len(msgs)
+                self._finished.append(mission)
+                if any(isinstance(msg, wire.Join) for _, msg in msgs):
+                    sit_out.append(mission)
+                    self.counters.dropped["sat_out"] += 1
+        for mission in sit_out:
+            log.info("sitting out mission %s: its goal set did not reach this agent", mission)
+            self._publish(wire.join_key(self.cfg.fleet, mission, self.id),
+                          wire.Join(self.cfg.fleet, mission, self.id, None, True))
+
+    def _catch_up(self, payload: bytes) -> None:
+        """A reply of another agent's assignment queryable: adopt our own goal of the last mission."""
+        try:
+            reply = wire.decode_assignment(payload)
+        except wire.WireError as exc:
+            self.counters.reject(exc.reason, "assignment reply", str(exc))
+            return
+        entry = reply["table"].get(self.id)
+        if entry is None or self.mission is not None or self.goal is not None or self._pending is not None:
+            return
+        log.info("caught up with mission %s from %s: goal %s", reply["mission"], reply["robot"], entry.get("goal"))
+        self._assignment_table = dict(reply["table"])
+        self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, reply["mission"],
+                                                      self._assignment_table)
+        pos = entry.get("goal_pos")
+        if entry["goal"] >= 0 and isinstance(pos, list) and len(pos) == 3:
+            self.goal, self.goal_id = entry["goal"], entry.get("goal_id")
+            self._fly(np.asarray(pos, dtype=np.float64))
+
+    # ------------------------------------------------------------------ outgoing
+
+    def _publish_state(self) -> None:
+        self._next_state = time.monotonic() + self.cfg.state_period
+        try:
+            pos = self.autopilot.position_enu()
+            ap_status = {k: v for k, v in (self.autopilot.status() or {}).items()
+                         if v is None or isinstance(v, bool | int | float | str)}
+        except Exception as exc:
+            pos, ap_status = None, {"error": str(exc)[:200]}
+        with self._wake:
+            info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
+        state = wire.State(self.cfg.fleet, self.id, time.time(), None if pos is None else tuple(map(float, pos)),
+                           self.status, self.mission.id if self.mission else self._last_order[1] or None,
+                           self.goal, self.goal_id, info)
+        self._publish(wire.state_key(self.cfg.fleet, self.id), state, realtime=False)
+
+    def _record_assignment(self, done: wire.Done) -> None:
+        m = self.mission
+        pos = None
+        if m is not None and done.goal >= 0:
+            pos = [float(v) for v in m.goals.positions[done.goal]]
+        self._assignment_table[done.robot] = {"goal": done.goal, "goal_id": done.goal_id, "cost": done.cost,
+                                              "goal_pos": pos}
+        self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, done.mission,
+                                                      self._assignment_table)
+
+    def _fly(self, goal_pos: np.ndarray) -> None:
+        if self.held_by is not None:
+            log.info("goal kept but not flown: the vehicle is under a %s command", self.held_by)
+            self.status = "holding" if self.held_by == "hold" else self.status
+            return
+        if not self.cfg.inside_geofence(goal_pos):
+            lo, hi = np.asarray(self.cfg.geofence_min), np.asarray(self.cfg.geofence_max)
+            log.warning("goal %s is outside the geofence: clamped", goal_pos.tolist())
+            goal_pos = np.clip(goal_pos, lo, hi)
+        try:
+            self.autopilot.go_to(goal_pos)
+            self.status = "flying"
+        except Exception as exc:
+            log.error("autopilot refused the goal: %s", exc)
+            self.status = "autopilot_error"
+
+    # ------------------------------------------------------------------ the mission
+
+    def _start_mission(self) -> None:
+        with self._wake:
+            goals, self._pending = self._pending, None
+            expected = (self.ready_robots & self.fleet_ids) | {self.id}
+            m = self.mission = Mission(goals, expected, self.rounds)
+            self.counters.missions += 1
+            for key, msg in self._early.pop(goals.mission, []):
+                self._early_count -= 1
+                self._file(m, key, msg)
+            self._early_seen.pop(goals.mission, None)
+        self.held_by = None  # a new goal set is an explicit instruction to fly again
+        try:
+            self._run(m)
+        except Superseded:
+            log.info("mission %s superseded by %s", m.id, self._pending.mission if self._pending else "?")
+            raise
+        finally:
+            with self._wake:
+                self._finished.append(m.id)
+                if self.mission is m:
+                    self.mission = None
+
+    def _run(self, m: Mission) -> None:
+        cfg, fleet = self.cfg, self.cfg.fleet
+        t0 = time.monotonic()
+        self.status = "joining"
+        try:
+            pos = self.autopilot.position_enu()
+        except Exception as exc:
+            log.error("no position from the autopilot: %s", exc)
+            pos = None
+        if pos is None or not np.isfinite(np.asarray(pos, dtype=np.float64)).all():
+            log.warning("sitting out mission %s: no position", m.id)
+            self._publish(wire.join_key(fleet, m.id, self.id), wire.Join(fleet, m.id, self.id, None, True))
+            self.status = "sat_out"
+            return
+        pos = tuple(float(v) for v in np.asarray(pos, dtype=np.float64).reshape(-1)[:3])
+        join = wire.Join(fleet, m.id, self.id, pos, False)
+        with self._wake:
+            m.joins[self.id] = join
+        self._publish(wire.join_key(fleet, m.id, self.id), join)
+        # Round 0 needs nothing from the others: send it with the join, so that the barrier and
+        # round 0 cost one exchange. Every agent is subscribed since it declared ready, so an
+        # agent still finishing an older mission keeps it until this mission starts there.
+        costs = sq_distances(pos, m.goals.positions)
+        robot = RobotDGNN(self.weights, costs)
+        self._send_round(m, robot, 0)
+
+        # Start barrier: everyone that was ready when the goals came has joined (or left, or sat out).
+        def barrier() -> bool:
+            return all(r in m.joins or r not in self.ready_robots for r in m.expected)
+
+        if not self._pump(t0 + cfg.barrier_timeout, barrier):
+            missing = sorted(r for r in m.expected if r not in m.joins)
+            log.warning("mission %s: start barrier timed out without %s", m.id, ", ".join(missing))
+        with self._wake:
+            m.participants = sorted((r for r, j in m.joins.items() if not j.sit_out), key=self.cfg.index)
+            positions = {r: m.joins[r].position for r in m.participants}
+        graph = neighbour_graph(m.participants, positions, cfg.neighbours)
+        nbrs = sorted(graph[self.id], key=self.cfg.index)
+        t_barrier = time.monotonic()
+
+        # L rounds of DGNN-GA.
+        self.status = "computing"
+        round_ms, timeouts = [], 0
+        for r in range(self.rounds):
+            ts = time.monotonic()
+            if r > 0:
+                self._send_round(m, robot, r)
+            got = m.rounds[r]
+            self._pump(ts + cfg.round_timeout,
+                       lambda got=got: all(n in got or n not in self.ready_robots for n in nbrs))
+            missing = [n for n in nbrs if n not in got]
+            if missing:
+                timeouts += len(missing)
+                log.warning("mission %s round %d: went on without %s", m.id, r, ", ".join(missing))
+            robot.step([RoundMessage(got[n].goals, got[n].embedding, got[n].log_costs) for n in nbrs if n in got])
+            round_ms.append(round(1000 * (time.monotonic() - ts), 3))
+        choice = robot.choice()
+        scores = robot.scores()
+
+        # Conflict resolution with the neighbours (fleet.resolve's rule), stopping at the fixed point.
+        self.status = "resolving"
+        hops = diameter(graph)
+        resolver = RobotResolver(self.index, costs, choice)
+        last_change = -1
+        res_rounds = 0
+        for r in range(len(m.participants)):
+            ts = time.monotonic()
+            goal, cost = resolver.claim()
+            self._publish(wire.claim_key(fleet, m.id, r, self.id),
+                          wire.Claim(fleet, m.id, self.id, r, goal, cost, last_change))
+            with self._wake:
+                got = m.claims.setdefault(r, {})
+            self._pump(ts + cfg.round_timeout,
+                       lambda got=got: all(n in got or n in m.done or n not in self.ready_robots for n in nbrs))
+            claims = {}
+            for n in nbrs:
+                if n in got:
+                    claims[self.cfg.index(n)] = (got[n].goal, got[n].cost)
+                    last_change = max(last_change, got[n].last_change)
+                elif n in m.done:  # finished before us: its decision is its claim from now on
+                    claims[self.cfg.index(n)] = (m.done[n].goal, m.done[n].cost)
+                else:
+                    timeouts += 1
+            settled = hops <= 1 and clique_settled(goal, claims)
+            if resolver.step(claims):
+                last_change = r
+            res_rounds = r + 1
+            if settled or resolution_done(r, hops, last_change):
+                break
+        self.counters.timeouts += timeouts
+        goal, cost = resolver.claim()
+        decided = time.time()
+        t_end = time.monotonic()
+        self.last_timings = {
+            "arrived": m.arrived, "decided": decided, "total_ms": round(1000 * (t_end - m.arrived_mono), 3),
+            "barrier_ms": round(1000 * (t_barrier - t0), 3), "rounds_ms": round_ms, "resolve_rounds": res_rounds,
+            "timeouts": timeouts, "neighbours": len(nbrs), "participants": len(m.participants)}
+        goal_id = m.goals.ids[goal] if goal >= 0 else None
+        done = wire.Done(fleet, m.id, self.id, goal, goal_id, cost, choice, pos, scores.astype(np.float32),
+                         tuple(m.participants), self.last_timings)
+        self._publish(wire.done_key(fleet, m.id, self.id), done)
+        with self._wake:
+            m.done[self.id] = done
+            self._record_assignment(done)
+        self.goal, self.goal_id = goal, goal_id
+        log.info("mission %s: goal %s (DGNN choice %s) after %d rounds and %d resolution rounds, %.1f ms",
+                 m.id, goal_id, m.goals.ids[choice], self.rounds, res_rounds, self.last_timings["total_ms"])
+        if goal >= 0:
+            self._fly(m.goals.positions[goal])
+        else:
+            self.status = "no_goal"
+            try:
+                self.autopilot.hold()
+            except Exception as exc:
+                log.error("autopilot refused hold: %s", exc)
+
+    def _send_round(self, m: Mission, robot: RobotDGNN, r: int) -> None:
+        out = robot.message()
+        self._publish(wire.round_key(self.cfg.fleet, m.id, r, self.id),
+                      wire.Round(self.cfg.fleet, m.id, self.id, r, out.goals, out.embedding, out.log_costs))
+
+    # ------------------------------------------------------------------ main loop
+
+    def run(self, zenoh_config) -> None:
+        import zenoh
+
+        fleet = self.cfg.fleet
+        with zenoh.open(zenoh_config) as session:
+            self.session = session
+            # Listen to every version of our fleet's keys so that a peer speaking another version
+            # is counted as such instead of being invisible.
+            subs = [session.declare_subscriber(f"fleet/*/{fleet}/gs/*", self._on_control),
+                    # Our own publications need no decoding: remote ones only.
+                    session.declare_subscriber(f"fleet/*/{fleet}/mission/**", self._on_mission,
+                                               allowed_origin=zenoh.Locality.REMOTE)]
+            live = session.liveliness()
+            live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),
+                         live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
+            queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
+            alive = live.declare_token(wire.alive_key(fleet, self.id))
+            ready = None
+            try:
+                # Two-phase start: declare ready once every robot of the fleet is seen alive (then
+                # their subscriptions are known here) or after a grace period for missing ones.
+                grace = time.monotonic() + 1.0
+                self._pump(grace, lambda: self.fleet_ids <= self.alive_robots)
+                ready = live.declare_token(wire.ready_key(fleet, self.id))
+                self.status = "idle"
+                log.info("robot %s ready (fleet %s, %d robots alive)", self.id, fleet, len(self.alive_robots))
+                session.get(wire.assignment_key(fleet), self._on_reply, timeout=1.0)
+                while True:
+                    if self._pending is not None:
+                        try:
+                            self._start_mission()
+                        except Superseded:
+                            continue
+                    self._pump(time.monotonic() + 1.0, lambda: self._pending is not None)
+            except Stopped:
+                log.info("robot %s stopping", self.id)
+            finally:
+                for obj in ([ready] if ready else []) + [alive, queryable] + live_subs + subs:
+                    try:
+                        obj.undeclare()
+                    except Exception:
+                        pass
+                self.session = None
+
+
+def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, weights: Weights) -> None:
+    """Run an agent until SIGTERM or SIGINT; the session is always closed on the way out."""
+    agent = Agent(cfg, robot_id, autopilot, weights)
+    previous = {s: signal.signal(s, agent.stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        autopilot.start()
+        agent.run(zenoh_config)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        try:
+            autopilot.close()
+        except Exception as exc:
+            log.error("closing the autopilot link: %s", exc)

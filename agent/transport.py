@@ -1,0 +1,88 @@
+"""Zenoh session configuration for an agent or the ground station, from the fleet config.
+
+The fleet's Zenoh file (configs/zenoh-*.json5) sets the mode and transport; on top of it this
+adds the node's own listen endpoints, connects to every other node the fleet lists, and with a
+certificate folder switches on mTLS and the access control that lets only the ground station's
+certificate publish goal sets and fleet commands. No zenoh import at module level: `fleet --help`
+and the wire tests stay light.
+"""
+
+from __future__ import annotations
+
+import json
+
+from agent.certs import CA_CERT, cert_paths
+from agent.config import ConfigError, FleetConfig
+from fleet import wire
+
+# Used when the fleet config names no Zenoh file: peers on loopback, as configs/zenoh-loopback.json5.
+DEFAULT_ZENOH = {
+    "mode": "peer",
+    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}, "delay": 100},
+    "transport": {"shared_memory": {"enabled": False}},
+}
+
+
+def access_control(cfg: FleetConfig) -> dict:
+    """Ingress rules for every receiving node: goal sets and fleet commands are accepted from the
+    ground station's certificate only. Zenoh lets a matching allow rule win over a deny rule, and
+    a subject without attributes matches every peer."""
+    gs_keys = [wire.goals_key(cfg.fleet), wire.command_key(cfg.fleet)]
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {"id": "gs-keys-denied", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+             "key_exprs": gs_keys},
+            {"id": "gs-keys-allowed", "permission": "allow", "flows": ["ingress"], "messages": ["put", "delete"],
+             "key_exprs": gs_keys},
+        ],
+        "subjects": [{"id": "anyone"}, {"id": "ground-station", "cert_common_names": [cfg.ground_station]}],
+        "policies": [{"rules": ["gs-keys-denied"], "subjects": ["anyone"]},
+                     {"rules": ["gs-keys-allowed"], "subjects": ["ground-station"]}],
+    }
+
+
+def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = None):
+    """The zenoh.Config of `node` (a robot id or the ground station id)."""
+    import zenoh
+
+    try:
+        if cfg.zenoh is not None:
+            if not cfg.zenoh.exists():
+                raise ConfigError(f"no such Zenoh config file: {cfg.zenoh}")
+            zc = zenoh.Config.from_file(str(cfg.zenoh))
+        else:
+            zc = zenoh.Config.from_json5(json.dumps(DEFAULT_ZENOH))
+        if listen is None:
+            listen = cfg.ground_station_listen if node == cfg.ground_station else cfg.robot(node).listen
+        if listen:
+            zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        connect = cfg.endpoints(exclude=node)
+        if connect:
+            zc.insert_json5("connect/endpoints", json.dumps(connect))
+        if cfg.certs is not None:
+            cert, key = cert_paths(cfg.certs, node)
+            for p in (cfg.certs / CA_CERT, cert, key):
+                if not p.exists():
+                    raise ConfigError(f"missing {p}: create the fleet's certificates with `fleet certs init`")
+            tls = {k: v for k, v in (_get(zc, "transport/link/tls") or {}).items() if v is not None}
+            tls.update({"root_ca_certificate": str(cfg.certs / CA_CERT), "enable_mtls": True,
+                        "listen_certificate": str(cert), "listen_private_key": str(key),
+                        "connect_certificate": str(cert), "connect_private_key": str(key)})
+            zc.insert_json5("transport/link/tls", json.dumps(tls))
+            acl = _get(zc, "access_control") or {}
+            if not acl.get("enabled"):
+                zc.insert_json5("access_control", json.dumps(access_control(cfg)))
+    except ConfigError:
+        raise
+    except Exception as exc:  # zenoh raises ZError for a bad file or key
+        raise ConfigError(f"bad Zenoh configuration ({cfg.zenoh or 'built-in'}): {exc}") from None
+    return zc
+
+
+def _get(zc, key: str):
+    try:
+        return json.loads(zc.get_json(key))
+    except Exception:
+        return None

@@ -1,0 +1,203 @@
+"""Start a fleet of agent processes on this machine: for tests, benches and `fleet demo`.
+
+    with launch(workdir, positions=[[0, 0, 0], [5, 0, 0], ...]) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            goals = gs.publish_goals(ids, goal_positions)
+            result = gs.collect(goals, gs.ready, timeout=10)
+
+Each agent is a real `fleet agent start` subprocess (never a fork: a process forked after
+zenoh.open hangs) with its own loopback port; the fleet config, Zenoh file and logs are written
+in `workdir`. Leaving the block stops every agent with SIGTERM (SIGKILL after a grace period).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from agent import config as fleet_config
+from fleet.errors import FleetError
+
+REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def free_ports(count: int) -> list[int]:
+    """Ports nobody listens on now (the OS picks them; a small race with other programs remains)."""
+    socks, ports = [], []
+    try:
+        for _ in range(count):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def _loopback_zenoh(workdir: Path) -> Path:
+    src = REPO_CONFIGS / "zenoh-loopback.json5"
+    dst = workdir / "zenoh-loopback.json5"
+    if src.exists():
+        shutil.copyfile(src, dst)
+    else:  # an installed package without the repository's configs/
+        dst.write_text('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: true}, '
+                       'delay: 100}, connect: {retry: {period_init_ms: 100, period_max_ms: 400, '
+                       'period_increase_factor: 2}}, transport: {shared_memory: {enabled: false}}}\n')
+    return dst
+
+
+def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", ids: list[str] | None = None,
+                       neighbours: dict | None = None, round_timeout: float = 0.5, barrier_timeout: float = 2.0,
+                       model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
+                       zenoh: str | Path | None = None, geofence: dict | None = None) -> Path:
+    """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    n = len(positions)
+    ids = ids or [f"r{i}" for i in range(n)]
+    if len(ids) != n:
+        raise FleetError("one id per position")
+    ports = free_ports(n + 1)
+    proto = "tls" if secure else "tcp"
+    data = {
+        "fleet": fleet,
+        "robots": [{"id": rid, "listen": f"{proto}/127.0.0.1:{port}",
+                    "autopilot": {"type": "static", "position": [float(v) for v in pos]}}
+                   for rid, pos, port in zip(ids, positions, ports[1:], strict=True)],
+        "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
+        "neighbours": neighbours or {"mode": "all"},
+        "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
+        "zenoh": str(zenoh or _loopback_zenoh(workdir)),
+    }
+    if model is not None:
+        data["model"] = str(model)
+    if geofence is not None:
+        data["geofence"] = geofence
+    if secure:
+        data["certs"] = str(workdir / "certs")
+    path = workdir / "fleet.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    if secure:
+        from agent import certs
+
+        certs.init(workdir / "certs", fleet, ids, "ground-station")
+    return path
+
+
+def agent_env() -> dict:
+    env = dict(os.environ)
+    # Ten agents share two cores: one BLAS thread each, or numpy's thread pools fight for them.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = "1"
+    return env
+
+
+def agent_command(config: Path, robot_id: str, log_level: str = "info") -> list[str]:
+    return [sys.executable, "-m", "fleet.cli", "agent", "start", "--config", str(config), "--id", robot_id,
+            "--log-level", log_level]
+
+
+@dataclasses.dataclass
+class Fleet:
+    config_path: Path
+    cfg: fleet_config.FleetConfig
+    workdir: Path
+    procs: dict[str, subprocess.Popen] = dataclasses.field(default_factory=dict)
+    started: dict[str, float] = dataclasses.field(default_factory=dict)
+    log_level: str = "info"
+
+    def start(self, robot_id: str) -> subprocess.Popen:
+        old = self.procs.get(robot_id)
+        if old is not None and old.poll() is None:
+            raise FleetError(f"agent {robot_id} is already running")
+        logs = self.workdir / "logs"
+        logs.mkdir(exist_ok=True)
+        with open(logs / f"{robot_id}.log", "ab") as log:
+            proc = subprocess.Popen(agent_command(self.config_path, robot_id, self.log_level), stdout=log,
+                                    stderr=subprocess.STDOUT, env=agent_env(), start_new_session=True)
+        self.procs[robot_id] = proc
+        self.started[robot_id] = time.monotonic()
+        return proc
+
+    def signal(self, robot_id: str, sig: int) -> None:
+        proc = self.procs[robot_id]
+        if proc.poll() is None:
+            os.kill(proc.pid, sig)
+
+    def kill(self, robot_id: str) -> None:
+        self.signal(robot_id, signal.SIGKILL)
+        self.procs[robot_id].wait(5)
+
+    def log(self, robot_id: str) -> str:
+        path = self.workdir / "logs" / f"{robot_id}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def ground_station(self, **kw):
+        from groundstation.station import GroundStation
+
+        return GroundStation(self.cfg, **kw)
+
+    def wait_ready(self, robots: list[str] | None = None, timeout: float = 30.0) -> set[str]:
+        """Wait until the agents have declared ready (an observer session of the ground station)."""
+        want = set(robots if robots is not None else self.procs)
+        with self.ground_station() as gs:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                if gs.wait(lambda: want <= gs.ready, 0.2):
+                    return set(gs.ready)
+                dead = [r for r in want if r in self.procs and self.procs[r].poll() is not None]
+                if dead:
+                    raise FleetError(f"agent(s) {', '.join(dead)} exited: " + self.log(dead[0])[-2000:])
+            raise FleetError(f"agents not ready after {timeout} s: {sorted(want - gs.ready)}")
+
+    def stop(self, timeout: float = 10.0) -> dict[str, int | None]:
+        """SIGTERM every agent, SIGKILL those still running after `timeout`; their exit codes."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        codes = {}
+        for rid, proc in self.procs.items():
+            try:
+                codes[rid] = proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+                codes[rid] = None  # did not stop on SIGTERM
+        return codes
+
+
+@contextlib.contextmanager
+def launch(workdir: str | Path, positions=None, *, config: str | Path | None = None, start: list[str] | None = None,
+           wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info", **config_options):
+    """Write a fleet config (or use `config`), start the agents (`start`: which ids, default all) and
+    wait until they are ready. Yields a Fleet; every agent is stopped on the way out."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if config is None:
+        if positions is None:
+            raise FleetError("launch needs robot positions or a fleet config")
+        config = write_fleet_config(workdir, positions, **config_options)
+    config = Path(config)
+    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level)
+    try:
+        for rid in (start if start is not None else fl.cfg.robot_ids):
+            fl.start(rid)
+        if wait:
+            fl.wait_ready(timeout=ready_timeout)
+        yield fl
+    finally:
+        fl.stop()
