@@ -114,6 +114,7 @@ def train(
     row_ce: float = typer.Option(0.0, help="weight of a row-wise softmax cross-entropy (0: the paper)"),
     features: int | None = typer.Option(None, help="feature size F (default: the variant's)"),
     edges: int | None = typer.Option(None, help="goals kept per robot K (default: the variant's)"),
+    threads: int = typer.Option(2, help="CPU threads for torch"),
     resume: bool = typer.Option(False, help="continue from the checkpoint beside --out"),
     as_json: bool = typer.Option(False, "--json", help="print the final metrics as JSON"),
 ) -> None:
@@ -148,7 +149,7 @@ def train(
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
     cfg = TrainConfig(robots=parse_sizes(robots), graphs=graphs, epochs=epochs, batch=batch, seed=seed, lr=lr,
                       density=(density_min, density_max), cost=cost, alpha=alpha, beta=beta, matching=matching,
-                      row_ce=row_ce)
+                      row_ce=row_ce, threads=threads)
     with Progress(TextColumn("[bold]training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
                   TextColumn("epoch {task.fields[epoch]}"), TimeRemainingColumn(), transient=as_json) as bar:
         task = bar.add_task("train", total=None, epoch=0)
