@@ -798,16 +798,22 @@ class MavlinkAutopilot(Autopilot):
             if not self._from_vehicle(msg):
                 return
             if kind == "LOCAL_POSITION_NED":
+                if not all(math.isfinite(v) for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
+                    return  # PX4 sends NaN while its estimate is invalid
                 self._local_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
                 self._local_vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
                 self._local_boot_ms = msg.time_boot_ms
                 self._maybe_derive_origin()
             elif kind == "GLOBAL_POSITION_INT":
+                if msg.lat == 0 and msg.lon == 0:
+                    return  # no GPS fix yet: (0, 0) is not a position
                 self._global = GeodeticPoint.from_mavlink_int(msg.lat, msg.lon, msg.alt)
                 self._global_rel_alt = msg.relative_alt * 1e-3
                 self._global_boot_ms = msg.time_boot_ms
                 self._maybe_derive_origin()
             elif kind == "GPS_GLOBAL_ORIGIN":
+                if msg.latitude == 0 and msg.longitude == 0:
+                    return
                 origin = GeodeticPoint.from_mavlink_int(msg.latitude, msg.longitude, msg.altitude)
                 if origin != self._reported_origin:
                     self._reported_origin = origin

@@ -194,6 +194,7 @@ def test_ardupilot_guided_then_arm_then_takeoff_then_position_target(rig):
     refused = [e.detail for e in sim.events("command") if e.detail["result"] != 0]
     assert refused == [], "the link waits for EKF readiness instead of being refused"
     assert first(sim, "command", command=178, result=0)  # the speed cap
+    assert first(sim, "command", command=511, result=0)  # ArduPilot streams only what it is asked for
     np.testing.assert_allclose(sim.position_ned, [5.0, -6.0, -4.0], atol=0.35)
     assert ap.status()["ekf_ready"] is True and ap.status()["mode"] == "GUIDED"
 
