@@ -36,6 +36,7 @@ class RobotEntry:
     index: int  # position in the fleet list: the tie-break order of conflict resolution
     listen: tuple[str, ...] = ()  # Zenoh endpoints this robot listens on
     autopilot: dict = dataclasses.field(default_factory=dict)
+    zenoh: Path | None = None  # this robot's own Zenoh file (another radio); None = the fleet's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,14 +140,15 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
             item = {"id": item}
         if not isinstance(item, dict):
             raise ConfigError(f"{where}: robots[{i}] must be an id or a mapping with an id")
-        extra = set(item) - {"id", "listen", "autopilot"}
+        extra = set(item) - {"id", "listen", "autopilot", "zenoh"}
         if extra:
             raise ConfigError(f"{where}: robots[{i}] has unknown keys {sorted(extra)}")
         rid = check_id(item.get("id"), f"{where}: robots[{i}].id")
         autopilot = item.get("autopilot") or {}
         if not isinstance(autopilot, dict):
             raise ConfigError(f"{where}: robots[{i}].autopilot must be a mapping")
-        robots.append(RobotEntry(rid, i, _endpoints(item.get("listen"), f"{where}: robots[{i}]"), dict(autopilot)))
+        robots.append(RobotEntry(rid, i, _endpoints(item.get("listen"), f"{where}: robots[{i}]"), dict(autopilot),
+                                 _path(base, item.get("zenoh"), f"robots[{i}].zenoh")))
     ids = [r.id for r in robots]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{where}: duplicate robot ids")

@@ -115,6 +115,8 @@ class Agent:
         self.last_timings: dict = {}
         self.last_assignment: bytes = wire.encode_assignment(cfg.fleet, robot_id, None, {})
         self._assignment_table: dict[str, dict] = {}
+        self._table_mission: str | None = None
+        self._last_goals: wire.GoalSet | None = None  # goal set of the last mission we decided
         self._next_state = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
         self.session = None
@@ -276,6 +278,8 @@ class Agent:
         m = self.mission
         if m is not None and msg.mission == m.id:
             self._file(m, key, msg)
+        elif isinstance(msg, wire.Done) and self._last_goals is not None and msg.mission == self._last_goals.mission:
+            self._record_assignment(msg, self._last_goals)  # a decision that came after ours
         elif msg.mission in self._finished:
             self.counters.dropped["stale"] += 1
         else:
@@ -321,7 +325,7 @@ class Agent:
             m.claims.setdefault(msg.round, {}).setdefault(msg.robot, msg)
         elif isinstance(msg, wire.Done):
             m.done.setdefault(msg.robot, msg)
-            self._record_assignment(msg)
+            self._record_assignment(msg, m.goals)
 
     def _check_early(self, now: float) -> None:
         """Missions others run whose goal set never reached us: tell them we sit out."""
@@ -353,9 +357,10 @@ class Agent:
         if entry is None or self.mission is not None or self.goal is not None or self._pending is not None:
             return
         log.info("caught up with mission %s from %s: goal %s", reply["mission"], reply["robot"], entry.get("goal"))
-        self._assignment_table = dict(reply["table"])
-        self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, reply["mission"],
-                                                      self._assignment_table)
+        with self._wake:
+            self._table_mission, self._assignment_table = reply["mission"], dict(reply["table"])
+            self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, reply["mission"],
+                                                          self._assignment_table)
         pos = entry.get("goal_pos")
         if entry["goal"] >= 0 and isinstance(pos, list) and len(pos) == 3:
             self.goal, self.goal_id = entry["goal"], entry.get("goal_id")
@@ -378,11 +383,11 @@ class Agent:
                            self.goal, self.goal_id, info)
         self._publish(wire.state_key(self.cfg.fleet, self.id), state, realtime=False)
 
-    def _record_assignment(self, done: wire.Done) -> None:
-        m = self.mission
-        pos = None
-        if m is not None and done.goal >= 0:
-            pos = [float(v) for v in m.goals.positions[done.goal]]
+    def _record_assignment(self, done: wire.Done, goals: wire.GoalSet) -> None:
+        """Keep the decisions of the latest mission for the assignment queryable (under the lock)."""
+        if done.mission != self._table_mission:
+            self._table_mission, self._assignment_table = done.mission, {}
+        pos = [float(v) for v in goals.positions[done.goal]] if done.goal >= 0 else None
         self._assignment_table[done.robot] = {"goal": done.goal, "goal_id": done.goal_id, "cost": done.cost,
                                               "goal_pos": pos}
         self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, done.mission,
@@ -531,7 +536,8 @@ class Agent:
         self._publish(wire.done_key(fleet, m.id, self.id), done)
         with self._wake:
             m.done[self.id] = done
-            self._record_assignment(done)
+            self._last_goals = m.goals
+            self._record_assignment(done, m.goals)
         self.goal, self.goal_id = goal, goal_id
         log.info("mission %s: goal %s (DGNN choice %s) after %d rounds and %d resolution rounds, %.1f ms",
                  m.id, goal_id, m.goals.ids[choice], self.rounds, res_rounds, self.last_timings["total_ms"])

@@ -50,18 +50,21 @@ class StaticAutopilot:
 
 
 def make_autopilot(spec: dict, robot_id: str):
-    """The autopilot link of a robot from its `autopilot:` entry of the fleet config."""
-    kind = spec.get("type", "static")
+    """The autopilot link of a robot from its `autopilot:` entry of the fleet config.
+
+    `kind: static` (or `type: static`, or no entry) is the fixed vehicle above; anything else goes to
+    agent.autopilot (`kind: kinematic` or `kind: mavlink` with their options)."""
+    spec = dict(spec)
+    kind = spec.pop("type", None) or spec.get("kind", "static")
     if kind == "static":
+        extra = set(spec) - {"position", "kind"}
+        if extra:
+            raise FleetError(f"robot {robot_id}: a static autopilot takes only position, not {sorted(extra)}")
         return StaticAutopilot(spec.get("position"))
+    from agent import autopilot as ap
+
+    spec["kind"] = kind
     try:
-        from agent import autopilot as ap
-    except ModuleNotFoundError:
-        raise FleetError(f"robot {robot_id}: autopilot type {kind!r} needs agent/autopilot.py, "
-                         "which is not installed; use type: static") from None
-    options = {k: v for k, v in spec.items()}
-    cfg = ap.AutopilotConfig.from_dict(options)
-    classes = {"kinematic": "KinematicAutopilot", "mavlink": "MavlinkAutopilot"}
-    if kind not in classes:
-        raise FleetError(f"robot {robot_id}: unknown autopilot type {kind!r} (static, kinematic or mavlink)")
-    return getattr(ap, classes[kind])(cfg)
+        return ap.make_autopilot(spec)
+    except FleetError as exc:
+        raise FleetError(f"robot {robot_id}: {exc}") from None

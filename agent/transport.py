@@ -47,11 +47,13 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
     """The zenoh.Config of `node` (a robot id or the ground station id)."""
     import zenoh
 
+    own = cfg.robot(node).zenoh if node in cfg.robot_ids else None
+    path = own or cfg.zenoh
     try:
-        if cfg.zenoh is not None:
-            if not cfg.zenoh.exists():
-                raise ConfigError(f"no such Zenoh config file: {cfg.zenoh}")
-            zc = zenoh.Config.from_file(str(cfg.zenoh))
+        if path is not None:
+            if not path.exists():
+                raise ConfigError(f"no such Zenoh config file: {path}")
+            zc = zenoh.Config.from_file(str(path))
         else:
             zc = zenoh.Config.from_json5(json.dumps(DEFAULT_ZENOH))
         if listen is None:
@@ -77,7 +79,7 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
     except ConfigError:
         raise
     except Exception as exc:  # zenoh raises ZError for a bad file or key
-        raise ConfigError(f"bad Zenoh configuration ({cfg.zenoh or 'built-in'}): {exc}") from None
+        raise ConfigError(f"bad Zenoh configuration ({path or 'built-in'}): {exc}") from None
     return zc
 
 

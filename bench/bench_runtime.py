@@ -106,7 +106,7 @@ def pct(values, q):
 
 
 def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Path) -> dict:
-    from groundstation.launch import agent_env, launch, write_fleet_config
+    from groundstation.launch import agent_env, launch, random_model, write_fleet_config
 
     rng = np.random.default_rng(0)
     side = np.sqrt(4.0 * 2 * n)
@@ -130,7 +130,7 @@ def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Pat
     # 2. agents
     if model is None:
         model = str(workdir / "model.npz")
-        _test_model(model)
+        random_model(model)
     ids = [f"r{i}" for i in range(n)]
     with launch(workdir / "agents", positions.tolist(), model=model, fleet="bench", start=ids[:-1],
                 round_timeout=1.0) as fl:
@@ -164,13 +164,6 @@ def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Pat
     result["rss_mb"] = {"max": max(rss), "median": statistics.median(rss)}
     result["load_average"] = os.getloadavg()
     return result
-
-
-def _test_model(path: str) -> None:
-    """A model file with random weights (same shapes as the shipped one) when none is given."""
-    code = ("import torch; from fleet.model import DGNNGA, to_model_file; from fleet.modelconfig import VARIANTS; "
-            f"torch.manual_seed(0); to_model_file(DGNNGA(VARIANTS['fleet'])).save({path!r})")
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def main() -> None:

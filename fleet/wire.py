@@ -166,8 +166,11 @@ def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int)
     if ndim != 1:
         a = a.reshape(shape)
     # NaN and inf survive a sum; finite float32 values large enough to overflow it are garbage anyway.
-    if dt[1] == "f" and count and not math.isfinite(float(a.sum())):
-        raise WireError("not_finite", f"{field} has NaN or inf")
+    if dt[1] == "f" and count:
+        with np.errstate(all="ignore"):
+            total = float(a.sum())
+        if not math.isfinite(total):
+            raise WireError("not_finite", f"{field} has NaN or inf")
     return a
 
 

@@ -62,8 +62,10 @@ def _loopback_zenoh(workdir: Path) -> Path:
 def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", ids: list[str] | None = None,
                        neighbours: dict | None = None, round_timeout: float = 0.5, barrier_timeout: float = 2.0,
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
-                       zenoh: str | Path | None = None, geofence: dict | None = None) -> Path:
-    """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports."""
+                       zenoh: str | Path | None = None, geofence: dict | None = None,
+                       robot_zenoh: dict[str, str | Path] | None = None) -> Path:
+    """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports.
+    `robot_zenoh` gives some robots their own Zenoh file."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
@@ -82,6 +84,9 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
         "zenoh": str(zenoh or _loopback_zenoh(workdir)),
     }
+    for entry in data["robots"]:
+        if robot_zenoh and entry["id"] in robot_zenoh:
+            entry["zenoh"] = str(robot_zenoh[entry["id"]])
     if model is not None:
         data["model"] = str(model)
     if geofence is not None:
@@ -95,6 +100,15 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
 
         certs.init(workdir / "certs", fleet, ids, "ground-station")
     return path
+
+
+def random_model(path: str | Path, seed: int = 0, variant: str = "fleet") -> Path:
+    """A model file with random weights of the shipped shapes (tests and benches without training).
+    torch runs in a child process, so the caller needs none."""
+    code = ("import sys, torch; from fleet.model import DGNNGA, to_model_file; from fleet.modelconfig import VARIANTS; "
+            "torch.manual_seed(int(sys.argv[2])); to_model_file(DGNNGA(VARIANTS[sys.argv[3]])).save(sys.argv[1])")
+    subprocess.run([sys.executable, "-c", code, str(path), str(seed), variant], check=True)
+    return Path(path)
 
 
 def agent_env() -> dict:
@@ -146,6 +160,7 @@ class Fleet:
         return path.read_text(errors="replace") if path.exists() else ""
 
     def ground_station(self, **kw):
+        """A ground station session (listen=() for an extra observer beside a running one)."""
         from groundstation.station import GroundStation
 
         return GroundStation(self.cfg, **kw)
@@ -153,7 +168,7 @@ class Fleet:
     def wait_ready(self, robots: list[str] | None = None, timeout: float = 30.0) -> set[str]:
         """Wait until the agents have declared ready (an observer session of the ground station)."""
         want = set(robots if robots is not None else self.procs)
-        with self.ground_station() as gs:
+        with self.ground_station(listen=()) as gs:  # no listen port: the ground station may be running
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 if gs.wait(lambda: want <= gs.ready, 0.2):

@@ -1,0 +1,264 @@
+"""The agents as real processes over real Zenoh on loopback (2 cores, other work alongside).
+
+Every test starts `fleet agent start` subprocesses through groundstation.launch and talks to them
+as the ground station does. Timeouts are generous and every wait polls against a deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from fleet import wire
+from fleet.instances import Instances, generate
+from groundstation.launch import launch, random_model
+
+L = 5
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    return random_model(tmp_path_factory.mktemp("model") / "model.npz")
+
+
+def goal_ids(m):
+    return [f"g{j}" for j in range(m)]
+
+
+def positions3(p2):
+    return np.c_[p2, np.zeros(len(p2))]
+
+
+def run_mission(gs, goals_pos, robots, timeout=20.0):
+    g = gs.publish_goals(goal_ids(len(goals_pos)), goals_pos)
+    return g, gs.collect(g, set(robots), timeout)
+
+
+def wait_until(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def states(fl, seconds=0.8):
+    """The agents' latest state messages (counters, status, goal)."""
+    with fl.ground_station(watch_state=True, listen=()) as gs:
+        want = set(fl.cfg.robot_ids) & {r for r, p in fl.procs.items() if p.poll() is None}
+        gs.wait(lambda: want <= set(gs.states), 5.0)
+        time.sleep(seconds)
+        return dict(gs.states)
+
+
+@pytest.mark.parametrize("n,seed", [(5, 11), (10, 12)])
+def test_distributed_assignment_equals_batched_dgnn(tmp_path, model, n, seed):
+    inst, comm_range = generate(1, n, density=0.5, seed=seed)
+    path = tmp_path / "instance.npz"
+    Instances(inst.costs, inst.adjacency, inst.robot_pos, inst.goal_pos).save(path)
+    out = tmp_path / "batched.npz"
+    subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--rounds", str(L),
+                    "--in", str(path), "--out", str(out), "--checkpoint", str(model)], check=True,
+                   capture_output=True)
+    with np.load(out) as batched:
+        want, want_scores = batched["assignment"][0], batched["scores"][0]
+    with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), model=model, round_timeout=2.0,
+                neighbours={"mode": "range", "range": float(comm_range[0])}) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(inst.goal_pos[0]), fl.cfg.robot_ids)
+            done = gs.done[g.mission]
+    assert rep["decided"] == n, rep
+    got = [done[f"r{i}"].goal for i in range(n)]
+    assert got == want.tolist()
+    for i in range(n):
+        d = done[f"r{i}"]
+        assert d.timings["timeouts"] == 0
+        np.testing.assert_allclose(d.scores, want_scores[i], atol=1e-5)
+        assert d.participants == tuple(f"r{k}" for k in range(n))
+
+
+def test_killed_agent_others_finish_and_the_ground_station_reports_it(tmp_path, model):
+    n, round_timeout = 5, 1.0
+    rng = np.random.default_rng(1)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model,
+                round_timeout=round_timeout, barrier_timeout=10.0) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            # r2 hangs, so the others wait for it inside the mission; then it dies there.
+            fl.signal("r2", signal.SIGSTOP)
+            g = gs.publish_goals(goal_ids(n), positions3(rng.uniform(0, 10, (n, 2))))
+            gs.wait(lambda: len(gs.joins[g.mission]) == n - 1, 10)
+            time.sleep(0.2)
+            assert not gs.done[g.mission], "the mission should be waiting for r2"
+            t_kill = time.monotonic()
+            fl.kill("r2")
+            rep = gs.collect(g, set(fl.cfg.robot_ids), timeout=L * round_timeout + 10)
+            elapsed = time.monotonic() - t_kill
+    assert rep["missing"] == {"r2": "lost"}
+    assert rep["decided"] == n - 1
+    assert elapsed < L * round_timeout + 2.0
+    for rid, d in gs.done[g.mission].items():
+        assert "r2" not in d.participants, rid
+
+
+def muting_zenoh(tmp_path):
+    """A Zenoh file whose node drops its own DGNN round messages on the way out (a dead uplink)."""
+    acl = {"enabled": True, "default_permission": "allow",
+           "rules": [{"id": "mute", "permission": "deny", "flows": ["egress"], "messages": ["put"],
+                      "key_exprs": ["fleet/v1/*/mission/*/round/**"]}],
+           "subjects": [{"id": "anyone"}], "policies": [{"rules": ["mute"], "subjects": ["anyone"]}]}
+    conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}, "delay": 100},
+            "connect": {"retry": {"period_init_ms": 100, "period_max_ms": 400, "period_increase_factor": 2}},
+            "transport": {"shared_memory": {"enabled": False}}, "access_control": acl}
+    path = tmp_path / "zenoh-muted.json5"
+    path.write_text(json.dumps(conf))
+    return path
+
+
+def test_blocked_neighbour_rounds_time_out_and_go_on(tmp_path, model):
+    n, round_timeout = 4, 0.3
+    rng = np.random.default_rng(2)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model,
+                round_timeout=round_timeout, robot_zenoh={"r1": muting_zenoh(tmp_path)}) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            t0 = time.monotonic()
+            g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), fl.cfg.robot_ids)
+            elapsed = time.monotonic() - t0
+        log = fl.log("r0")
+    assert rep["decided"] == n and not rep["missing"]
+    done = gs.done[g.mission]
+    # r1 hears everyone, but they send each round only after giving up on r1's: r1 may time out too.
+    for rid in ("r0", "r2", "r3"):
+        assert done[rid].timings["timeouts"] >= L, rid  # r1's round message missed in every round
+        assert all(ms >= 1000 * round_timeout * 0.9 for ms in done[rid].timings["rounds_ms"]), rid
+    assert "went on without r1" in log
+    assert elapsed < 2.0 + (L + n) * round_timeout + 5
+
+
+def test_malformed_and_foreign_messages_are_rejected_and_counted(tmp_path, model):
+    n = 3
+    rng = np.random.default_rng(3)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), fl.cfg.robot_ids)
+            assert rep["decided"] == n
+            fleet, m = fl.cfg.fleet, g.mission
+            good = wire.Round(fleet, m, "r1", 0, np.arange(3, dtype=np.int32),
+                              np.zeros((3, 32), np.float32), np.zeros(3, np.float32))
+            bad = {
+                wire.round_key(fleet, m, 0, "r1"): b"\x00 not msgpack",
+                wire.round_key(fleet, m, 1, "r1"): wire.encode(good)[:-5],
+                wire.round_key(fleet, m, 0, "intruder"): wire.encode(
+                    wire.Round(fleet, m, "intruder", 0, good.goals, good.embedding, good.log_costs)),
+                wire.claim_key(fleet, m, 0, "r1"): wire.encode(wire.Claim(fleet, m, "r2", 0, 1, 1.0, -1)),
+                f"fleet/v9/{fleet}/mission/{m}/round/0/r1": wire.encode(good),
+                wire.goals_key(fleet): b"\xa5hello",
+            }
+            bad[wire.round_key(fleet, "mx", 2, "r1")] = wire.encode(wire.Round(
+                fleet, "mx", "r1", 2, good.goals, np.full((3, 32), np.nan, np.float32), good.log_costs))
+            for key, payload in bad.items():
+                gs.session.put(key, payload)
+            time.sleep(0.5)
+            # The fleet still works, and agrees with itself.
+            g2, rep2 = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), fl.cfg.robot_ids)
+        st = states(fl)
+    assert rep2["decided"] == n and not rep2["conflicts"]
+    for rid in ("r0", "r2"):  # r1 ignores messages that claim to be its own
+        reasons = st[rid].info["counters"]["invalid_by_reason"]
+        for reason in ("not_msgpack", "unknown_sender", "mismatch", "version", "not_finite"):
+            assert reasons.get(reason, 0) >= 1, (rid, reason, reasons)
+    assert sum(st["r1"].info["counters"]["invalid_by_reason"].values()) >= 4
+    for p in fl.procs.values():
+        assert p.returncode == 0  # SIGTERM: a clean exit, sessions closed
+
+
+def test_second_goal_set_supersedes_the_first(tmp_path, model):
+    n = 4
+    rng = np.random.default_rng(4)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model,
+                barrier_timeout=10.0) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            # r3 hangs, so the first mission is held in its start barrier when the second comes.
+            fl.signal("r3", signal.SIGSTOP)
+            first = gs.publish_goals(goal_ids(n), positions3(rng.uniform(0, 10, (n, 2))))
+            gs.wait(lambda: len(gs.joins[first.mission]) == n - 1, 10)
+            second_pos = positions3(rng.uniform(0, 10, (n, 2)))
+            second = gs.publish_goals(goal_ids(n), second_pos)
+            gs.wait(lambda: len(gs.joins[second.mission]) == n - 1, 10)
+            fl.signal("r3", signal.SIGCONT)
+            rep = gs.collect(second, set(fl.cfg.robot_ids), 20)
+            time.sleep(0.3)
+            first_done = dict(gs.done[first.mission])
+            first_joins = dict(gs.joins[first.mission])
+    assert rep["decided"] == n and not rep["conflicts"], rep
+    assert not first_done  # nobody finished the superseded mission
+    assert set(first_joins) >= {"r0", "r1", "r2"}  # the first mission had started
+    assert {d.participants for d in gs.done[second.mission].values()} == {tuple(fl.cfg.robot_ids)}
+
+
+def test_late_agent_joins_the_next_mission_and_a_restarted_one_catches_up(tmp_path, model):
+    n = 4
+    rng = np.random.default_rng(5)
+    ids = [f"r{i}" for i in range(n)]
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model, start=ids[:-1]) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready(ids[:-1])
+            g1, rep1 = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids[:-1])
+            assert rep1["decided"] == n - 1
+            fl.start("r3")
+            fl.wait_ready()
+            gs.wait(lambda: "r3" in gs.ready, 10)
+            g2, rep2 = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids)
+            assert rep2["decided"] == n and not rep2["conflicts"]
+            assert all(d.participants == tuple(ids) for d in gs.done[g2.mission].values())
+            # r0 restarts: it learns its goal of the last mission from the others.
+            goal_before = gs.done[g2.mission]["r0"].goal_id
+            fl.kill("r0")
+            gs.wait(lambda: "r0" not in gs.ready, 10)
+            fl.start("r0")
+            fl.wait_ready()
+        wait_until(lambda: states(fl, 0.3)["r0"].goal_id == goal_before, 10, "r0 to catch up")
+        assert "caught up with mission" in fl.log("r0")
+
+
+def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):
+    with launch(tmp_path, [[0, 0, 0], [3, 0, 0]], model=model) as fl:
+        pid = fl.procs["r0"].pid
+        rss = int(next(line for line in open(f"/proc/{pid}/status") if line.startswith("VmRSS")).split()[1])
+        assert rss / 1024 < 150
+        codes = fl.stop()
+    assert codes == {"r0": 0, "r1": 0}
+
+
+def test_a_mission_whose_goal_set_never_came_is_sat_out(tmp_path, model):
+    """Round messages of a mission whose goal set never came are kept briefly, then sat out."""
+    with launch(tmp_path, [[0, 0, 0], [3, 0, 0]], model=model) as fl:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps(fl.cfg.endpoints()))
+        seen = []
+        with zenoh.open(conf) as s:
+            sub = s.declare_subscriber(wire.prefix(fl.cfg.fleet) + "/mission/ghost/join/*",
+                                       lambda smp: seen.append(str(smp.key_expr)))
+            time.sleep(0.5)
+            s.put(wire.join_key(fl.cfg.fleet, "ghost", "r1"),
+                  wire.encode(wire.Join(fl.cfg.fleet, "ghost", "r1", (0.0, 0.0, 0.0), False)))
+            wait_until(lambda: any(k.endswith("/r0") for k in seen), 5, "r0 to sit the ghost mission out")
+            sub.undeclare()
+        st = states(fl)
+    assert st["r0"].status == "idle" and st["r0"].info["counters"]["dropped"].get("sat_out") == 1
+    assert math.isfinite(st["r0"].time)
