@@ -37,6 +37,8 @@ import zlib
 from collections.abc import Callable, Iterable
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from fleet.errors import FleetError
 from fleet.instances import Instances, disk_graph, generate, hungarian
@@ -111,6 +113,7 @@ class Outcome:
     improve_switches: np.ndarray  # int [B]: goal changes made by per-step rounds (LH, D-CAPT)
     unmet_at_end: np.ndarray  # int [B]: robots still sharing a goal at T (settled as if they met)
     trace: dict[str, np.ndarray] | None = None  # with record=True: times, pos, goal, links
+    step_seconds: float = 0.0  # wall time per time step of the motion loop (all B runs together)
 
     @property
     def gap(self) -> np.ndarray:
@@ -165,8 +168,9 @@ def _met_conflicts(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray) 
 def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray, goal_pos: np.ndarray,
                     lost: np.ndarray, involved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """resolve_step on the robots that can change (`involved`: in a met conflict or without a goal)
-    and their neighbours only; everyone else would keep their goal anyway. Same result as
-    resolve_step on the whole team, at a cost that grows with the conflicts, not with N^2.
+    and their neighbours only, one connected group of them at a time; everyone else would keep
+    their goal anyway, and robots in different groups do not hear each other. Same result as
+    resolve_step on the whole team, at a cost that grows with the conflicts rather than with N^3.
 
     pos [R, N, d], choice [R, N], comm_range [R], goal_pos [R, M, d], lost [R, N, M] (updated in
     place). Returns the new choices and a bool [R, N] of robots that moved.
@@ -176,24 +180,48 @@ def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray,
     near = np.linalg.norm(pos[ri, ci][:, None, :] - pos[ri], axis=-1) <= comm_range[ri, None]  # [P, N]
     keep = involved.copy()
     np.logical_or.at(keep, ri, near)
+    # The kept robots of each run, packed in increasing id, to find their groups.
     k = int(keep.sum(axis=1).max())
-    # The kept robots first, in increasing id (resolve_step breaks ties by index), then padding.
     order = np.argsort(~keep, axis=1, kind="stable")[:, :k]
     real = np.take_along_axis(keep, order, axis=1)
-    rows = np.arange(r)[:, None]
-    sub_pos = pos[rows, order]
-    # Padding robots hear no one and hold goal 0: they neither lose nor block anything.
-    sub_adj = disk_graph(sub_pos, comm_range) & real[:, :, None] & real[:, None, :]
-    sub_adj[:, np.arange(k), np.arange(k)] = True
-    sub_choice = np.where(real, choice[rows, order], 0)
-    sub_lost = lost[rows, order]
-    new, moved = resolve_step(sub_choice, squared_distances(sub_pos, goal_pos), sub_adj, sub_lost)
+    links = disk_graph(pos[np.arange(r)[:, None], order], comm_range) & real[:, :, None] & real[:, None, :]
+    lr, li, lj = np.nonzero(links)
+    graph = scipy.sparse.csr_matrix((np.ones(lr.size, dtype=bool), (lr * k + li, lr * k + lj)), shape=(r * k, r * k))
+    label = scipy.sparse.csgraph.connected_components(graph, directed=False)[1].reshape(r, k)
+    # One row per group; within it the robots keep increasing id (resolve_step breaks ties by
+    # index). Padding robots hear no one and hold goal 0: they neither lose nor block anything.
+    rs, ks = np.nonzero(real)
+    by_group = np.lexsort((ks, label[rs, ks]))
+    rs, ks, group = rs[by_group], ks[by_group], label[rs, ks][by_group]
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+    sizes = np.diff(np.r_[starts, group.size])
+    row = np.repeat(np.arange(starts.size), sizes)
+    slot = np.arange(group.size) - np.repeat(starts, sizes)
+    robots_of = order[rs, ks]
     out = choice.copy()
     moved_all = np.zeros_like(involved)
-    rs, ks = np.nonzero(real)
-    out[rs, order[rs, ks]] = new[rs, ks]
-    lost[rs, order[rs, ks]] = sub_lost[rs, ks]
-    moved_all[rs, order[rs, ks]] = moved[rs, ks]
+    # Groups of similar size together (powers of two), so that padding stays under 2x.
+    bucket = np.ceil(np.log2(sizes)).astype(np.int64)
+    for size_class in np.unique(bucket):
+        groups = np.flatnonzero(bucket == size_class)
+        members = np.isin(row, groups)
+        g_row = np.searchsorted(groups, row[members])
+        g_slot = slot[members]
+        run = rs[starts[groups]]
+        robot = np.zeros((groups.size, int(sizes[groups].max())), dtype=np.int64)
+        present = np.zeros(robot.shape, dtype=bool)
+        robot[g_row, g_slot] = robots_of[members]
+        present[g_row, g_slot] = True
+        g_pos = pos[run[:, None], robot]
+        g_adj = disk_graph(g_pos, comm_range[run]) & present[:, :, None] & present[:, None, :]
+        g_adj[:, np.arange(robot.shape[1]), np.arange(robot.shape[1])] = True
+        g_choice = np.where(present, choice[run[:, None], robot], 0)
+        g_lost = lost[run[:, None], robot]
+        new, moved = resolve_step(g_choice, squared_distances(g_pos, goal_pos[run]), g_adj, g_lost)
+        at = (run[g_row], robot[g_row, g_slot])
+        out[at] = new[g_row, g_slot]
+        lost[at] = g_lost[g_row, g_slot]
+        moved_all[at] = moved[g_row, g_slot]
     return out, moved_all
 
 
@@ -232,6 +260,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
     trace = {"pos": [pos.copy()], "goal": [choice.copy()], "links": []} if record else None
     every_run = reference or record
 
+    loop_start, steps_run = time.perf_counter(), 0
     for step in range(motion.steps):
         rows = np.arange(b) if every_run else np.flatnonzero(active)
         if rows.size == 0:
@@ -296,6 +325,8 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         at_goal = has_goal & lands
         settled = at_goal.all(axis=1) & ~_has_shared_goal(c)
         active[rows] = ~settled
+        steps_run += 1
+    step_seconds = (time.perf_counter() - loop_start) / max(steps_run, 1)
 
     # Conflicts never met within T: settle them as the robots would when they meet (everyone in
     # range, the same greedy rule on the distances left), so that no goal is counted twice.
@@ -311,7 +342,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         trace = {"times": np.arange(len(trace["pos"])) * motion.dt, "pos": np.stack(trace["pos"], 1),
                  "goal": np.stack(trace["goal"], 1), "links": np.stack(trace["links"], 1)}
     return Outcome(cost, optimal, goal, driven, left, arrival, start_conflicts, met_switches,
-                   improve_switches, unmet, trace)
+                   improve_switches, unmet, trace, step_seconds)
 
 
 # ----------------------------------------------------------------------------- methods
@@ -611,11 +642,11 @@ def summary_rows(rows: list[dict]) -> list[dict]:
 
 
 def step_cost(robots: Iterable[int], method: str = "hungarian", runs: int = 20, comm_range: float = 3.0,
-              steps: tuple[int, int] = (1, 31), seed: int = 0, repeats: int = 3) -> list[tuple[int, float]]:
+              steps: int = 20, seed: int = 0, repeats: int = 3) -> list[tuple[int, float]]:
     """Seconds per simulation step (all `runs` together) against N at a fixed graph degree: the
-    arena grows with N at a fixed area per point and the range is fixed. The method's start is
-    outside the timing, and so is the per-run setup: a step is the difference between two run
-    lengths, divided by the extra steps (3 s of driving: at N = 5 some runs have settled by then)."""
+    arena grows with N at a fixed area per point and the range is fixed. Only the motion loop is
+    timed (not the method's start, the optimum or the settling at T). 20 steps = 2 s of driving:
+    at N = 5 a few runs settle before that, which only makes the small-N steps cheaper."""
     out = []
     for n in robots:
         inst, _ = generate(runs, n, density=1.0, seed=seed)
@@ -628,16 +659,10 @@ def step_cost(robots: Iterable[int], method: str = "hungarian", runs: int = 20, 
                 runs, n, n, np.random.default_rng(seed))
         else:
             start = _method(method).assign(inst, 3, seed=seed).assignment
-        timings = []
-        for count in steps:
-            motion = Motion(duration=count * 0.1, dt=0.1)
-            best = np.inf
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                simulate(inst.robot_pos, inst.goal_pos, ranges, start, motion, improve=improve)
-                best = min(best, time.perf_counter() - t0)
-            timings.append(best)
-        out.append((n, max(timings[1] - timings[0], 1e-9) / (steps[1] - steps[0])))
+        motion = Motion(duration=steps * 0.1, dt=0.1)
+        best = min(simulate(inst.robot_pos, inst.goal_pos, ranges, start, motion, improve=improve).step_seconds
+                   for _ in range(repeats))
+        out.append((n, best))
     return out
 
 
