@@ -104,7 +104,8 @@ def convergence(runs: int, densities=(0.2, 0.5, 1.0)) -> None:
 
 
 def step_costs() -> None:
-    print("Cost of one simulation step vs N (20 runs together, fixed range 3 m at 4 m^2 per point: fixed degree)")
+    print("Cost of one simulation step vs N (20 runs together; fixed range 3 m at 4 m^2 per point, so a fixed")
+    print("graph degree of about 3.5; only the motion loop is timed; min of 3 repeats; the machine is shared)")
     for method in ("hungarian", "cbaa", "random", "lh", "dcapt"):
         if sim.method_unavailable(method, 3):
             print(f"  {method}: not available")
@@ -114,13 +115,19 @@ def step_costs() -> None:
             points += sim.step_cost([robots], method=method)
             if points[-1][1] > STEP_COST_MAX_SECONDS:
                 break
-        where = {"hungarian": "no conflicts", "cbaa": "L=3, conflicts met on the way",
-                 "random": "many conflicts met on the way", "lh": "one LH round per step",
-                 "dcapt": "one D-CAPT round per step"}[method]
+        where = {"hungarian": "start conflict-free: motion and conflict search only",
+                 "cbaa": "L=3: many conflicts met on the way",
+                 "random": "random + resolution at the start: conflicts met on the way",
+                 "lh": "one LH round per step: dense graph and costs every step",
+                 "dcapt": "one D-CAPT round per step: dense graph and costs every step"}[method]
         cells = "  ".join(f"N={n}: {1e3 * t:.2f} ms" for n, t in points)
+        print(f"  {sim.LABELS[method]:<9} ({where})")
+        print(f"  {'':<9} {cells}")
+        tail = [p for p in points if p[0] >= 50]
         fit = sim.loglog_slope(points) if len(points) >= 2 else float("nan")
-        print(f"  {sim.LABELS[method]:<9} ({where}): {cells}")
-        print(f"  {'':<9} log-log slope over N = {points[0][0]}..{points[-1][0]}: {fit:.2f} (1 = linear)")
+        tail_fit = sim.loglog_slope(tail) if len(tail) >= 2 else float("nan")
+        print(f"  {'':<9} log-log slope N = {points[0][0]}..{points[-1][0]}: {fit:.2f}; "
+              f"N = 50..{points[-1][0]}: {tail_fit:.2f} (1 = linear)")
 
 
 def main() -> None:
