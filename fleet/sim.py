@@ -245,8 +245,8 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
     if choice.shape != (b, n) or (choice >= m).any() or (choice < -1).any():
         raise FleetError(f"assignment must be [B, N] = {(b, n)} of goal indices in [-1, {m - 1}], "
                          f"got shape {choice.shape}")
-    optimal_goal = hungarian(squared_distances(robot_pos, goal_pos))
-    optimal = squared_distances(robot_pos, goal_pos)[np.arange(b)[:, None], np.arange(n), optimal_goal].sum(1)
+    start_costs = squared_distances(robot_pos, goal_pos)
+    optimal = start_costs[np.arange(b)[:, None], np.arange(n), hungarian(start_costs)].sum(axis=1)
 
     pos = robot_pos.copy()
     lost = np.zeros((b, n, m), dtype=bool)
