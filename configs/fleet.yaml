@@ -1,0 +1,38 @@
+# A fleet of five agents on this machine (loopback): start each with
+#   fleet agent start --config configs/fleet.yaml --id r0      (r1 ... r4 likewise)
+# then from another shell
+#   fleet goals send configs/goals/square.yaml --config configs/fleet.yaml
+# For drones, give each robot its radio address in `listen` (or leave listen out and let the
+# Zenoh file's scouting find peers) and an autopilot entry of agent.autopilot (kind: mavlink).
+fleet: demo
+robots:
+  - id: r0
+    listen: tcp/127.0.0.1:7451
+    autopilot: {kind: static, position: [-10, -10, 0]}
+  - id: r1
+    listen: tcp/127.0.0.1:7452
+    autopilot: {kind: static, position: [-5, -10, 0]}
+  - id: r2
+    listen: tcp/127.0.0.1:7453
+    autopilot: {kind: static, position: [0, -10, 0]}
+  - id: r3
+    listen: tcp/127.0.0.1:7454
+    autopilot: {kind: static, position: [5, -10, 0]}
+  - id: r4
+    listen: tcp/127.0.0.1:7455
+    autopilot: {kind: static, position: [10, -10, 0]}
+ground_station:
+  id: ground-station  # also the common name of its certificate (access control)
+  listen: tcp/127.0.0.1:7450
+# Who hears whom in the DGNN-GA rounds: all (everyone reachable), range (disk graph over the
+# positions the robots join a mission with, metres), or list (links: {r0: [r1, r2], ...}).
+neighbours: {mode: range, range: 30}
+# rounds: 5            # L; left out = the model's own L (they must agree)
+round_timeout: 0.5     # s a round waits for a neighbour before going on without it
+barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
+state_period: 0.25     # s between state messages
+model: null            # model file; null = the one shipped with the package
+zenoh: zenoh-loopback.json5
+# certs: certs         # mTLS + access control: `fleet certs init --config configs/fleet.yaml`
+#                      # (and use tls/ endpoints in listen)
+geofence: {min: [-50, -50, 0], max: [50, 50, 30]}

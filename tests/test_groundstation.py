@@ -1,0 +1,100 @@
+"""The ground station: goal files, and `fleet goals send` / `fleet status` / `fleet hold` against agents."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.goals import GoalFileError, load_goals
+from groundstation.launch import launch, random_model
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def fleet_cli(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("name", ["square.yaml", "line.csv", "ring.json"])
+def test_example_goal_files_load(name):
+    ids, pos = load_goals(CONFIGS / "goals" / name)
+    assert len(ids) == 5 and pos.shape == (5, 3) and np.isfinite(pos).all()
+
+
+@pytest.mark.parametrize("name,text,message", [
+    ("g.csv", "id,x,y,w\na,1,2,3\n", "unknown columns ['w']"),
+    ("g.csv", "id,x,y\na,1,2\na,3,4\n", "duplicate goal id 'a'"),
+    ("g.csv", "id,x,y\na,1,nan\n", "finite"),
+    ("g.csv", "id,x\na,1\n", "missing column 'y'"),
+    ("g.csv", "id,x,y\na,1\n", "row 2 has 2 fields"),
+    ("g.yaml", "goals:\n  - {id: a, x: 1, y: 2, speed: 3}\n", "unknown keys ['speed']"),
+    ("g.yaml", "goals:\n  - {id: a, x: 1, y: .inf}\n", "finite"),
+    ("g.yaml", "goals: [", "not valid YAML"),
+    ("g.json", '{"goals": [{"id": "a", "pos": [1]}]}', "pos must be"),
+    ("g.json", '[{"id": "a", "x": 500, "y": 0}]', "outside the geofence"),
+    ("g.txt", "a,1,2", "unknown goal file type"),
+])
+def test_goal_file_errors_are_clear(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(GoalFileError) as e:
+        load_goals(path, ((-100, -100, 0), (100, 100, 50)))
+    assert message in str(e.value)
+
+
+def test_cli_refuses_bad_input_with_one_line(tmp_path):
+    bad = tmp_path / "g.csv"
+    bad.write_text("id,x,y\na,1,2\na,1,2\n")
+    out = fleet_cli("goals", "send", bad, "--config", CONFIGS / "fleet.yaml", "--dry-run")
+    assert out.returncode == 2 and "duplicate goal id" in out.stderr and "Traceback" not in out.stderr
+    few = tmp_path / "few.csv"
+    few.write_text("id,x,y\na,1,2\n")
+    out = fleet_cli("goals", "send", few, "--config", CONFIGS / "fleet.yaml", "--dry-run")
+    assert out.returncode == 2 and "fewer goals (1) than robots (5)" in out.stderr
+    out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", tmp_path / "nope.yaml")
+    assert out.returncode == 2 and "cannot read the fleet config" in out.stderr
+    out = fleet_cli("agent", "start", "--config", CONFIGS / "fleet.yaml", "--id", "r9")
+    assert out.returncode == 2 and "robot 'r9' is not in the fleet" in out.stderr
+    out = fleet_cli("hold", "--config", CONFIGS / "fleet.yaml")
+    assert out.returncode == 2 and "--robot ID" in out.stderr
+    out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", CONFIGS / "fleet.yaml",
+                    "--dry-run")
+    assert out.returncode == 0 and "5 valid goals" in out.stdout
+
+
+def test_goals_send_status_and_commands_against_running_agents(tmp_path):
+    model = random_model(tmp_path / "model.npz")
+    positions = [[-10, -10, 0], [-5, -10, 0], [0, -10, 0], [5, -10, 0], [10, -10, 0]]
+    geofence = {"min": [-50, -50, 0], "max": [50, 50, 30]}
+    with launch(tmp_path / "fleet", positions, model=model, geofence=geofence) as fl:
+        out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", fl.config_path, "--json")
+        assert out.returncode == 0, out.stderr
+        result = json.loads(out.stdout)
+        assert result["decided"] == 5 and not result["missing"]
+        assert {r["goal"] for r in result["assignment"]} <= {"north", "east", "south", "west", "centre"}
+        assert result["optimal_cost"] <= result["total_cost"] + 1e-9
+        if not result["conflicts"]:
+            assert result["gap_percent"] >= -1e-9
+        table = fleet_cli("goals", "send", CONFIGS / "goals" / "line.csv", "--config", fl.config_path)
+        assert table.returncode == 0 and "total cost" in table.stdout and "gap" in table.stdout
+        out = fleet_cli("hold", "--robot", "r1", "--config", fl.config_path)
+        assert out.returncode == 0 and "hold sent to r1" in out.stdout
+        status = fleet_cli("status", "--config", fl.config_path, "--json")
+        assert status.returncode == 0, status.stderr
+        rows = {r["robot"]: r for r in json.loads(status.stdout)}
+        assert all(rows[r]["alive"] for r in rows)
+        assert rows["r1"]["status"] == "holding"
+        assert rows["r0"]["status"] == "flying" and rows["r0"]["goal"] in {"p1", "p2", "p3", "p4", "p5"}
+        pretty = fleet_cli("status", "--config", fl.config_path)
+        assert pretty.returncode == 0 and "fleet status" in pretty.stdout
+        fl.kill("r4")
+        out = fleet_cli("goals", "send", CONFIGS / "goals" / "ring.json", "--config", fl.config_path, "--json",
+                        "--ready-timeout", "1")
+        result = json.loads(out.stdout)
+        assert result["missing"] == {"r4": "not running"} and result["decided"] == 4
