@@ -157,7 +157,12 @@ def train(
         def progress(done: int, total: int, info: dict) -> None:
             bar.update(task, completed=done, total=total, epoch=info["epoch"])
 
-        meta = run_training(model_cfg, cfg, out, resume=resume, progress=progress)
+        import platform
+        import sys
+
+        note = {"command": "fleet " + " ".join(sys.argv[1:]), "machine": f"{platform.processor() or platform.machine()}"
+                f", {threads} torch thread(s)", "torch": __import__("torch").__version__}
+        meta = run_training(model_cfg, cfg, out, resume=resume, progress=progress, note=note)
     if as_json:
         typer.echo(json.dumps(meta))
     else:

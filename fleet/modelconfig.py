@@ -18,7 +18,7 @@ class ModelConfig:
 
     features: int = 32  # F: small enough for < 0.1 ms per robot round, large enough to learn
     rounds: int = 5  # L: layers = communication rounds
-    edges_per_robot: int = 10  # K: each robot keeps its K cheapest goals (local pruning)
+    edges_per_robot: int = 5  # K: each robot keeps its K cheapest goals (local pruning; docs/model.md)
     message_linear: bool = False  # ablation MFLinear: phi_ac1, phi_ac3 are one linear layer
     update_linear: bool = False  # ablation UFLinear: phi_ac2, phi_gc, phi_eu are one linear layer
     edge_features: str = "cost"  # "cost": c_ij / cost_scale (paper); "local": scale-free row features
@@ -68,7 +68,7 @@ VARIANTS: dict[str, ModelConfig] = {
     "paper-mflinear": ModelConfig(message_linear=True),
     "paper-uflinear": ModelConfig(update_linear=True),
     "paper-mfulinear": ModelConfig(message_linear=True, update_linear=True),
-    "fleet": ModelConfig(edge_features="local", aggregate="meanmax", compare_costs=True),
+    "fleet": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

@@ -154,7 +154,7 @@ def decoded_accuracy(logits: torch.Tensor, data: Dataset) -> float:
 
 
 def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = False,
-          progress: Callable[[int, int, dict], None] | None = None) -> dict:
+          progress: Callable[[int, int, dict], None] | None = None, note: dict | None = None) -> dict:
     """Train and write the model file `out`, `out`.metrics.jsonl and the checkpoint `out`.ckpt."""
     torch.set_num_threads(cfg.threads)
     out = Path(out)
@@ -225,7 +225,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
     train_f1 = {f"train_f1_n{n}": round(edge_f1(predict(model, d.slice(slice(0, 2000))), d.slice(slice(0, 2000))), 4)
                 for n, d in zip(cfg.robots, train_sets, strict=True)}
     meta = {"train_config": cfg.to_dict(), "epochs_done": len(history), "train_seconds": round(train_seconds, 1),
-            "data_seconds": round(data_seconds, 1), "final": history[-1] if history else {}, **train_f1}
+            "data_seconds": round(data_seconds, 1), "final": history[-1] if history else {}, **train_f1,
+            **(note or {})}
     to_model_file(model, meta).save(out)
     return meta
 
