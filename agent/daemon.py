@@ -581,7 +581,8 @@ class Agent:
                 grace = time.monotonic() + 1.0
                 self._pump(grace, lambda: self.fleet_ids <= self.alive_robots)
                 ready = live.declare_token(wire.ready_key(fleet, self.id))
-                self.status = "idle"
+                if self.status == "starting":
+                    self.status = "idle"
                 log.info("robot %s ready (fleet %s, %d robots alive)", self.id, fleet, len(self.alive_robots))
                 session.get(wire.assignment_key(fleet), self._on_reply, timeout=1.0)
                 while True:
@@ -606,8 +607,18 @@ def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, weights: Wei
     """Run an agent until SIGTERM or SIGINT; the session is always closed on the way out."""
     agent = Agent(cfg, robot_id, autopilot, weights)
     previous = {s: signal.signal(s, agent.stop) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def start_vehicle() -> None:
+        # A real vehicle takes seconds to tens of seconds (heartbeat, EKF): the agent is on the
+        # network meanwhile and sits missions out until the vehicle reports a position.
+        try:
+            autopilot.start()
+        except Exception as exc:
+            log.error("the autopilot link did not start: %s", exc)
+            agent.status = "autopilot_error"
+
+    threading.Thread(target=start_vehicle, name="autopilot-start", daemon=True).start()
     try:
-        autopilot.start()
         agent.run(zenoh_config)
     finally:
         for s, h in previous.items():

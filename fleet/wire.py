@@ -108,32 +108,33 @@ class Key:
     round: int | None = None
 
 
+_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state)/([^/]+)"
+                  r"|mission/([^/]+)/(?:(join|done)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
+_CLAIM_KIND = {"round": "round", "resolve": "claim"}
+
+
 def parse_key(key: str) -> Key:
-    parts = str(key).split("/")
-    if len(parts) < 4 or parts[0] != "fleet":
-        raise WireError("foreign", f"key {key!r} is not a fleet key")
-    if parts[1] != KEY_VERSION:
-        raise WireError("version", f"key version {parts[1]!r}, this agent speaks {KEY_VERSION}")
-    fleet, rest = parts[2], parts[3:]
+    k = _KEY.fullmatch(str(key))
+    if k is None:
+        if not str(key).startswith("fleet/"):
+            raise WireError("foreign", f"key {key!r} is not a fleet key")
+        if str(key).split("/")[1:2] != [KEY_VERSION]:
+            raise WireError("version", f"key {key!r}: this agent speaks {KEY_VERSION}")
+        raise WireError("bad_key", f"unknown key {key!r}")
+    version, fleet, gs, state, state_robot, mission, jd, jd_robot, rr, rnd, rr_robot = k.groups()
+    if version != KEY_VERSION:
+        raise WireError("version", f"key version {version!r}, this agent speaks {KEY_VERSION}")
     if not _ID.fullmatch(fleet):
         raise WireError("bad_key", f"fleet segment {fleet!r}")
-    if rest == ["gs", "goals"]:
-        return Key("goals", fleet)
-    if rest == ["gs", "command"]:
-        return Key("command", fleet)
-    if len(rest) == 2 and rest[0] == "state":
-        return Key("state", fleet, _robot(rest[1]))
-    if len(rest) >= 4 and rest[0] == "mission":
-        mission = rest[1]
-        if not _MISSION.fullmatch(mission):
-            raise WireError("bad_key", f"mission segment {mission!r}")
-        if len(rest) == 4 and rest[2] in ("join", "done"):
-            return Key(rest[2], fleet, _robot(rest[3]), mission)
-        if len(rest) == 5 and rest[2] in ("round", "resolve"):
-            if not rest[3].isdigit() or len(rest[3]) > 4:
-                raise WireError("bad_key", f"round segment {rest[3]!r}")
-            return Key("round" if rest[2] == "round" else "claim", fleet, _robot(rest[4]), mission, int(rest[3]))
-    raise WireError("bad_key", f"unknown key {key!r}")
+    if gs is not None:
+        return Key(gs, fleet)
+    if state is not None:
+        return Key("state", fleet, _robot(state_robot))
+    if not _MISSION.fullmatch(mission):
+        raise WireError("bad_key", f"mission segment {mission!r}")
+    if jd is not None:
+        return Key(jd, fleet, _robot(jd_robot), mission)
+    return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd))
 
 
 def _robot(segment: str) -> str:
@@ -165,12 +166,8 @@ def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int)
     a = np.frombuffer(data, dtype=dt)
     if ndim != 1:
         a = a.reshape(shape)
-    # NaN and inf survive a sum; finite float32 values large enough to overflow it are garbage anyway.
-    if dt[1] == "f" and count:
-        with np.errstate(all="ignore"):
-            total = float(a.sum())
-        if not math.isfinite(total):
-            raise WireError("not_finite", f"{field} has NaN or inf")
+    if dt[1] == "f" and not np.isfinite(a).all():
+        raise WireError("not_finite", f"{field} has NaN or inf")
     return a
 
 

@@ -63,9 +63,11 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
                        neighbours: dict | None = None, round_timeout: float = 0.5, barrier_timeout: float = 2.0,
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
                        zenoh: str | Path | None = None, geofence: dict | None = None,
-                       robot_zenoh: dict[str, str | Path] | None = None) -> Path:
+                       robot_zenoh: dict[str, str | Path] | None = None, autopilot: str | dict = "static") -> Path:
     """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports.
-    `robot_zenoh` gives some robots their own Zenoh file."""
+    `robot_zenoh` gives some robots their own Zenoh file. `autopilot`: "static" (the vehicle stays
+    put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), or a dict of
+    agent.autopilot options used for every robot (start_position is filled in)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
@@ -76,8 +78,7 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
     proto = "tls" if secure else "tcp"
     data = {
         "fleet": fleet,
-        "robots": [{"id": rid, "listen": f"{proto}/127.0.0.1:{port}",
-                    "autopilot": {"type": "static", "position": [float(v) for v in pos]}}
+        "robots": [{"id": rid, "listen": f"{proto}/127.0.0.1:{port}", "autopilot": _autopilot(autopilot, pos)}
                    for rid, pos, port in zip(ids, positions, ports[1:], strict=True)],
         "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
         "neighbours": neighbours or {"mode": "all"},
@@ -100,6 +101,14 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
 
         certs.init(workdir / "certs", fleet, ids, "ground-station")
     return path
+
+
+def _autopilot(kind: str | dict, pos) -> dict:
+    pos = [float(v) for v in pos]
+    if kind == "static":
+        return {"kind": "static", "position": pos}
+    options = {"kind": "kinematic"} if kind == "kinematic" else dict(kind)
+    return options | {"start_position": pos + [0.0] * (3 - len(pos))}
 
 
 def random_model(path: str | Path, seed: int = 0, variant: str = "fleet") -> Path:
