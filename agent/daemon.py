@@ -119,6 +119,7 @@ class Agent:
         self._last_goals: wire.GoalSet | None = None  # goal set of the last mission we decided
         self._next_state = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
+        self._hear: frozenset[str] | None = None  # this mission's neighbours, once the barrier is past
         self.session = None
 
     # ------------------------------------------------------------------ plumbing
@@ -142,7 +143,15 @@ class Agent:
         """Joins, rounds, claims and decisions: decoded and filed here, on the zenoh thread."""
         key = str(sample.key_expr)
         try:
-            msg = wire.decode(key, sample.payload.to_bytes())
+            k = wire.parse_key(key)
+            m, hear = self.mission, self._hear
+            if (hear is not None and m is not None and k.mission == m.id and k.kind in ("round", "claim")
+                    and k.robot not in hear):
+                # A participant we do not hear in this mission's graph: dropped before decoding.
+                with self._wake:
+                    self.counters.dropped["not_neighbour"] += 1
+                return
+            msg = wire.decode(key, sample.payload.to_bytes(), k)
         except wire.WireError as exc:
             with self._wake:
                 self.counters.reject(exc.reason, key, str(exc))
@@ -429,6 +438,7 @@ class Agent:
             raise
         finally:
             with self._wake:
+                self._hear = None
                 self._finished.append(m.id)
                 if self.mission is m:
                     self.mission = None
@@ -471,6 +481,7 @@ class Agent:
             positions = {r: m.joins[r].position for r in m.participants}
         graph = neighbour_graph(m.participants, positions, cfg.neighbours)
         nbrs = sorted(graph[self.id], key=self.cfg.index)
+        self._hear = frozenset(nbrs)
         t_barrier = time.monotonic()
 
         # L rounds of DGNN-GA.

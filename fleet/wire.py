@@ -380,9 +380,10 @@ def _scalar_map(v: Any, name: str, depth: int = 0) -> dict:
     return v
 
 
-def decode(key: str, payload: bytes) -> Any:
-    """Key + payload -> one of the message dataclasses, or WireError. Never anything else."""
-    k = parse_key(key)
+def decode(key: str, payload: bytes, parsed: Key | None = None) -> Any:
+    """Key + payload -> one of the message dataclasses, or WireError. Never anything else.
+    `parsed` is parse_key(key) when the caller already has it."""
+    k = parsed or parse_key(key)
     if len(payload) > MAX_PAYLOAD:
         raise WireError("too_large", f"{len(payload)} bytes")
     try:
