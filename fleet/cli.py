@@ -27,7 +27,8 @@ def _register_all() -> None:
     from fleet import commands_learning
 
     commands_learning.register(app)
-    for module in ("fleet.commands_sim", "agent.commands", "agent.vehicle_commands", "groundstation.commands"):
+    for module in ("fleet.commands_sim", "agent.commands", "agent.vehicle_commands", "groundstation.commands",
+                   "groundstation.demo"):
         try:
             mod = __import__(module, fromlist=["register"])
         except ModuleNotFoundError as exc:
