@@ -1,0 +1,73 @@
+"""The learning side of the command line, end to end as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fleet.evaluate import information_limit
+from fleet.instances import Instances, hungarian
+
+
+def fleet(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_every_command_has_help():
+    top = fleet("--help")
+    assert top.returncode == 0
+    for cmd in ("assign", "generate", "train", "eval", "sim", "demo", "agent", "goals", "status"):
+        assert cmd in top.stdout, cmd
+        run = fleet(cmd, "--help")
+        assert run.returncode == 0, (cmd, run.stderr)
+
+
+def test_train_then_eval_then_assign(tmp_path):
+    model = tmp_path / "m.npz"
+    run = fleet("train", "--variant", "fleet", "--robots", "5", "--rounds", "2", "--graphs", "300", "--epochs", "2",
+                "--batch", "50", "--features", "8", "--out", str(model), "--json")
+    assert run.returncode == 0, run.stderr
+    meta = json.loads(run.stdout.strip().splitlines()[-1])
+    assert meta["epochs_done"] == 2 and meta["command"].startswith("fleet train")
+    assert (tmp_path / "m.metrics.jsonl").read_text().count("\n") == 2
+    run = fleet("eval", "--checkpoint", str(model), "--robots", "5,8", "--graphs", "20", "--bins", "0.2,0.6,1.0",
+                "--out", str(tmp_path / "ev"), "--json")
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert len(out["cells"]) == 4
+    assert all(0 <= c["f1"] <= 1 and c["limit_f1"] >= 0.5 for c in out["cells"])
+    assert (tmp_path / "ev" / "f1_uniform.png").stat().st_size > 1000
+    gen = fleet("generate", "--out", str(tmp_path / "x.npz"), "--robots", "5", "--count", "10")
+    assert gen.returncode == 0, gen.stderr
+    run = fleet("assign", "--method", "dgnn", "--rounds", "2", "--checkpoint", str(model), "--in",
+                str(tmp_path / "x.npz"), "--out", str(tmp_path / "y.npz"), "--json")
+    assert run.returncode == 0, run.stderr
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("train", "--variant", "nope", "--out", "x.npz"), "unknown variant"),
+    (("train", "--robots", "ten", "--out", "x.npz"), "team sizes"),
+    (("train", "--cost", "euros", "--out", "x.npz"), "--cost"),
+    (("eval", "--bins", "0.5,0.2"), "increase"),
+    (("eval", "--checkpoint", "missing.npz"), "no such model file"),
+    (("assign", "--method", "dgnn", "--in", "missing.npz", "--out", "y.npz"), "no such instance"),
+])
+def test_user_mistakes_are_one_clear_line(args, needle, tmp_path):
+    run = subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert run.returncode == 2, (run.stdout, run.stderr)
+    assert needle in run.stderr and "Traceback" not in run.stderr
+
+
+def test_information_limit_is_exact_with_full_communication_and_local_without():
+    rng = np.random.default_rng(0)
+    costs = rng.uniform(size=(3, 6, 6))
+    full = Instances(costs, np.ones((3, 6, 6), dtype=bool))
+    np.testing.assert_array_equal(information_limit(full, 1), hungarian(costs))
+    alone = Instances(costs, np.repeat(np.eye(6, dtype=bool)[None], 3, 0))
+    np.testing.assert_array_equal(information_limit(alone, 5), costs.argmin(-1))
