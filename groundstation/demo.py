@@ -148,7 +148,7 @@ def autopilot_entry(vehicle, opts: DemoOptions, plan: Plan, origin) -> dict:
     lo, hi = fleet_geofence(plan, opts.altitude)
     return {"kind": "mavlink", "url": vehicle.agent_url, "system_id": vehicle.system_id,
             "autopilot": opts.autopilot, "origin": list(origin), "takeoff_alt": opts.altitude,
-            "speed_max": opts.speed, "goal_tolerance": ARRIVAL_TOLERANCE,
+            "speed_max": opts.speed, "goal_tolerance": ARRIVAL_TOLERANCE, "heartbeat_timeout": 15.0,
             "geofence": {"box": {"min": lo[:2], "max": hi[:2]}, "alt_min": 1.0, "alt_max": hi[2]}}
 
 
@@ -317,6 +317,15 @@ def _dead_agents(fl) -> str | None:
     return None
 
 
+def _failed_links(fl, states: dict) -> str | None:
+    """An agent whose autopilot link did not start stays on the network without a vehicle: say why."""
+    for rid, st in states.items():
+        if st.status == "autopilot_error":
+            said = [line for line in fl.log(rid).splitlines() if "autopilot" in line and "ERROR" in line]
+            return f"agent {rid}: " + (said[-1].split(" ERROR ", 1)[-1] if said else "its autopilot link did not start")
+    return None
+
+
 def run_demo(opts: DemoOptions, view: QuietView) -> dict:
     """Start everything, run one mission, fly it, stop everything; the result (see `demo`)."""
     from agent import config as fleet_config
@@ -369,7 +378,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                 st, ready = dict(gs.states), set(gs.ready)
                 for row in rows:
                     row["state"], _ = _agent_state(st.get(row["robot"]))
-                dead = _dead_agents(fl)
+                dead = _dead_agents(fl) or _failed_links(fl, st)
                 if dead:
                     raise FleetError(dead)
                 if time.monotonic() > deadline:
