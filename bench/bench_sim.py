@@ -1,7 +1,7 @@
 """Benchmark of `fleet sim` (issue 3, section 2): the full grid, Table II and the random bound beside
 the paper's, CBAA/DHBA rounds to convergence against their bounds, and the cost of a step vs N.
 
-    python bench/bench_sim.py [--workers 2] [--runs 100] [--out bench-out/sim] [--skip-grid]
+    python bench/bench_sim.py [--workers 2] [--runs 100] [--out bench-out/sim] [--skip-grid] [--checkpoint M.npz]
 """
 
 from __future__ import annotations
@@ -21,17 +21,18 @@ STEP_COST_ROBOTS = (5, 10, 20, 50, 100, 200)
 STEP_COST_MAX_SECONDS = 1.0  # per step: larger N are left out for a method past this
 
 
-def run_full_grid(workers: int, runs: int, out: Path) -> list[dict]:
+def run_full_grid(workers: int, runs: int, out: Path, checkpoints: list[Path]) -> list[dict]:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from fleet.commands_sim import write_outputs
+    from fleet.commands_sim import _checkpoints_by_rounds, write_outputs
 
-    methods, skip, missing = sim.available_methods(sim.ALL_METHODS, sim.DEFAULT_ROUNDS)
+    by_rounds = _checkpoints_by_rounds(checkpoints)
+    methods, skip, missing = sim.available_methods(sim.ALL_METHODS, sim.DEFAULT_ROUNDS, by_rounds)
     print(f"methods available: {', '.join(methods)}")
     for name, reason in missing.items():
         print(f"  not run: {name}: {reason}")
-    grid = sim.Grid(methods=tuple(methods), runs=runs, skip=skip)
+    grid = sim.Grid(methods=tuple(methods), runs=runs, skip=skip, checkpoints=tuple(sorted(by_rounds.items())))
     t0 = time.perf_counter()
     with Progress(TextColumn("full grid"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=Console(stderr=True)) as bar:
@@ -136,10 +137,12 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--out", type=Path, default=Path("bench-out/sim"))
     parser.add_argument("--skip-grid", action="store_true", help="only convergence and step cost")
+    parser.add_argument("--checkpoint", type=Path, action="append", default=[],
+                        help="DGNN-GA model file instead of the shipped one, one per L (repeatable)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if not args.skip_grid:
-        run_full_grid(args.workers, args.runs, args.out)
+        run_full_grid(args.workers, args.runs, args.out, args.checkpoint)
         print()
     convergence(args.runs)
     print()

@@ -56,6 +56,8 @@ def sim(
     as_json: bool = typer.Option(False, "--json", help="print the results as JSON on stdout"),
     quick: bool = typer.Option(False, help="a small grid: N 5,10; L 1,3; 3 densities; 6 runs"),
     workers: int = typer.Option(min(2, os.cpu_count() or 1), help="processes (spawned) to spread the runs over"),
+    checkpoint: list[Path] | None = typer.Option(None, help="DGNN-GA model file(s) to use instead of the shipped "
+                                                 "ones, one per L (repeat the option)"),
 ) -> None:
     """Drive the robots for T seconds with each method and score the paths driven (E %, eq. 16)."""
     from fleet import sim as fsim
@@ -64,15 +66,16 @@ def sim(
     rounds_list = _ints(rounds, "--rounds") if rounds else (fsim.QUICK_ROUNDS if quick else fsim.DEFAULT_ROUNDS)
     if min(rounds_list) < 0:
         raise FleetError(f"--rounds must be >= 0, got {list(rounds_list)}")
+    checkpoints = _checkpoints_by_rounds(checkpoint or [])
     if methods is None:
-        chosen, skip, missing = fsim.available_methods(fsim.ALL_METHODS, rounds_list)
+        chosen, skip, missing = fsim.available_methods(fsim.ALL_METHODS, rounds_list, checkpoints)
     else:
         wanted = [m.strip() for m in methods.split(",") if m.strip()]
         unknown = [m for m in wanted if m not in fsim.ALL_METHODS]
         if unknown or not wanted:
             raise FleetError(f"unknown method(s) {', '.join(unknown) or repr(methods)}; "
                              f"choose from {', '.join(fsim.ALL_METHODS)}")
-        chosen, skip, missing = fsim.available_methods(wanted, rounds_list)
+        chosen, skip, missing = fsim.available_methods(wanted, rounds_list, checkpoints)
         if missing:  # asked for by name: do not quietly leave it out
             raise FleetError("; ".join(f"{k} cannot run: {v}" for k, v in missing.items()))
     grid = fsim.Grid(
@@ -82,7 +85,7 @@ def sim(
         densities=(_floats(densities, "--densities") if densities
                    else (fsim.QUICK_DENSITIES if quick else fsim.DEFAULT_DENSITIES)),
         runs=runs if runs is not None else (fsim.QUICK_RUNS if quick else 100),
-        seed=seed, motion=motion, skip=skip)
+        seed=seed, motion=motion, skip=skip, checkpoints=tuple(sorted(checkpoints.items())))
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -122,6 +125,19 @@ def sim(
     typer.echo(table_text)
     typer.echo(bound_text)
     typer.echo("wrote " + ", ".join(str(f) for f in files))
+
+
+def _checkpoints_by_rounds(paths: list[Path]) -> dict[int, str]:
+    """DGNN-GA model files by the L they were trained for (a model runs only with its own L)."""
+    from fleet.modelfile import read_model_file
+
+    found: dict[int, str] = {}
+    for path in paths:
+        rounds = read_model_file(path).config.rounds
+        if rounds in found:
+            raise FleetError(f"two --checkpoint files for L = {rounds}: {found[rounds]} and {path}")
+        found[rounds] = str(path.resolve())
+    return found
 
 
 def write_outputs(out: Path, rows: list[dict], grid) -> list[Path]:

@@ -348,8 +348,9 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
 # ----------------------------------------------------------------------------- methods
 
 
-def method_unavailable(name: str, rounds: int | None = None) -> str | None:
-    """Why a method cannot run in this tree with L = `rounds` (None: it can).
+def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | None = None) -> str | None:
+    """Why a method cannot run in this tree with L = `rounds` (None: it can). `checkpoint`: a
+    DGNN-GA model file to use instead of the shipped one.
 
     The methods are written in parallel and DGNN-GA needs a model file per L, so this tries the
     real thing on a tiny instance rather than guessing from file names.
@@ -369,7 +370,7 @@ def method_unavailable(name: str, rounds: int | None = None) -> str | None:
         return f"unknown method {name!r}"
     try:
         inst, _ = generate(1, 3, density=1.0, seed=0)
-        _method(name).assign(inst, 1 if rounds is None else int(rounds), seed=0)
+        _method(name, checkpoint).assign(inst, 1 if rounds is None else int(rounds), seed=0)
     except ModuleNotFoundError as exc:
         return f"its module is not there yet ({exc})"
     except FleetError as exc:  # e.g. no model file for this L
@@ -379,9 +380,11 @@ def method_unavailable(name: str, rounds: int | None = None) -> str | None:
     return None
 
 
-def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] = DEFAULT_ROUNDS
+def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] = DEFAULT_ROUNDS,
+                      checkpoints: dict[int, str] | None = None
                       ) -> tuple[list[str], frozenset[tuple[str, int]], dict[str, str]]:
-    """The methods that run for at least one L, the (method, L) pairs that do not, and why."""
+    """The methods that run for at least one L, the (method, L) pairs that do not, and why.
+    `checkpoints`: DGNN-GA model files by L, used instead of the shipped models."""
     ok, skip, missing = [], set(), {}
     for name in names:
         if name in MOVING_METHODS:  # no L: one round per time step
@@ -393,7 +396,7 @@ def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] 
             continue
         reasons = {}
         for r in rounds:
-            reason = method_unavailable(name, r)
+            reason = method_unavailable(name, r, (checkpoints or {}).get(r) if name == "dgnn" else None)
             if reason is not None:
                 reasons[r] = reason
                 skip.add((name, r))
@@ -405,14 +408,16 @@ def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] 
 
 
 @functools.cache
-def _method(name: str):
+def _method(name: str, checkpoint: str | None = None):
     from fleet.methods import get_method
 
-    return get_method(name)  # loaded once per process (DGNN-GA reads its model file)
+    # Loaded once per process (DGNN-GA reads its model file).
+    return get_method(name) if checkpoint is None else get_method(name, checkpoint=checkpoint)
 
 
 def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int | None, seed: int,
-               motion: Motion = Motion(), **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
+               motion: Motion = Motion(), checkpoint: str | None = None,
+               **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
     """One method on a batch of instances: its start, then the motion. Also returns what the
     method reported at the start (rounds used, converged)."""
     b, n, m = inst.costs.shape
@@ -424,7 +429,7 @@ def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int
                            **sim_options)
         info = {"rounds_used": np.full(b, motion.steps), "converged": np.zeros(b, dtype=bool)}
         return outcome, info
-    result = _method(method).assign(inst, int(rounds), seed=seed, resolve_conflicts=True)
+    result = _method(method, checkpoint).assign(inst, int(rounds), seed=seed, resolve_conflicts=True)
     outcome = simulate(inst.robot_pos, inst.goal_pos, comm_range, result.assignment, motion, **sim_options)
     return outcome, {"rounds_used": result.choice.rounds_used, "converged": result.choice.converged}
 
@@ -442,6 +447,7 @@ class Grid:
     seed: int = 0
     motion: Motion = Motion()
     skip: frozenset[tuple[str, int]] = frozenset()  # (method, L) that cannot run here
+    checkpoints: tuple[tuple[int, str], ...] = ()  # (L, DGNN-GA model file) instead of the shipped ones
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -468,6 +474,7 @@ class Task:
     runs: int
     seed: int
     motion: Motion
+    checkpoints: tuple[tuple[int, str], ...] = ()
 
 
 def instance_seed(seed: int, robots: int) -> int:
@@ -490,8 +497,10 @@ def run_task(task: Task) -> list[dict]:
     inst, comm_range = make_instances(task.runs, task.robots, task.density, task.seed)
     rows = []
     for rounds in task.rounds:
+        checkpoint = dict(task.checkpoints).get(rounds) if task.method == "dgnn" else None
         outcome, info = run_method(inst, comm_range, task.method, rounds,
-                                   method_seed(task.seed, task.robots, task.density_index, task.method), task.motion)
+                                   method_seed(task.seed, task.robots, task.density_index, task.method), task.motion,
+                                   checkpoint=checkpoint)
         gap = outcome.gap
         q1, median, q3 = np.percentile(gap, [25, 50, 75])
         rows.append({
@@ -522,7 +531,8 @@ def tasks_for(grid: Grid) -> list[Task]:
             continue
         for robots in grid.robots:
             for k, density in enumerate(grid.densities):
-                tasks.append(Task(method, robots, float(density), k, rounds, grid.runs, grid.seed, grid.motion))
+                tasks.append(Task(method, robots, float(density), k, rounds, grid.runs, grid.seed, grid.motion,
+                                  grid.checkpoints))
     return tasks
 
 

@@ -275,6 +275,7 @@ def _app():
     (["--runs", "0"], "--runs"),
     (["--workers", "0"], "--workers"),
     (["--dt", "0"], "dt"),
+    (["--checkpoint", "/nonexistent/model.npz"], "no such model file"),
 ])
 def test_bad_options_are_clear_errors(tmp_path, args, message):
     result = CliRunner().invoke(_app(), ["sim", "--quick", "--out", str(tmp_path), "--methods", "random", *args])
