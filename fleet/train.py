@@ -158,6 +158,10 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
     """Train and write the model file `out`, `out`.metrics.jsonl and the checkpoint `out`.ckpt."""
     torch.set_num_threads(cfg.threads)
     out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FleetError(f"cannot write the model to {out}: {exc}") from None
     ckpt_path = out.with_suffix(".ckpt")
     metrics_path = out.with_suffix(".metrics.jsonl")
     torch.manual_seed(cfg.seed)
