@@ -371,6 +371,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             # Ready: every agent declared ready and reports a position from its autopilot.
             t_ready = time.monotonic()
             deadline = t_ready + 60.0 + 2.0 * n
+
             def all_ready() -> bool:
                 return all(r in gs.ready and r in gs.states and gs.states[r].position is not None for r in ids)
 
@@ -406,11 +407,12 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                                  + (f"; {dead}" if dead else ""))
             assignment = np.array([done[r].goal for r in ids], dtype=np.int64)
             positions = np.array([done[r].position for r in ids], dtype=np.float64)
-            out.update(_assignment_summary(ids, goal_ids, done, positions, plan.goal_pos, assignment, cfg, report))
+            summary, costs, adjacency = _assignment_summary(ids, goal_ids, done, positions, plan.goal_pos,
+                                                            assignment, cfg, report)
+            out.update(summary)
             out["robot_pos"] = positions.round(4).tolist()
             if opts.save_instance is not None:
-                _save_instance(opts.save_instance, out["_costs"], out["_adjacency"], positions, plan.goal_pos,
-                               plan.comm_range)
+                _save_instance(opts.save_instance, costs, adjacency, positions, plan.goal_pos, plan.comm_range)
                 out["instance"] = str(opts.save_instance)
             shared = {goal_ids.index(g) for g in out["conflicts"]}
             for i, row in enumerate(rows):
@@ -471,12 +473,11 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             shutil.rmtree(workdir, ignore_errors=True)
     seconds["stop"] = time.monotonic() - t_stop
     out["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
-    out.pop("_costs")
-    out.pop("_adjacency")
     return out
 
 
-def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cfg, report) -> dict:
+def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cfg, report):
+    """The JSON part about the decision, and the costs and graph of the saved instance."""
     from fleet.instances import hungarian
     from fleet.metrics import assignment_cost, gap_percent
 
@@ -493,7 +494,7 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
     # A round is over for the fleet when its slowest robot is done with it.
     round_ms = [max(v[k] for v in rounds_by_robot.values() if len(v) > k) for k in range(rounds)]
     n = len(ids)
-    return {
+    summary = {
         "assignment": assignment.tolist(),
         "dgnn_choice": [int(done[r].choice) for r in ids],
         "optimal_assignment": optimal[0].tolist(),
@@ -509,8 +510,8 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
         "round_timeouts": int(sum(done[r].timings.get("timeouts", 0) for r in ids)),
         "resolve_rounds": max(int(done[r].timings.get("resolve_rounds", 0)) for r in ids),
         "assignment_ms": report.get("assignment_ms"),
-        "_costs": costs, "_adjacency": adjacency,
     }
+    return summary, costs, adjacency
 
 
 def _save_instance(path: Path, costs, adjacency, robot_pos, goal_pos, comm_range: float) -> None:
