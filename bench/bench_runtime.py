@@ -10,6 +10,11 @@
 3. Footprint: resident memory of each agent, and the time from starting one more agent (the
    others running) to its ready token.
 Both rounds are measured in the same run, so the same background load weighs on both.
+
+On two cores ten processes are CPU-bound: a round lasts about (CPU of all ten) / 2. The bare
+round costs each process ~0.7 ms of CPU (Zenoh and a small Python callback); an agent adds the
+validation of nine messages and RobotDGNN.step, so the figures below show that ratio of CPU more
+than any network latency. The CPU per process is printed too.
 """
 
 from __future__ import annotations
@@ -94,6 +99,11 @@ def bare_worker(config: str, robot_id: str, rounds: int, out: str) -> None:
     Path(out).write_text(json.dumps({"times": times, "cpu_ms_per_round": cpu_ms}))
 
 
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -142,6 +152,7 @@ def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Pat
             result["ready_s"] = time.monotonic() - t0
             gs.wait_ready(timeout=30)
             rounds, assign, totals = [], [], []
+            cpu0 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
             for k in range(missions):
                 goals = np.c_[rng.uniform(0, side, (n, 2)), np.zeros(n)]
                 g = gs.publish_goals([f"g{j}" for j in range(n)], goals)
@@ -155,8 +166,10 @@ def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Pat
                     totals.append(d.timings["total_ms"])
                 assign.append(rep["assignment_ms"])
                 time.sleep(0.05)
+            cpu1 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
             # 3b. memory after the missions
             rss = [rss_mb(p.pid) for p in fl.procs.values()]
+    result["agent_cpu_ms_per_mission"] = 1000 * statistics.median(cpu1[r] - cpu0[r] for r in cpu0) / missions
     result["dgnn_round_ms"] = {"median": statistics.median(rounds), "p90": pct(rounds, 90), "count": len(rounds)}
     result["round_ratio"] = result["dgnn_round_ms"]["median"] / result["bare_round_ms"]["median"]
     result["assignment_ms"] = {"median": statistics.median(assign), "p90": pct(assign, 90), "count": len(assign),
@@ -206,6 +219,9 @@ def main() -> None:
     for a, b, c in rows:
         print(f"{a:<{width}}  {b:>10}  {c}")
     print(f"(load average during the run: {', '.join(f'{v:.1f}' for v in r['load_average'])}; 2 cores)")
+    print(f"CPU per process: bare round {r['bare_cpu_ms_per_round']:.2f} ms; agent, whole mission "
+          f"{r['agent_cpu_ms_per_mission']:.1f} ms (includes the other agents' 45 round, ~9 x R claim, "
+          "9 join and 9 decision messages it receives): with 10 processes on 2 cores every round is CPU-bound")
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2))
 
