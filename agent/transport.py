@@ -25,21 +25,23 @@ DEFAULT_ZENOH = {
 
 def access_control(cfg: FleetConfig) -> dict:
     """Ingress rules for every receiving node: goal sets and fleet commands are accepted from the
-    ground station's certificate only. Zenoh lets a matching allow rule win over a deny rule, and
-    a subject without attributes matches every peer."""
+    ground station's certificate only.
+
+    As Zenoh 1.10 applies them (checked on loopback): a peer is judged by the subjects that name
+    its certificate, and the subject without attributes ("anyone") catches the peers no other
+    subject names. So the ground station, named, escapes the deny rule, and every other
+    certificate (robots, an intruder) falls under it. Rules per robot (each only under its own
+    id) were tried and dropped: they also dropped rightful messages and liveliness tokens that
+    reached a node over another peer's link.
+    """
     gs_keys = [wire.goals_key(cfg.fleet), wire.command_key(cfg.fleet)]
     return {
         "enabled": True,
         "default_permission": "allow",
-        "rules": [
-            {"id": "gs-keys-denied", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
-             "key_exprs": gs_keys},
-            {"id": "gs-keys-allowed", "permission": "allow", "flows": ["ingress"], "messages": ["put", "delete"],
-             "key_exprs": gs_keys},
-        ],
+        "rules": [{"id": "gs-keys", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+                   "key_exprs": gs_keys}],
         "subjects": [{"id": "anyone"}, {"id": "ground-station", "cert_common_names": [cfg.ground_station]}],
-        "policies": [{"rules": ["gs-keys-denied"], "subjects": ["anyone"]},
-                     {"rules": ["gs-keys-allowed"], "subjects": ["ground-station"]}],
+        "policies": [{"rules": ["gs-keys"], "subjects": ["anyone"]}],
     }
 
 
