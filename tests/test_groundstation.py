@@ -72,7 +72,7 @@ def test_goals_send_status_and_commands_against_running_agents(tmp_path):
     model = random_model(tmp_path / "model.npz")
     positions = [[-10, -10, 0], [-5, -10, 0], [0, -10, 0], [5, -10, 0], [10, -10, 0]]
     geofence = {"min": [-50, -50, 0], "max": [50, 50, 30]}
-    with launch(tmp_path / "fleet", positions, model=model, geofence=geofence) as fl:
+    with launch(tmp_path / "fleet", positions, model=model, geofence=geofence, round_timeout=2.0) as fl:
         out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", fl.config_path, "--json")
         assert out.returncode == 0, out.stderr
         result = json.loads(out.stdout)

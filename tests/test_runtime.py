@@ -1,7 +1,9 @@
 """The agents as real processes over real Zenoh on loopback (2 cores, other work alongside).
 
 Every test starts `fleet agent start` subprocesses through groundstation.launch and talks to them
-as the ground station does. Timeouts are generous and every wait polls against a deadline.
+as the ground station does. Timeouts are generous and every wait polls against a deadline; a
+test that checks the outcome of a fault-free mission gives rounds 2 s, so that a loaded machine
+cannot turn a slow neighbour into a dropped one.
 """
 
 from __future__ import annotations
@@ -149,7 +151,7 @@ def test_blocked_neighbour_rounds_time_out_and_go_on(tmp_path, model):
 def test_malformed_and_foreign_messages_are_rejected_and_counted(tmp_path, model):
     n = 3
     rng = np.random.default_rng(3)
-    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model) as fl:
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model, round_timeout=2.0) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
             g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), fl.cfg.robot_ids)
@@ -188,7 +190,7 @@ def test_second_goal_set_supersedes_the_first(tmp_path, model):
     n = 4
     rng = np.random.default_rng(4)
     with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model,
-                barrier_timeout=10.0) as fl:
+                barrier_timeout=10.0, round_timeout=2.0) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
             # r3 hangs, so the first mission is held in its start barrier when the second comes.
@@ -213,7 +215,8 @@ def test_late_agent_joins_the_next_mission_and_a_restarted_one_catches_up(tmp_pa
     n = 4
     rng = np.random.default_rng(5)
     ids = [f"r{i}" for i in range(n)]
-    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model, start=ids[:-1]) as fl:
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model, start=ids[:-1],
+                round_timeout=2.0) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready(ids[:-1])
             g1, rep1 = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids[:-1])
