@@ -309,7 +309,9 @@ class Agent:
     def _file(self, m: Mission, key: str, msg) -> None:
         if isinstance(msg, wire.Join):
             m.joins.setdefault(msg.robot, msg)
-            return
+            if msg.round0 is None:
+                return
+            msg = msg.round0
         if msg.robot not in m.participants and m.participants:
             self.counters.dropped["not_participant"] += 1
             return
@@ -458,16 +460,17 @@ class Agent:
             self.status = "sat_out"
             return
         pos = tuple(float(v) for v in np.asarray(pos, dtype=np.float64).reshape(-1)[:3])
-        join = wire.Join(fleet, m.id, self.id, pos, False)
-        with self._wake:
-            m.joins[self.id] = join
-        self._publish(wire.join_key(fleet, m.id, self.id), join)
-        # Round 0 needs nothing from the others: send it with the join, so that the barrier and
+        # Round 0 needs nothing from the others: it travels in the join, so that the barrier and
         # round 0 cost one exchange. Every agent is subscribed since it declared ready, so an
         # agent still finishing an older mission keeps it until this mission starts there.
         costs = sq_distances(pos, m.goals.positions)
         robot = RobotDGNN(self.weights, costs)
-        self._send_round(m, robot, 0)
+        out = robot.message()
+        join = wire.Join(fleet, m.id, self.id, pos, False,
+                         wire.Round(fleet, m.id, self.id, 0, out.goals, out.embedding, out.log_costs))
+        with self._wake:
+            m.joins[self.id] = join
+        self._publish(wire.join_key(fleet, m.id, self.id), join)
 
         # Start barrier: everyone that was ready when the goals came has joined (or left, or sat out).
         def barrier() -> bool:

@@ -212,13 +212,17 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class Join:
-    """Start barrier of a mission: the robot has the goal set (or sits the mission out)."""
+    """Start barrier of a mission: the robot has the goal set (or sits the mission out).
+
+    It may carry the robot's round-0 message, which needs nothing from the others: the barrier
+    and round 0 then cost one message instead of two."""
 
     fleet: str
     mission: str
     robot: str
     position: tuple[float, float, float] | None
     sit_out: bool
+    round0: Round | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,11 +295,11 @@ def encode(msg) -> bytes:
     elif isinstance(msg, Join):
         d = _base("join", msg.fleet) | {"mission": msg.mission, "robot": msg.robot,
                                         "pos": _position(msg.position), "sit_out": bool(msg.sit_out)}
+        if msg.round0 is not None:
+            d |= _round_fields(msg.round0)
     elif isinstance(msg, Round):
-        d = _base("round", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "round": int(msg.round),
-                                         "goals": pack_tensor(msg.goals, "<i4"),
-                                         "emb": pack_tensor(msg.embedding, "<f4"),
-                                         "lc": pack_tensor(msg.log_costs, "<f4")}
+        d = _base("round", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "round": int(msg.round)}
+        d |= _round_fields(msg)
     elif isinstance(msg, Claim):
         d = _base("claim", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "round": int(msg.round),
                                          "goal": int(msg.goal), "cost": float(msg.cost),
@@ -308,6 +312,11 @@ def encode(msg) -> bytes:
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     return _pack(d)
+
+
+def _round_fields(msg: Round) -> dict:
+    return {"goals": pack_tensor(msg.goals, "<i4"), "emb": pack_tensor(msg.embedding, "<f4"),
+            "lc": pack_tensor(msg.log_costs, "<f4")}
 
 
 def encode_assignment(fleet: str, robot: str, mission: str | None, table: dict[str, dict]) -> bytes:
@@ -452,7 +461,12 @@ def _state(k: Key, d: dict) -> State:
 
 def _join(k: Key, d: dict) -> Join:
     sit_out = _field(d, "sit_out", bool)
-    return Join(k.fleet, k.mission, k.robot, _pos(d, "pos", optional=sit_out), sit_out)
+    round0 = None
+    if "emb" in d:
+        if sit_out:
+            raise WireError("schema", "a robot that sits out sends no round 0")
+        round0 = _round(Key("round", k.fleet, k.robot, k.mission, 0), d)
+    return Join(k.fleet, k.mission, k.robot, _pos(d, "pos", optional=sit_out), sit_out, round0)
 
 
 def _round(k: Key, d: dict) -> Round:

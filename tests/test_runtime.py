@@ -142,8 +142,9 @@ def test_blocked_neighbour_rounds_time_out_and_go_on(tmp_path, model):
     done = gs.done[g.mission]
     # r1 hears everyone, but they send each round only after giving up on r1's: r1 may time out too.
     for rid in ("r0", "r2", "r3"):
-        assert done[rid].timings["timeouts"] >= L, rid  # r1's round message missed in every round
-        assert all(ms >= 1000 * round_timeout * 0.9 for ms in done[rid].timings["rounds_ms"]), rid
+        # Round 0 travels in the join, which gets through; every later round misses r1's message.
+        assert done[rid].timings["timeouts"] >= L - 1, rid
+        assert all(ms >= 1000 * round_timeout * 0.9 for ms in done[rid].timings["rounds_ms"][1:]), rid
     assert "went on without r1" in log
     assert elapsed < 2.0 + (L + n) * round_timeout + 5
 

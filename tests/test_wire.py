@@ -31,6 +31,8 @@ def messages():
                                                    {"counters": {"invalid": 0}, "timings": {"rounds_ms": [1.0]}})
     yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False)
     yield wire.join_key("demo", "m1", "r2"), wire.Join("demo", "m1", "r2", None, True)
+    yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False,
+                                                       round_msg(rnd=0))
     yield wire.round_key("demo", "m1", 3, "r1"), round_msg(rnd=3)
     yield wire.claim_key("demo", "m1", 2, "r1"), wire.Claim("demo", "m1", "r1", 2, 4, 12.5, 1)
     yield wire.claim_key("demo", "m1", 0, "r1"), wire.Claim("demo", "m1", "r1", 0, -1, math.inf, -1)
@@ -47,6 +49,8 @@ def test_every_message_round_trips(key, msg):
         a, b = getattr(msg, field), getattr(back, field)
         if isinstance(a, np.ndarray):
             assert a.dtype == b.dtype and np.array_equal(a, b)
+        elif isinstance(a, wire.Round):
+            assert np.array_equal(a.embedding, b.embedding) and np.array_equal(a.goals, b.goals)
         else:
             assert a == b, field
 
