@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances, generate, hops, hungarian
 from fleet.methods import dcapt, get_method, lh
-from fleet.methods._common import initial_assignment
+from fleet.methods._common import initial_assignment, robot_priority, splitmix64
 from fleet.resolve import count_conflicts
 
 FULL3 = np.ones((3, 3), dtype=bool)
@@ -205,18 +206,24 @@ def test_dhba_robot_solves_exactly_its_L_hop_ball():
 # ---------------------------------------------------------------- locality (costs beyond L hops)
 
 
+# Hops a method's information travels per round: LH and D-CAPT run a request/reply exchange per
+# round (state, then the leader's answer or the proposals), so a round reaches two hops.
+HOPS_PER_ROUND = {"cbaa": 1, "dhba": 1, "lh": 2, "dcapt": 2}
+
+
 @pytest.mark.parametrize("name", ["cbaa", "dhba", "lh", "dcapt"])
 @pytest.mark.parametrize("rounds", [1, 3])
 def test_choice_ignores_costs_beyond_L_hops(name, rounds):
     # For LH and D-CAPT the random start is global by the paper's assumption: the same seed gives
-    # the same start, and then only costs within L hops may matter.
+    # the same start, and then only costs within 2L hops may matter.
     inst, _ = generate(16, 14, density=0.2, seed=24 + rounds)
     h = hops(inst.adjacency)
+    reach = rounds * HOPS_PER_ROUND[name]
     rng = np.random.default_rng(7)
     base = choose(name, inst, rounds, seed=3).assignment
     checked = 0
     for i in (0, 5, 13):
-        far = h[:, i, :] > rounds  # [B, N]
+        far = h[:, i, :] > reach  # [B, N]
         if not far.any():
             continue
         costs = inst.costs.copy()
@@ -231,6 +238,26 @@ def test_choice_ignores_costs_beyond_L_hops(name, rounds):
         costs[near] = rng.uniform(0, costs.max(), size=(int(near.sum()), inst.goals))
         assert (choose(name, Instances(costs, inst.adjacency), rounds, seed=3).assignment != base).any()
     assert checked >= 10
+
+
+@pytest.mark.parametrize("name", ["lh", "dcapt"])
+def test_one_exchange_really_reaches_two_hops(name):
+    # The reply is what makes a round of LH / D-CAPT reach two hops: costs of robots exactly two
+    # hops away do change some robot's goal after one round (so the accounting above is needed).
+    inst, _ = generate(40, 12, density=0.3, seed=40)
+    h = hops(inst.adjacency)
+    rng = np.random.default_rng(8)
+    base = choose(name, inst, 1, seed=3).assignment
+    changed = 0
+    for i in range(inst.robots):
+        two = h[:, i, :] == 2
+        if not two.any():
+            continue
+        costs = inst.costs.copy()
+        costs[two] = rng.uniform(0, costs.max(), size=(int(two.sum()), inst.goals))
+        moved = choose(name, Instances(costs, inst.adjacency), 1, seed=3).assignment
+        changed += int((moved[:, i] != base[:, i]).sum())
+    assert changed > 0
 
 
 # ---------------------------------------------------------------- LH
@@ -255,30 +282,53 @@ def test_lh_hand_checked_complete_graph_solves_in_one_round():
     assert lh.improve_round(new, costs, FULL3[None], round_index=1).tolist() == [[1, 2, 0]]
 
 
-def test_lh_hand_checked_path_trades_within_one_pair():
-    # On the path 0-1-2 the only cliques are {0, 1} and {1, 2}: each round exactly one of them acts.
+def test_lh_hand_checked_path_groups_follow_the_leader():
+    # Path 0-1-2. If 1 has the highest priority it leads everyone: the optimum of the team (cost 7).
+    # If 0 does, 0 leads {0, 1} (1 + 3 < 8 + 2: they trade) and 2 sits out or leads itself alone.
+    # If 2 does, 2 leads {1, 2} (9 + 1 > 2 + 4: they keep their goals).
     costs = np.array([[1, 3, 8], [2, 9, 3], [1, 4, 9]], dtype=float)[None]
     start = np.array([[2, 0, 1]])  # costs 8, 2, 4
-    # Group {0, 1} trades (1 + 3 < 8 + 2); group {1, 2} keeps its goals (9 + 1 > 2 + 4).
-    outcomes = {(0, 1): [[0, 2, 1]], (1, 2): [[2, 0, 1]]}
+    outcomes = {1: ((0, 1, 2), [[1, 2, 0]]), 0: ((0, 1), [[0, 2, 1]]), 2: ((1, 2), [[2, 0, 1]])}
     seen = set()
-    for r in range(12):
+    for r in range(24):
+        top = int(np.argmin(robot_priority(r, 3)))
+        group, outcome = outcomes[top]
         members = lh.groups(PATH3[None], r)[0]
-        group = tuple(np.flatnonzero(members[members.sum(axis=1) >= 2][0]).tolist())
-        assert (members.sum(axis=1) >= 2).sum() == 1 and group in outcomes
-        seen.add(group)
-        assert lh.improve_round(start, costs, PATH3[None], r).tolist() == outcomes[group]
-    assert seen == {(0, 1), (1, 2)}  # the priorities rotate
+        assert tuple(np.flatnonzero(members[top]).tolist()) == group
+        assert (members.sum(axis=0) <= 1).all()  # no robot in two groups
+        seen.add(top)
+        assert lh.improve_round(start, costs, PATH3[None], r).tolist() == outcome
+    assert seen == {0, 1, 2}  # the priorities rotate
 
 
-def test_lh_groups_are_disjoint_cliques():
-    inst, _ = generate(20, 15, density=(0.2, 0.9), seed=25)
+def test_lh_groups_are_disjoint_stars_around_leaders():
+    inst, _ = generate(20, 15, density=(0.1, 0.9), seed=25)
+    n = inst.robots
+    closed = inst.adjacency | np.eye(n, dtype=bool)
     for r in range(5):
+        priority = robot_priority(r, n)
         members = lh.groups(inst.adjacency, r)
+        leader = lh.leaders(inst.adjacency, r)
         assert (members.sum(axis=1) <= 1).all()  # no robot in two groups
-        for b, g in zip(*np.nonzero(members.sum(axis=2) >= 2), strict=True):
-            group = np.flatnonzero(members[b, g])
-            assert members[b, g, g] and inst.adjacency[b][np.ix_(group, group)].all()
+        leads = np.zeros(members.shape[:2], dtype=bool)
+        for b in range(inst.batch):
+            for i in range(n):
+                hood = np.flatnonzero(closed[b, i])
+                leads[b, i] = priority[hood].min() == priority[i]
+        for b in range(inst.batch):
+            for k in range(n):
+                heard = [g for g in np.flatnonzero(closed[b, k]) if leads[b, g]]
+                # k joins the leader of highest priority it hears, and sits out when it hears none.
+                expected = min(heard, key=lambda g: priority[g]) if heard else -1
+                assert leader[b, k] == expected
+                if expected >= 0:
+                    assert members[b, expected, k] and closed[b, expected, k]
+            for g in np.flatnonzero(leads[b]):
+                assert members[b, g, g]
+                others = np.arange(n) != g
+                assert not (inst.adjacency[b, g] & leads[b] & others).any()  # leaders never hear each other
+        covered = (leader >= 0).mean()
+        assert covered > 0.7  # far more than the cliques of an earlier version (about half)
 
 
 def test_lh_with_full_communication_reaches_the_optimum():
@@ -303,30 +353,94 @@ def test_lh_on_sparse_graphs_never_raises_cost_nor_duplicates_and_converges():
 # ---------------------------------------------------------------- D-CAPT
 
 
+def greedy_swaps(costs, assignment, adjacency):
+    """Reference: the greedy maximum-gain matching of improving neighbour swaps, heaviest first."""
+    n = len(assignment)
+    c = costs
+    pairs = []
+    for i, j in itertools.combinations(range(n), 2):
+        if adjacency[i, j]:
+            before, after = c[i, assignment[i]] + c[j, assignment[j]], c[i, assignment[j]] + c[j, assignment[i]]
+            if before - after > 1e-12 * max(abs(before), abs(after)):
+                pairs.append((-(before - after), i, j))
+    out = np.full(n, -1)
+    for _, i, j in sorted(pairs):
+        if out[i] < 0 and out[j] < 0:
+            out[i], out[j] = j, i
+    return out
+
+
 def test_dcapt_hand_checked_swaps():
-    # Start 0->2, 1->0, 2->1 (costs 8, 2, 4). Pair {0,1} swaps (1 + 3 < 8 + 2); pair {0,2} does not
-    # (3 + 9 = 8 + 4, no gain); pair {1,2} does not (9 + 1 > 2 + 4). Three robots: one pair a round.
+    # Start 0->2, 1->0, 2->1 (costs 8, 2, 4). Pair {0,1} gains 8 + 2 - 1 - 3 = 6; pair {0,2} gains
+    # 8 + 4 - 3 - 9 = 0; pair {1,2} loses. Robots 0 and 1 propose to each other and swap, whatever
+    # the round; robot 2 proposes to nobody.
     costs = np.array([[1, 3, 8], [2, 9, 3], [1, 4, 9]], dtype=float)[None]
     start = np.array([[2, 0, 1]])
-    outcomes = {(0, 1): [[0, 2, 1]], (0, 2): [[2, 0, 1]], (1, 2): [[2, 0, 1]]}
-    seen = set()
-    for r in range(12):
-        partner = dcapt.partners(FULL3[None], r)[0]
-        pair = tuple(int(i) for i in np.flatnonzero(partner >= 0))
-        assert len(pair) == 2 and partner[pair[0]] == pair[1] and partner[pair[1]] == pair[0]
-        seen.add(pair)
-        assert dcapt.improve_round(start, costs, FULL3[None], r).tolist() == outcomes[pair]
-    assert seen == {(0, 1), (0, 2), (1, 2)}
+    for r in range(4):
+        assert dcapt.proposals(start, costs, FULL3[None]).tolist() == [[1, 0, -1]]
+        assert dcapt.improve_round(start, costs, FULL3[None], r).tolist() == [[0, 2, 1]]
+
+
+def chain_costs(g01, g12, g23):
+    # Four robots on goals 0..3 (cost 10 each); swapping neighbours k, k+1 gains g_k,k+1.
+    c = np.full((4, 4), 10.0)
+    for (i, j), g in (((0, 1), g01), ((1, 2), g12), ((2, 3), g23)):
+        c[i, j] = c[j, i] = 10.0 - g / 2
+    return c[None]
+
+
+def test_dcapt_hand_checked_greedy_matching_in_one_round():
+    start = np.array([[0, 1, 2, 3]])
+    full = np.ones((1, 4, 4), dtype=bool)
+    path = np.eye(4, dtype=bool) | np.eye(4, k=1, dtype=bool) | np.eye(4, k=-1, dtype=bool)
+    # Complete graph, gains 18, 10, 16: everyone sees every pair, so both {0,1} and {2,3} swap at once.
+    costs = chain_costs(18, 10, 16)
+    assert dcapt.improve_round(start, costs, full, 0).tolist() == [[1, 0, 3, 2]]
+    # Gains 18, 19, 16: the greedy matching takes {1,2} first, which blocks both others.
+    costs = chain_costs(18, 19, 16)
+    assert dcapt.improve_round(start, costs, full, 0).tolist() == [[0, 2, 1, 3]]
+    # On the path 0-1-2-3 with gains 5, 6, 7, robot 1 sees pairs {0,1} and {1,2} only (not {2,3}):
+    # it proposes to 2, which proposes to 3. {2,3} swap; 0 proposes to 1 in vain. The global greedy
+    # matching would also swap {0,1}: a robot cannot know what it does not hear.
+    costs = chain_costs(5, 6, 7)
+    assert dcapt.proposals(start, costs, path[None]).tolist() == [[1, 2, 3, 2]]
+    assert dcapt.improve_round(start, costs, path[None], 0).tolist() == [[0, 1, 3, 2]]
 
 
 def test_dcapt_partners_are_a_matching_on_the_graph():
     inst, _ = generate(20, 15, density=(0.1, 0.9), seed=28)
-    for r in range(5):
-        partner = dcapt.partners(inst.adjacency, r)
+    a = initial_assignment(inst.batch, inst.robots, inst.goals, np.random.default_rng(4))
+    for _ in range(5):
+        partner = dcapt.partners(a, inst.costs, inst.adjacency)
         b, i = np.nonzero(partner >= 0)
         assert (partner[b, partner[b, i]] == i).all()
         assert inst.adjacency[b, i, partner[b, i]].all() and (partner[b, i] != i).all()
-        assert (partner >= 0).any(axis=1)[inst.adjacency.sum(axis=(1, 2)) > inst.robots].all()
+        # Every instance where some neighbours can gain makes at least one swap (the heaviest pair).
+        improvable = dcapt.pair_improvable(a, inst.costs, inst.adjacency)
+        assert ((partner >= 0).any(axis=1) == improvable).all()
+        a = dcapt.improve_round(a, inst.costs, inst.adjacency, 0)
+
+
+def test_dcapt_on_a_complete_graph_applies_the_greedy_matching_and_is_soon_swap_stable():
+    # On a complete graph every robot sees every pair, so each round swaps along the whole greedy
+    # matching; total cost falls every round until no pair gains, within a few rounds.
+    inst, _ = generate(40, 12, density=1.0, seed=32)
+    a = initial_assignment(inst.batch, inst.robots, inst.goals, np.random.default_rng(5))
+    cost = total_cost(inst.costs, a)
+    rounds_to_stable = np.full(inst.batch, -1)
+    for r in range(12):
+        partner = dcapt.partners(a, inst.costs, inst.adjacency)
+        for b in range(inst.batch):
+            np.testing.assert_array_equal(partner[b], greedy_swaps(inst.costs[b], a[b], inst.adjacency[b]))
+        a = dcapt.improve_round(a, inst.costs, inst.adjacency, r)
+        new_cost = total_cost(inst.costs, a)
+        stable = dcapt.stable(a, inst.costs, inst.adjacency)
+        moved = (partner >= 0).any(axis=1)
+        assert (new_cost[moved] < cost[moved]).all()
+        rounds_to_stable[(rounds_to_stable < 0) & stable] = r + 1
+        cost = new_cost
+    assert (rounds_to_stable > 0).all()  # every instance 2-swap-stable within 12 rounds
+    assert rounds_to_stable.mean() < 6
 
 
 @pytest.mark.parametrize("module", [dcapt, lh])
@@ -353,9 +467,9 @@ def test_cost_never_increases_and_goals_never_duplicate_while_the_graph_changes(
 
 def test_dcapt_converges_to_a_swap_stable_assignment():
     inst, _ = generate(20, 8, density=(0.3, 1.0), seed=31)
-    ch = choose("dcapt", inst, 80)
+    ch = choose("dcapt", inst, 30)
     assert_one_to_one(ch.assignment)
-    assert ch.converged.mean() > 0.9
+    assert ch.converged.all()
     assert dcapt.stable(ch.assignment, inst.costs, inst.adjacency)[ch.converged].all()
     # No neighbouring pair of a converged instance gains by swapping, checked pair by pair.
     for b in np.flatnonzero(ch.converged):
@@ -373,3 +487,18 @@ def test_unassigned_robots_take_part_with_no_goal():
     start = np.array([[0, -1, 2]])
     assert dcapt.improve_round(start, costs, both, 0).tolist() == [[-1, 0, 2]]
     assert lh.improve_round(start, costs, both, 0).tolist() == [[-1, 0, 2]]
+
+
+def test_priorities_and_rounds_raise_no_overflow_warning():
+    # splitmix64 wraps modulo 2**64 on purpose; that must stay silent, scalars included.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for r in (0, 1, 2**40, 2**63 + 5):
+            p = robot_priority(r, 50)
+            assert len(set(p.tolist())) == 50
+        splitmix64(7)
+        splitmix64(np.uint64(2**64 - 1))
+        inst, _ = generate(4, 6, density=0.5, seed=33)
+        a = initial_assignment(4, 6, 6, np.random.default_rng(0))
+        lh.improve_round(a, inst.costs, inst.adjacency, 2**62)
+        dcapt.improve_round(a, inst.costs, inst.adjacency, 2**62)

@@ -33,11 +33,15 @@ def initial_assignment(batch: int, robots: int, goals: int, rng: np.random.Gener
     return perm[:, :robots].copy()
 
 
-def splitmix64(values: np.ndarray) -> np.ndarray:
-    """A well-mixed 64-bit hash, elementwise (uint64 arithmetic wraps, as intended)."""
-    z = np.atleast_1d(np.asarray(values, dtype=np.uint64))
+def splitmix64(values: np.ndarray | int) -> np.ndarray:
+    """A well-mixed 64-bit hash, elementwise, uint64 [...] (at least 1-d).
+
+    The arithmetic is meant to wrap modulo 2**64. It runs on arrays (numpy warns about integer
+    overflow only for scalars), under np.errstate in case a caller's settings differ.
+    """
+    z = np.atleast_1d(np.asarray(values, dtype=np.uint64)).copy()
     with np.errstate(over="ignore"):
-        z = z + _GOLDEN
+        z += _GOLDEN
         z = (z ^ (z >> np.uint64(30))) * _MIX1
         z = (z ^ (z >> np.uint64(27))) * _MIX2
     return z ^ (z >> np.uint64(31))
@@ -50,18 +54,8 @@ def robot_priority(round_index: int, robots: int) -> np.ndarray:
     keeps them distinct, so ties cannot happen.
     """
     ids = np.arange(robots, dtype=np.uint64)
-    mixed = splitmix64(splitmix64(np.uint64(round_index)) ^ ids)
+    mixed = splitmix64(splitmix64(int(round_index)) ^ ids)
     return _with_code(mixed, ids, robots)
-
-
-def edge_priority(round_index: int, robots: int) -> np.ndarray:
-    """Per-round pseudo-random priority of each pair {i, j}, uint64 [N, N], symmetric, distinct per pair."""
-    ids = np.arange(robots, dtype=np.uint64)
-    lo = np.minimum(ids[:, None], ids[None, :])
-    hi = np.maximum(ids[:, None], ids[None, :])
-    pair = lo * np.uint64(robots) + hi
-    mixed = splitmix64(splitmix64(np.uint64(round_index)) ^ pair)
-    return _with_code(mixed, pair, robots * robots)
 
 
 def _with_code(mixed: np.ndarray, code: np.ndarray, codes: int) -> np.ndarray:
@@ -84,12 +78,20 @@ def cross_costs(costs: np.ndarray, assignment: np.ndarray) -> np.ndarray:
     return np.where(assignment[:, None, :] >= 0, held, 0.0)
 
 
-def pair_improvable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """Per instance: some two neighbours would lower their cost by swapping goals (D-CAPT is not done)."""
+def swap_costs(assignment: np.ndarray, costs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(before, after), float [B, N, N]: the two robots' summed cost now, and after swapping goals.
+
+    Both are sums of two numbers, so robots i and j compute the same values bit for bit whichever
+    of them adds (IEEE addition commutes): the gain of a pair is the same from both ends.
+    """
     own = own_costs(costs, assignment)
     cross = cross_costs(costs, assignment)
-    before = own[:, :, None] + own[:, None, :]
-    after = cross + cross.transpose(0, 2, 1)
+    return own[:, :, None] + own[:, None, :], cross + cross.transpose(0, 2, 1)
+
+
+def pair_improvable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Per instance: some two neighbours would lower their cost by swapping goals (D-CAPT is not done)."""
+    before, after = swap_costs(assignment, costs)
     n = assignment.shape[1]
     return (adjacency & ~np.eye(n, dtype=bool) & improves(before, after)).any(axis=(1, 2))
 

@@ -1,15 +1,31 @@
 """D-CAPT's pair-wise goal switching (Turpin, Michael, Kumar), on a given communication graph.
 
 From a random one-to-one assignment, two neighbouring robots swap goals when that lowers the sum
-of their two costs. Concurrent swaps must not share a robot (i with j while j with k duplicates a
-goal), so each round pairs robots by a matching that each robot finds alone: every pair {i, j}
-gets a per-round priority (a hash of round and ids), a robot prefers its neighbour of highest pair
-priority and names it in its message, and two robots that prefer each other form a pair. In the
-same message each robot sends its goal and cost row, so both members of a pair compute the same
-swap decision from the same numbers and no reply is needed: one round per swap.
+of their two costs (the swap gain c_i,gi + c_j,gj - c_i,gj - c_j,gi is positive). Concurrent swaps
+must not share a robot (i with j while j with k duplicates a goal), so the swaps of a round form a
+matching, found by a propose/accept handshake:
 
-A swap happens only when it lowers the pair's cost by more than float noise, so the total cost never
-rises and goals are only ever exchanged, never duplicated. Only goals the robots hold are traded.
+1. State. Every robot broadcasts its goal and its cost row. Robot i now knows the goals and rows
+   of its closed neighbourhood N[i], hence the gain of every pair in N[i]; which of those pairs
+   are neighbours it knows from the beacons' neighbour lists (topology, as LH uses; no costs).
+2. Proposal. Robot i runs the greedy maximum-gain matching on the pairs it can evaluate (the
+   neighbouring pairs inside N[i] with a positive gain, heaviest first, ties by the pair's ids) and
+   broadcasts the id of its own partner in that matching, or none. Two robots that propose to each
+   other swap; everyone else keeps its goal.
+
+Mutual proposals are a matching whatever each robot proposes, so goals are never duplicated, and a
+swap happens only when the pair's cost drops by more than float noise, so the total cost never
+rises. The heaviest improving pair of the graph is first in the greedy order of both its robots,
+so a round swaps at least that pair: while some neighbouring pair can improve, every round lowers
+the total. On a complete graph all robots see the same pairs, so a round applies the full greedy
+matching at once (a handful of rounds reach a 2-swap-stable assignment instead of dozens).
+
+Communication. One call of `improve_round` is the paper's "one communication round" of D-CAPT, read
+as one pairwise exchange with a reply: a state broadcast (goal + M costs) and a proposal (one id).
+A robot's goal after the call depends on the costs of robots up to two hops away (its partner's
+proposal depends on the partner's neighbours), so l calls reach 2l hops; the tests hold it to that.
+Only goals the robots hold are traded, and the round index plays no part (the result is a
+deterministic function of the assignment, the costs and the graph).
 """
 
 from __future__ import annotations
@@ -18,44 +34,72 @@ import numpy as np
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
-from fleet.methods._common import edge_priority, improves, own_costs, pair_improvable, run_improvement
-
-NO_PRIORITY = np.iinfo(np.uint64).max
+from fleet.methods._common import improves, pair_improvable, run_improvement, swap_costs
 
 
-def partners(adjacency: np.ndarray, round_index: int) -> np.ndarray:
-    """The round's matching: partner[b, i] is i's partner, -1 when i is unpaired. int [B, N]."""
-    b, n, _ = adjacency.shape
-    others = adjacency & ~np.eye(n, dtype=bool)
-    priority = edge_priority(round_index, n)
-    preferred = np.where(others, priority[None], NO_PRIORITY).argmin(axis=2)
-    has_neighbour = others.any(axis=2)
-    mutual = np.take_along_axis(preferred, preferred, axis=1) == np.arange(n)[None, :]
-    return np.where(has_neighbour & mutual, preferred, -1)
+def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Each robot's proposal: its partner in the greedy matching of what it sees, -1 = none. int [B, N]."""
+    assignment = np.asarray(assignment, dtype=np.int64)
+    b, n = assignment.shape
+    eye = np.eye(n, dtype=bool)
+    closed = adjacency | eye
+    before, after = swap_costs(assignment, costs)
+    useful = np.triu(adjacency & ~eye & improves(before, after), 1)
+    proposal = np.full((b, n), -1, dtype=np.int64)
+    counts = useful.sum(axis=(1, 2))
+    if not counts.any():
+        return proposal
+    # Every instance's improving pairs, heaviest first, ties by (i, j): one global order per instance
+    # whose restriction to any robot's view is the order that robot sorts its own pairs in.
+    inst, xs, ys = np.nonzero(useful)
+    gain = (before - after)[inst, xs, ys]
+    order = np.lexsort((ys, xs, -gain, inst))
+    inst, xs, ys = inst[order], xs[order], ys[order]
+    rank = np.arange(inst.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    width = int(counts.max())
+    x = np.zeros((b, width), dtype=np.int64)
+    y = np.zeros((b, width), dtype=np.int64)
+    valid = np.zeros((b, width), dtype=bool)
+    x[inst, rank], y[inst, rank], valid[inst, rank] = xs, ys, True
+    # Every viewer v runs its own greedy matching; taken[b, v, k]: robot k is matched in v's view.
+    bi = np.arange(b)[:, None]
+    vi = np.arange(n)[None, :]
+    taken = np.zeros((b, n, n), dtype=bool)
+    pending = useful.any(axis=2) | useful.any(axis=1)  # viewers with a pair of their own to decide
+    for r in range(width):
+        if not pending.any():
+            break
+        xr, yr = x[:, r:r + 1], y[:, r:r + 1]  # [B, 1]
+        sees = valid[:, r:r + 1] & pending & closed[bi, xr, vi] & closed[bi, yr, vi]
+        free = sees & ~taken[bi, vi, xr] & ~taken[bi, vi, yr]
+        taken[bi, vi, xr] |= free
+        taken[bi, vi, yr] |= free
+        mine_x = free & (vi == xr)
+        mine_y = free & (vi == yr)
+        proposal = np.where(mine_x, yr, np.where(mine_y, xr, proposal))
+        pending &= ~(mine_x | mine_y)
+    return proposal
+
+
+def partners(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """The round's swaps: partner[b, i] is i's partner, -1 when i keeps its goal. int [B, N]."""
+    proposal = proposals(assignment, costs, adjacency)
+    n = proposal.shape[1]
+    back = np.take_along_axis(proposal, np.maximum(proposal, 0), axis=1)
+    return np.where((proposal >= 0) & (back == np.arange(n)[None, :]), proposal, -1)
 
 
 def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int) -> np.ndarray:
-    """One D-CAPT communication round on the given graph. assignment [B, N] (-1 none) -> new [B, N].
+    """One D-CAPT exchange on the given graph. assignment [B, N] (-1 none) -> new [B, N].
 
     The input is not modified. A robot holding no goal counts as holding a zero-cost "no goal", so
-    it takes a neighbour's goal when that goal is cheaper for it.
+    it takes a neighbour's goal when that goal is cheaper for it. `round_index` is not needed: the
+    pairing follows the gains, not a rotating priority.
     """
     assignment = np.asarray(assignment, dtype=np.int64)
-    b, n = assignment.shape
-    partner = partners(adjacency, round_index)
-    paired = partner >= 0
-    mate = np.maximum(partner, 0)
-    bi = np.arange(b)[:, None]
-    ri = np.arange(n)[None, :]
-    own = own_costs(costs, assignment)
-    mate_goal = assignment[bi, mate]
-    mine_for_mate = np.where(assignment >= 0, costs[bi, mate, np.maximum(assignment, 0)], 0.0)
-    mates_for_me = np.where(mate_goal >= 0, costs[bi, ri, np.maximum(mate_goal, 0)], 0.0)
-    # Both robots add the same two numbers (IEEE addition commutes): they agree bit for bit.
-    before = own + own[bi, mate]
-    after = mates_for_me + mine_for_mate
-    swap = paired & improves(before, after)
-    return np.where(swap, mate_goal, assignment)
+    partner = partners(assignment, costs, adjacency)
+    mate_goal = np.take_along_axis(assignment, np.maximum(partner, 0), axis=1)
+    return np.where(partner >= 0, mate_goal, assignment)
 
 
 def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
@@ -64,7 +108,7 @@ def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> 
 
 
 class DCAPTMethod(Method):
-    """Random one-to-one start, then pair-wise goal swaps along a per-round matching."""
+    """Random one-to-one start, then pair-wise goal swaps along mutual greedy proposals."""
 
     name = "dcapt"
 

@@ -2,23 +2,26 @@
 
 The paper's LH starts from a random one-to-one assignment and, in each communication round, lets
 each set of neighbouring robots solve the assignment problem over the goals they currently hold.
-Two things make that honest and conflict-free here:
+Here a group is a leader and the neighbours that join it, and a round is a request/reply exchange:
 
-- A group is a set of robots that all hear one another (a clique). In the round every robot sends
-  its current goal and its cost row; each member then hears every other member, solves the same
-  problem (members in id order, their goals as columns) and takes its own part. No reply is needed,
-  so a robot's goal after l rounds depends only on the costs of robots within l hops.
-- Groups never share a robot. Each round has fresh robot priorities (a hash of round and id that
-  any robot computes). A robot's leader is the highest-priority robot of its closed neighbourhood; a
-  robot that is its own leader leads, and greedily (in priority order) picks, among the robots that
-  chose it, a clique containing itself, which it announces in its message. Choosing a leader needs
-  only one's own neighbours; picking the clique needs the neighbours' neighbour lists, topology that
-  robots know from their beacons (in the simulation: the adjacency of the time step), not costs.
+- Groups. Each round has fresh robot priorities (a hash of round and id that any robot computes).
+  A leader is a robot of higher priority than all its neighbours; every other robot joins the
+  highest-priority leader among its neighbours, if it has one. Whether a neighbour leads follows
+  from that neighbour's neighbour list, topology robots know from their beacons (no costs), so a
+  robot knows its group's leader before the round; robots with no leader nearby sit out.
+  Leaders are never neighbours, and a robot joins one group only: groups are disjoint.
+- Request. Every robot broadcasts its goal, its cost row and the leader it joins.
+- Reply. A leader has heard all its members (they are its neighbours): it solves the assignment
+  over the goals they hold (the Hungarian algorithm) and, if that lowers the group's cost by more
+  than float noise, broadcasts the new goal of each member; members apply it.
 
-A group only adopts its solution when it lowers the group's cost by more than float noise, so the
-total cost never rises and a goal is never duplicated. Only goals the group holds are traded: with
-more goals than robots, goals nobody holds stay unused. On a complete graph the one group is the
-whole team and one round reaches the optimum.
+So no group's cost ever rises, goals are only exchanged within a group and never duplicated, and
+with more goals than robots the goals nobody holds stay unused. On a complete graph the one leader
+leads the whole team and one round reaches the optimum. Members need not hear one another (a
+clique would, but cliques cover far fewer robots per round); in exchange, a member's new goal
+depends on the costs of the other members, up to two hops away: one call of
+`improve_round` (the paper's "one communication round" of LH: neighbours exchange their goals,
+one of them solves and answers) reaches two hops, l calls 2l hops, and the tests hold it to that.
 """
 
 from __future__ import annotations
@@ -33,30 +36,34 @@ from fleet.methods._common import cross_costs, improves, pair_improvable, robot_
 NO_PRIORITY = np.iinfo(np.uint64).max
 
 
+def leaders(adjacency: np.ndarray, round_index: int) -> np.ndarray:
+    """leader[b, i]: the leader of robot i's group (i itself for a leader), -1 when i sits out. int [B, N]."""
+    b, n, _ = adjacency.shape
+    closed = adjacency | np.eye(n, dtype=bool)
+    priority = robot_priority(round_index, n)
+    top = np.where(closed, priority[None, None, :], NO_PRIORITY).argmin(axis=2)  # [B, N]
+    leads = top == np.arange(n)[None, :]
+    # Among the leaders a robot hears, the one of highest priority (a leader hears only itself).
+    heard = closed & leads[:, None, :]
+    choice = np.where(heard, priority[None, None, :], NO_PRIORITY).argmin(axis=2)
+    return np.where(heard.any(axis=2), choice, -1)
+
+
 def groups(adjacency: np.ndarray, round_index: int) -> np.ndarray:
     """The groups of one round: members[b, g, k] is True when robot k is in the group led by g.
 
-    Groups are cliques of the graph and pairwise disjoint; robots in no group of size >= 2 sit out.
+    Groups are disjoint; every member is a neighbour of its leader, which is in its own group.
     """
     b, n, _ = adjacency.shape
-    priority = robot_priority(round_index, n)
-    bi = np.arange(b)
-    leader = np.where(adjacency, priority[None, None, :], NO_PRIORITY).argmin(axis=2)  # [B, N]
-    leads = leader == np.arange(n)[None, :]
+    leader = leaders(adjacency, round_index)
     members = np.zeros((b, n, n), dtype=bool)
-    members[:, np.arange(n), np.arange(n)] = leads
-    # Candidates join their leader's clique in priority order when they hear every member so far.
-    for k in np.argsort(priority, kind="stable"):
-        g = leader[:, k]
-        current = members[bi, g]  # [B, N]
-        hears_all = ~(current & ~adjacency[:, k, :]).any(axis=1)
-        join = leads[bi, g] & (g != k) & hears_all
-        members[bi[join], g[join], k] = True
+    bi, ki = np.nonzero(leader >= 0)
+    members[bi, leader[bi, ki], ki] = True
     return members
 
 
 def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int) -> np.ndarray:
-    """One LH communication round on the given graph. assignment [B, N] (-1 none) -> new [B, N].
+    """One LH exchange on the given graph. assignment [B, N] (-1 none) -> new [B, N].
 
     Every group solves the assignment over the goals its members hold and adopts it if it is
     cheaper. The input is not modified. A robot holding no goal takes part with a zero-cost "no goal".
@@ -67,7 +74,7 @@ def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarr
     new = assignment.copy()
     sizes = members.sum(axis=2)
     for b, g in zip(*np.nonzero(sizes >= 2), strict=True):
-        group = np.flatnonzero(members[b, g])  # increasing ids, as every member orders them
+        group = np.flatnonzero(members[b, g])
         sub = cross[b][np.ix_(group, group)]
         rows, cols = linear_sum_assignment(sub)
         if improves(np.trace(sub), sub[rows, cols].sum()):
@@ -75,44 +82,25 @@ def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarr
     return new
 
 
-def maximal_cliques(adjacency: np.ndarray) -> list[list[int]]:
-    """All maximal cliques of one graph ([N, N] bool), Bron-Kerbosch with pivoting on int bitsets."""
-    n = adjacency.shape[0]
-    nbrs = [sum(1 << int(k) for k in np.flatnonzero(adjacency[i]) if k != i) for i in range(n)]
-    found: list[list[int]] = []
-
-    def expand(clique: int, candidates: int, excluded: int) -> None:
-        if not candidates and not excluded:
-            found.append([i for i in range(n) if clique >> i & 1])
-            return
-        pivot_pool = candidates | excluded
-        pivot = max((i for i in range(n) if pivot_pool >> i & 1), key=lambda i: (candidates & nbrs[i]).bit_count())
-        rest = candidates & ~nbrs[pivot]
-        while rest:
-            v = (rest & -rest).bit_length() - 1
-            expand(clique | 1 << v, candidates & nbrs[v], excluded & nbrs[v])
-            candidates &= ~(1 << v)
-            excluded |= 1 << v
-            rest &= ~(1 << v)
-
-    expand(0, (1 << n) - 1, 0)
-    return found
-
-
 def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
     """LH's fixed point, per instance: no group LH could ever form can improve the assignment.
 
-    Every clique can be a group (for some priorities), and a clique that can improve makes its
-    maximal clique improvable, so it suffices to check the maximal cliques. Evaluation only.
+    Every closed neighbourhood N[i] is a group when i has the highest priority of the team (all its
+    neighbours then join it), every group is part of one, and the restriction of an optimal
+    assignment is optimal: it suffices that each N[i] is optimal over the goals it holds.
+    Evaluation only.
     """
+    n = assignment.shape[1]
+    closed = adjacency | np.eye(n, dtype=bool)
     cross = cross_costs(costs, assignment)
-    # A pair is a clique: where swapping two neighbours helps, there is no need to enumerate cliques.
+    # A neighbouring pair is inside some N[i]: where swapping two neighbours helps, no need to solve.
     result = ~pair_improvable(assignment, costs, adjacency)
     for b in np.flatnonzero(result):
-        for clique in maximal_cliques(adjacency[b]):
-            if len(clique) < 2:
-                continue
-            sub = cross[b][np.ix_(clique, clique)]
+        for i in range(n):
+            group = np.flatnonzero(closed[b, i])
+            if len(group) < 3:
+                continue  # a pair: already checked
+            sub = cross[b][np.ix_(group, group)]
             rows, cols = linear_sum_assignment(sub)
             if improves(np.trace(sub), sub[rows, cols].sum()):
                 result[b] = False
@@ -121,7 +109,7 @@ def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> 
 
 
 class LocalHungarianMethod(Method):
-    """Random one-to-one start, then one exact assignment per clique group and round."""
+    """Random one-to-one start, then one exact assignment per leader's group and round."""
 
     name = "lh"
 
