@@ -16,9 +16,12 @@ from agent.config import Neighbours
 
 
 def sq_distances(position, goal_positions: np.ndarray) -> np.ndarray:
-    """The robot's costs: squared distance to every goal in the fleet frame (what training used)."""
-    p = np.asarray(position, dtype=np.float64)
-    return ((np.asarray(goal_positions, dtype=np.float64) - p[None, :]) ** 2).sum(-1)
+    """The robot's costs: horizontal (ENU x, y) squared distance to every goal, the planar costs the
+    model was trained on. Altitude is flown, not priced: goals are at flight altitude and drones
+    stand on the ground, and a z term would add the same ~altitude² to every cost."""
+    p = np.asarray(position, dtype=np.float64).reshape(-1)
+    d = np.asarray(goal_positions, dtype=np.float64)[:, :2] - p[None, :2]
+    return (d ** 2).sum(-1)
 
 
 def neighbour_graph(participants: Iterable[str], positions: Mapping[str, object],

@@ -190,19 +190,17 @@ def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:
     return vehicles
 
 
-def agent_costs(positions: np.ndarray, goal_pos: np.ndarray, reported: list[tuple[int, int, float]]):
-    """The cost matrix the agents used -> (name, costs [N, M]).
+def agent_costs(positions: np.ndarray, goal_pos: np.ndarray) -> np.ndarray:
+    """The cost matrix the agents used: horizontal squared distances (agent.mission.sq_distances)
+    from the position each agent joined with. Altitude is flown, not priced."""
+    from agent.mission import sq_distances
 
-    Squared distances from the position each agent joined with: 3-D as agent.mission.sq_distances
-    computes them today, or horizontal (x, y) as decided for the fleet. Which one the agents really
-    used is recognised from the cost each reported for its goal, so that the saved instance matches
-    them either way; "unknown" (with the 3-D costs) when neither does."""
-    diff = goal_pos[None, :, :] - positions[:, None, :]
-    candidates = {"3d": (diff ** 2).sum(-1), "horizontal": (diff[..., :2] ** 2).sum(-1)}
-    for name, costs in candidates.items():
-        if all(math.isclose(costs[i, g], c, rel_tol=1e-9, abs_tol=1e-9) for i, g, c in reported):
-            return name, costs
-    return "unknown", candidates["3d"]
+    return np.stack([sq_distances(p, goal_pos) for p in positions])
+
+
+def costs_match(costs: np.ndarray, reported: list[tuple[int, int, float]]) -> bool:
+    """Do the saved costs equal what each agent reported for its goal (the instance is what they priced)?"""
+    return all(math.isclose(costs[i, g], c, rel_tol=1e-9, abs_tol=1e-9) for i, g, c in reported)
 
 
 def adjacency_of(ids: list[str], positions: np.ndarray, neighbours) -> np.ndarray:
@@ -482,7 +480,7 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
     from fleet.metrics import assignment_cost, gap_percent
 
     reported = [(i, int(done[r].goal), float(done[r].cost)) for i, r in enumerate(ids) if done[r].goal >= 0]
-    cost_model, costs = agent_costs(positions, goal_pos, reported)
+    costs = agent_costs(positions, goal_pos)
     adjacency = adjacency_of(ids, positions, cfg.neighbours)
     optimal = hungarian(costs[None])
     by_goal: dict[int, list[str]] = {}
@@ -502,7 +500,8 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
         "optimal_cost": round(float(assignment_cost(costs[None], optimal)[0]), 4),
         # E % as `fleet assign` computes it: conflicts left over are settled on the way.
         "gap_percent": round(float(gap_percent(costs[None], assignment[None], optimal)[0]), 4),
-        "cost_model": cost_model,
+        "cost_model": "horizontal",
+        "costs_match": costs_match(costs, reported),
         "conflicts": {goal_ids[g]: rs for g, rs in by_goal.items() if len(rs) > 1},
         "density": round(float((adjacency.sum() - n) / (n * n - n)), 4),
         "round_ms": round_ms,

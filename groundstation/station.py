@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from agent.config import FleetConfig
+from agent.mission import sq_distances
 from agent.transport import zenoh_config
 from fleet import wire
 from fleet.errors import FleetError
@@ -204,7 +205,7 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
     if decided:
         ids = list(decided)
         pos = np.array([decided[r].position for r in ids])
-        costs = ((pos[:, None, :] - goals.positions[None, :, :]) ** 2).sum(-1)
+        costs = np.stack([sq_distances(p, goals.positions) for p in pos])  # what the agents priced
         r_idx, c_idx = linear_sum_assignment(costs)
         best = float(costs[r_idx, c_idx].sum())
         got = [decided[r].goal for r in ids]

@@ -19,7 +19,7 @@ import pytest
 
 from fleet.instances import hungarian, load
 from fleet.metrics import gap_percent
-from groundstation.demo import agent_costs
+from groundstation.demo import agent_costs, costs_match
 from groundstation.launch import random_model
 
 L = 5
@@ -64,7 +64,7 @@ def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
                       "--save-instance", str(inst_path))
     n = 5
     assert result["round_timeouts"] == 0, "a round went on without a neighbour: the result is not comparable"
-    assert result["cost_model"] != "unknown", "the saved costs are not the ones the agents computed"
+    assert result["costs_match"], "the saved costs are not the ones the agents computed"
 
     inst = load(inst_path)
     assert inst.costs.shape == (1, n, n) and inst.adjacency.shape == (1, n, n)
@@ -140,12 +140,11 @@ def test_sigterm_stops_agents_and_vehicles(tmp_path, model):
         assert "stopping" in log.read_text()  # each agent left through its SIGTERM handler
 
 
-def test_saved_costs_follow_what_the_agents_computed():
+def test_saved_costs_are_horizontal_squared_distances():
     robots = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
     goals = np.array([[1.0, 0.0, 5.0], [3.0, 2.0, 5.0]])
-    three_d = ((goals[None] - robots[:, None]) ** 2).sum(-1)
-    flat = three_d - 25.0
-    assert agent_costs(robots, goals, [(0, 0, three_d[0, 0]), (1, 1, three_d[1, 1])])[0] == "3d"
-    name, costs = agent_costs(robots, goals, [(0, 0, flat[0, 0]), (1, 1, flat[1, 1])])
-    assert name == "horizontal" and np.allclose(costs, flat)
-    assert agent_costs(robots, goals, [(0, 0, 123.0)])[0] == "unknown"
+    flat = ((goals[None, :, :2] - robots[:, None, :2]) ** 2).sum(-1)  # altitude is flown, not priced
+    costs = agent_costs(robots, goals)
+    assert np.allclose(costs, flat) and costs[0, 0] == 1.0
+    assert costs_match(costs, [(0, 0, 1.0), (1, 1, 4.0)])
+    assert not costs_match(costs, [(0, 0, 26.0)])

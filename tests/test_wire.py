@@ -144,7 +144,8 @@ def test_neighbour_graph_is_the_instances_disk_graph():
         adj = disk_graph(inst.robot_pos[b:b + 1], comm_range[b:b + 1])[0]
         for i, a in enumerate(ids):
             assert {ids[k] for k in np.nonzero(adj[i])[0] if k != i} == graph[a]
-        assert np.allclose(sq_distances(pos["r0"], np.c_[inst.goal_pos[b], np.zeros(8)]), inst.costs[b, 0])
+        # Goals at flight altitude: the costs stay the planar squared distances of the instance.
+        assert np.allclose(sq_distances(pos["r0"], np.c_[inst.goal_pos[b], np.full(8, 25.0)]), inst.costs[b, 0])
 
 
 def test_diameter():
