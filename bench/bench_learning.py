@@ -70,9 +70,13 @@ def assign_seconds(model_path: Path | None, tmp: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="small test sets, skip the full paper training")
-    ap.add_argument("--model", type=Path, default=None, help="model to evaluate (default: shipped)")
+    ap.add_argument("--model", type=Path, default=None, help="squared-distance model (default: shipped default)")
+    ap.add_argument("--uniform-model", type=Path, default=None,
+                    help="model for the paper's uniform family (default: shipped uniform.npz)")
     ap.add_argument("--graphs", type=int, default=None, help="graphs per test cell (default 1000, quick 100)")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--paper-model", type=Path, default=None, help="evaluate this paper-variant model instead of "
+                    "training one")
     ap.add_argument("--json", type=Path, default=None, help="also write all figures to this file")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
@@ -85,9 +89,11 @@ def main() -> None:
     results: dict = {}
     tmp = Path(tempfile.mkdtemp(prefix="fleet-bench-"))
     model = args.model or default_model_path()
-    meta = read_model_file(model).meta
-    print(f"model under test: {model}")
-    print(f"  trained with: {json.dumps(meta.get('command', meta.get('train_config')))}")
+    uniform_model = args.uniform_model or default_model_path().with_name("uniform.npz")
+    for what, path in (("squared distances", model), ("uniform costs", uniform_model)):
+        meta = read_model_file(path).meta
+        print(f"model for {what}: {path}")
+        print(f"  trained with: {meta.get('command', json.dumps(meta.get('train_config')))}")
 
     # 1. The paper's configuration, trained here.
     if not (args.quick or args.skip_train):
@@ -108,9 +114,9 @@ def main() -> None:
         results["paper_cells"] = [c.to_dict() for c in cells]
 
     # 2. The shipped model on the paper's family.
-    print(f"\n2. Shipped model, uniform random costs ({graphs} graphs per cell, L = 5)")
+    print(f"\n2. Shipped uniform-family model, uniform random costs ({graphs} graphs per cell, L = 5)")
     sets = make_test_sets(DEFAULT_SIZES, DEFAULT_BINS, graphs, "uniform")
-    cells = evaluate_models({"shipped": model}, sets, with_limit=True)
+    cells = evaluate_models({"shipped": uniform_model}, sets, with_limit=True)
     results["uniform_cells"] = [c.to_dict() for c in cells]
     print("     N  density   F1 %   limit %   E %   conflict-free %")
     for c in cells:
