@@ -75,8 +75,6 @@ def main() -> None:
                     help="model for the paper's uniform family (default: shipped uniform.npz)")
     ap.add_argument("--graphs", type=int, default=None, help="graphs per test cell (default 1000, quick 100)")
     ap.add_argument("--skip-train", action="store_true")
-    ap.add_argument("--paper-model", type=Path, default=None, help="evaluate this paper-variant model instead of "
-                    "training one")
     ap.add_argument("--json", type=Path, default=None, help="also write all figures to this file")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
