@@ -55,6 +55,7 @@ class Counters:
         self.dropped: collections.Counter = collections.Counter()  # valid but not for us now
         self.timeouts = 0  # neighbour messages that did not arrive before a round's deadline
         self.missions = 0
+        self.settled_in_flight = 0  # goals given up to a robot met on the way
         self._logged: collections.Counter = collections.Counter()
 
     def reject(self, reason: str, key: str, detail: str) -> None:
@@ -65,7 +66,8 @@ class Counters:
 
     def as_info(self) -> dict:
         return {"invalid": sum(self.invalid.values()), "invalid_by_reason": dict(self.invalid),
-                "dropped": dict(self.dropped), "timeouts": self.timeouts, "missions": self.missions}
+                "dropped": dict(self.dropped), "timeouts": self.timeouts, "missions": self.missions,
+                "settled_in_flight": self.settled_in_flight}
 
 
 class Mission:
@@ -112,6 +114,7 @@ class Agent:
         self.goal: int | None = None
         self.goal_id: str | None = None
         self.held_by: str | None = None  # a fleet command (land/hold/rtl) that keeps the vehicle put
+        self.refusal: str | None = None  # why the last goal was not flown (state info `error`)
         self.last_timings: dict = {}
         self.last_assignment: bytes = wire.encode_assignment(cfg.fleet, robot_id, None, {})
         self._assignment_table: dict[str, dict] = {}
@@ -120,6 +123,10 @@ class Agent:
         self._next_state = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
         self._hear: frozenset[str] | None = None  # this mission's neighbours, once the barrier is past
+        # The goal being flown: (mission id, goal set, its RobotResolver with what it lost), so that
+        # conflicts left after the resolution rounds are settled when the robots meet on the way.
+        self._flight: tuple[str, wire.GoalSet, RobotResolver] | None = None
+        self._peers: dict[str, tuple[float, wire.State]] = {}  # other robots' latest states (monotonic arrival)
         self.session = None
 
     # ------------------------------------------------------------------ plumbing
@@ -164,6 +171,23 @@ class Agent:
             self._on_mission_message(key, msg)
             if self._until is not None and self._until():
                 self._wake.notify()
+
+    def _on_state(self, sample) -> None:
+        """Other robots' states: kept for settling conflicts in flight (read on the state tick)."""
+        key = str(sample.key_expr)
+        try:
+            msg = wire.decode(key, sample.payload.to_bytes())
+        except wire.WireError as exc:
+            with self._wake:
+                self.counters.reject(exc.reason, key, str(exc))
+            return
+        if not isinstance(msg, wire.State) or msg.robot == self.id:
+            return
+        with self._wake:
+            if msg.robot not in self.fleet_ids or msg.fleet != self.cfg.fleet:
+                self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
+                return
+            self._peers[msg.robot] = (time.monotonic(), msg)  # no wake-up: the state tick reads it
 
     def _on_liveliness(self, sample) -> None:
         import zenoh
@@ -227,6 +251,7 @@ class Agent:
                             self._until = None
                     continue
             if now >= self._next_state:
+                self._settle_in_flight()
                 self._publish_state()
                 self._check_early(now)
             if now >= deadline:
@@ -389,9 +414,16 @@ class Agent:
             pos, ap_status = None, {"error": str(exc)[:200]}
         with self._wake:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
+        if self.status == "goal_refused" and self.refusal:
+            info["error"] = self.refusal[:256]
+        mission = self.mission.id if self.mission else self._last_order[1] or None
+        cost = None  # our claim in flight: only for the goal of the mission the state names
+        f = self._flight
+        if f is not None and self.mission is None and self.status == "flying" and f[0] == mission:
+            goal, c = f[2].claim()
+            cost = c if goal >= 0 and goal == self.goal else None
         state = wire.State(self.cfg.fleet, self.id, time.time(), None if pos is None else tuple(map(float, pos)),
-                           self.status, self.mission.id if self.mission else self._last_order[1] or None,
-                           self.goal, self.goal_id, info)
+                           self.status, mission, self.goal, self.goal_id, info, cost)
         self._publish(wire.state_key(self.cfg.fleet, self.id), state, realtime=False)
 
     def _record_assignment(self, done: wire.Done, goals: wire.GoalSet) -> None:
@@ -404,15 +436,95 @@ class Agent:
         self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, done.mission,
                                                       self._assignment_table)
 
+    def _in_range(self, robot: str, pos: np.ndarray, other) -> bool:
+        """The mission's neighbour rule, from current positions."""
+        nb = self.cfg.neighbours
+        if nb.mode == "all":
+            return True
+        if nb.mode == "list":
+            return robot in nb.links.get(self.id, ())
+        return other is not None and bool(np.linalg.norm(pos - np.asarray(other, dtype=np.float64)) <= nb.range)
+
+    def _settle_in_flight(self) -> None:
+        """Conflicts met on the way (the paper's rule, as fleet.sim): robots in range that claim the
+        same goal apply RobotResolver's greedy rule to their two claims, so both ends decide alike;
+        the loser remembers the goal as lost and flies to its cheapest goal nobody in range claims."""
+        f = self._flight
+        if f is None or self.mission is not None or self._pending is not None or self.status != "flying":
+            return
+        mission, goals, resolver = f
+        goal, cost = resolver.claim()
+        if goal < 0 or goal != self.goal:
+            return
+        try:
+            pos = self.autopilot.position_enu()
+        except Exception:
+            return
+        if pos is None:
+            return
+        pos = np.asarray(pos, dtype=np.float64).reshape(-1)[:3]
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            return
+        now = time.monotonic()
+        fresh = max(1.0, 4 * self.cfg.state_period)  # an older state may be of a robot gone out of range
+        with self._wake:
+            peers = list(self._peers.items())
+        claims, names = {}, {}
+        for rid, (seen, st) in peers:
+            if (now - seen > fresh or st.mission != mission or st.cost is None or st.goal is None
+                    or not 0 <= st.goal < len(goals.ids) or not self._in_range(rid, pos, st.position)):
+                continue
+            k = self.cfg.index(rid)
+            claims[k], names[k] = (st.goal, st.cost), rid
+            if st.mission == self._table_mission:  # keep the assignment queryable true
+                self._update_table(rid, st.goal, st.goal_id, st.cost, goals)
+        if not claims or not resolver.step(claims):
+            return
+        winner = min((k for k, (g, c) in claims.items() if g == goal), key=lambda k: (claims[k][1], k))
+        new, new_cost = resolver.claim()
+        self.goal, self.goal_id = (new, goals.ids[new]) if new >= 0 else (None, None)
+        with self._wake:
+            self.counters.settled_in_flight += 1
+        log.info("mission %s in flight: %s gave goal %s up to %s (cost %.3f vs %.3f), now %s", mission, self.id,
+                 goals.ids[goal], names[winner], cost, claims[winner][1], self.goal_id or "none")
+        self._update_table(self.id, new, self.goal_id, new_cost, goals)
+        if new >= 0:
+            self._fly(goals.positions[new])
+        else:
+            self.status = "no_goal"
+            try:
+                self.autopilot.hold()
+            except Exception as exc:
+                log.error("autopilot refused hold: %s", exc)
+
+    def _update_table(self, robot: str, goal: int, goal_id: str | None, cost: float, goals: wire.GoalSet) -> None:
+        with self._wake:
+            entry = self._assignment_table.get(robot)
+            if self._table_mission != goals.mission or (entry is not None and entry["goal"] == goal):
+                return
+            pos = [float(v) for v in goals.positions[goal]] if goal >= 0 else None
+            self._assignment_table[robot] = {"goal": goal, "goal_id": goal_id, "cost": cost, "goal_pos": pos}
+            self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, self._table_mission,
+                                                          self._assignment_table)
+
     def _fly(self, goal_pos: np.ndarray) -> None:
         if self.held_by is not None:
             log.info("goal kept but not flown: the vehicle is under a %s command", self.held_by)
             self.status = "holding" if self.held_by == "hold" else self.status
             return
         if not self.cfg.inside_geofence(goal_pos):
-            lo, hi = np.asarray(self.cfg.geofence_min), np.asarray(self.cfg.geofence_max)
-            log.warning("goal %s is outside the geofence: clamped", goal_pos.tolist())
-            goal_pos = np.clip(goal_pos, lo, hi)
+            # Refused before any setpoint: a clamped goal is a place nobody asked the drone to go.
+            self.refusal = (f"goal {self.goal_id} at {[round(float(v), 2) for v in goal_pos]} is outside the fleet "
+                            f"geofence {list(self.cfg.geofence_min)} .. {list(self.cfg.geofence_max)}")
+            log.error("refused: %s", self.refusal)
+            was_flying, self.status = self.status == "flying", "goal_refused"
+            if was_flying:  # stop on the way to the previous goal, which may now be someone else's
+                try:
+                    self.autopilot.hold()
+                except Exception as exc:
+                    log.error("autopilot refused hold: %s", exc)
+            return
+        self.refusal = None
         try:
             self.autopilot.go_to(goal_pos)
             self.status = "flying"
@@ -433,6 +545,7 @@ class Agent:
                 self._file(m, key, msg)
             self._early_seen.pop(goals.mission, None)
         self.held_by = None  # a new goal set is an explicit instruction to fly again
+        self._flight = None  # the old mission's claim ends with the new goal set
         try:
             self._run(m)
         except Superseded:
@@ -553,6 +666,7 @@ class Agent:
             self._last_goals = m.goals
             self._record_assignment(done, m.goals)
         self.goal, self.goal_id = goal, goal_id
+        self._flight = (m.id, m.goals, resolver)
         log.info("mission %s: goal %s (DGNN choice %s) after %d rounds and %d resolution rounds, %.1f ms",
                  m.id, goal_id, m.goals.ids[choice], self.rounds, res_rounds, self.last_timings["total_ms"])
         if goal >= 0:
@@ -582,6 +696,8 @@ class Agent:
             subs = [session.declare_subscriber(f"fleet/*/{fleet}/gs/*", self._on_control),
                     # Our own publications need no decoding: remote ones only.
                     session.declare_subscriber(f"fleet/*/{fleet}/mission/**", self._on_mission,
+                                               allowed_origin=zenoh.Locality.REMOTE),
+                    session.declare_subscriber(wire.state_key(fleet), self._on_state,
                                                allowed_origin=zenoh.Locality.REMOTE)]
             live = session.liveliness()
             live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),

@@ -208,6 +208,9 @@ class State:
     goal: int | None
     goal_id: str | None
     info: dict  # autopilot status, counters, last timings: small maps of scalars
+    # What `goal` costs the robot (mission costs): its claim for settling conflicts in flight. None
+    # unless it is flying to a goal of `mission`.
+    cost: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,7 +294,8 @@ def encode(msg) -> bytes:
     elif isinstance(msg, State):
         d = _base("state", msg.fleet) | {"robot": msg.robot, "t": float(msg.time), "pos": _position(msg.position),
                                          "status": msg.status, "mission": msg.mission, "goal": msg.goal,
-                                         "goal_id": msg.goal_id, "info": msg.info}
+                                         "goal_id": msg.goal_id, "info": msg.info,
+                                         "cost": None if msg.cost is None else float(msg.cost)}
     elif isinstance(msg, Join):
         d = _base("join", msg.fleet) | {"mission": msg.mission, "robot": msg.robot,
                                         "pos": _position(msg.position), "sit_out": bool(msg.sit_out)}
@@ -454,9 +458,14 @@ def _state(k: Key, d: dict) -> State:
     goal = d.get("goal")
     if goal is not None and (not isinstance(goal, int) or isinstance(goal, bool) or not -1 <= goal < MAX_GOALS):
         raise WireError("schema", "goal must be an index or nil")
+    cost = d.get("cost")
+    if cost is not None:
+        cost = _finite(d, "cost")
+        if cost < 0 or goal is None or goal < 0:
+            raise WireError("range", "a state's cost is >= 0 and comes with a goal")
     return State(k.fleet, k.robot, _finite(d, "t"), _pos(d, "pos", optional=True), status,
                  _str_or_none(d, "mission", _MISSION), goal, _str_or_none(d, "goal_id"),
-                 _scalar_map(d.get("info", {}), "info"))
+                 _scalar_map(d.get("info", {}), "info"), cost)
 
 
 def _join(k: Key, d: dict) -> Join:

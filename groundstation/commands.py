@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -36,6 +37,8 @@ def send(
     ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
     dry_run: bool = typer.Option(False, "--dry-run", help="validate the file and stop"),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+    follow: float = typer.Option(0.0, "--follow", help="s to watch conflicts left at decision time being settled "
+                                                      "in flight (the robots settle them when they meet)"),
 ) -> None:
     """Send a goal set under a new mission id and print the fleet's assignment."""
     from groundstation.goals import load_goals
@@ -47,7 +50,9 @@ def send(
         check_enough_goals(len(ids), len(cfg.robots))
         typer.echo(f"{file}: {len(ids)} valid goals")
         return
-    with GroundStation(cfg) as gs:
+    if not math.isfinite(follow) or follow < 0:
+        raise FleetError(f"--follow must be a number of seconds >= 0, got {follow}")
+    with GroundStation(cfg, watch_state=True) as gs:
         ready = gs.wait_ready(timeout=ready_timeout) & set(cfg.robot_ids)
         if not ready:
             raise FleetError(f"no agent of fleet {cfg.fleet!r} is running (waited {ready_timeout} s)")
@@ -56,6 +61,7 @@ def send(
         if timeout is None:
             timeout = cfg.barrier_timeout + (10 + 2 * len(ready)) * cfg.round_timeout + 2.0
         result = gs.collect(goals, ready, timeout)
+        result = gs.follow_conflicts(result, goals, follow)
     for rid in cfg.robot_ids:
         if rid not in ready:
             result["missing"].setdefault(rid, "not running")
@@ -87,8 +93,16 @@ def _print_result(result: dict) -> None:
                   f"gap {'n/a' if gap is None else f'{gap:.2f} %'}; "
                   f"assignment {result.get('assignment_ms', float('nan')):.1f} ms")
     if result["conflicts"]:
-        console.print("[yellow]conflicts left:[/yellow] " + "; ".join(
+        console.print("[yellow]conflicts left at decision time:[/yellow] " + "; ".join(
             f"{g}: {', '.join(rs)}" for g, rs in result["conflicts"].items()))
+        moved = result.get("settled_in_flight") or {}
+        if moved:
+            console.print("settled in flight: " + ", ".join(f"{r} {m['from']} -> {m['to'] or 'none'}"
+                                                            for r, m in moved.items()))
+        if result.get("conflicts_now"):
+            console.print("[yellow]still shared:[/yellow] " + "; ".join(
+                f"{g}: {', '.join(rs)}" for g, rs in result["conflicts_now"].items())
+                + " (the robots settle them when they come in range; `fleet status` shows their goals)")
     if result["missing"]:
         console.print("[red]missing:[/red] " + ", ".join(f"{r} ({why})" for r, why in result["missing"].items()))
 
@@ -105,7 +119,8 @@ def _status_rows(cfg, gs) -> list[dict]:
             row.update({"status": st.status, "position": st.position, "mission": st.mission, "goal": st.goal_id,
                         "age_s": round(now - gs.state_seen.get(rid, now), 2),
                         "last_assignment_ms": t.get("total_ms"), "rounds_ms": t.get("rounds_ms"),
-                        "invalid": counters.get("invalid"), "timeouts": counters.get("timeouts")})
+                        "invalid": counters.get("invalid"), "timeouts": counters.get("timeouts"),
+                        "error": st.info.get("error") if isinstance(st.info, dict) else None})
         rows.append(row)
     return rows
 
@@ -113,13 +128,16 @@ def _status_rows(cfg, gs) -> list[dict]:
 def _status_table(rows: list[dict]):
     from rich.table import Table
 
-    table = Table(title="fleet status")
+    table = Table(title="fleet status", caption="\n".join(f"{r['robot']}: {r['error']}" for r in rows
+                                                         if r.get("error")) or None)
     for col in ("robot", "alive", "status", "position", "goal", "mission", "last ms", "round ms (max)", "invalid"):
         table.add_column(col)
     for r in rows:
         pos = r.get("position")
         rounds = r.get("rounds_ms") or []
-        table.add_row(r["robot"], "yes" if r["alive"] else "[red]no[/red]", r.get("status", "-"),
+        st = r.get("status", "-")
+        st = f"[red]{st}[/red]" if r.get("error") else st
+        table.add_row(r["robot"], "yes" if r["alive"] else "[red]no[/red]", st,
                       "-" if pos is None else ", ".join(f"{v:.1f}" for v in pos), str(r.get("goal") or "-"),
                       str(r.get("mission") or "-"),
                       "-" if r.get("last_assignment_ms") is None else f"{r['last_assignment_ms']:.1f}",

@@ -10,7 +10,9 @@ The instance it saves (`--save-instance`) holds the costs the agents computed th
 positions they joined the mission with, and the communication graph they used, so that
 `fleet assign --method dgnn --rounds L --in FILE` (same model) must give the same assignment.
 
-With --json it prints one object: `assignment` (goal index per robot, the saved instance's order),
+With --json it prints one object: `assignment` (goal index per robot at decision time, the saved
+instance's order), `flown_assignment` and `settled_in_flight` (conflicts left at decision time are
+settled when the drones meet on the way),
 `gap_percent`, `round_ms` (each round's duration for the fleet: its slowest robot's), `arrived` and
 `arrival_s` per robot (s after the goal set was sent), `seconds` per phase (start, ready, assign,
 fly, total, stop), `flight_ideal_s` (the slowest drone's own flight time) and the settings used.
@@ -417,9 +419,11 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                 g = int(assignment[i])
                 row["goal"] = "none" if g < 0 else goal_ids[g] + (" [yellow](shared)[/yellow]" if g in shared else "")
 
-            # Fly: until every vehicle with a goal is there (the simulators' truth), or has failed.
+            # Fly: until every vehicle with a goal is there (the simulators' truth), or has failed. The
+            # goals follow the agents' states: conflicts left at decision time are settled on the way.
             t_fly = time.monotonic()
-            targets = {i: plan.goal_pos[g] for i, g in enumerate(assignment) if g >= 0}
+            current = {i: int(g) for i, g in enumerate(assignment) if g >= 0}
+            targets = {i: plan.goal_pos[g] for i, g in current.items()}
             ideal = max((ideal_flight_time(positions[i], goal, opts.speed) for i, goal in targets.items()),
                         default=0.0)
             fly_deadline = t_fly + 2.0 * ideal + 30.0
@@ -429,6 +433,20 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             while True:
                 st = dict(gs.states)
                 now = time.monotonic()
+                for i in list(current):
+                    s_i = st.get(ids[i])
+                    if s_i is None or s_i.mission != goals.mission:
+                        continue
+                    g = s_i.goal if s_i.cost is not None else (-1 if s_i.status == "no_goal" else current[i])
+                    if g is not None and g != current[i]:
+                        arrival.pop(i, None)  # it was at a goal it has given up since
+                        if g >= 0:
+                            current[i], targets[i] = g, plan.goal_pos[g]
+                        else:
+                            current.pop(i)
+                            targets.pop(i)
+                            distance.pop(i, None)
+                            rows[i].update(goal="none", state="no_goal", distance=None, arrived_s=None)
                 for i, goal in targets.items():
                     pos = frames[i].local_ned_to_fleet_enu(vehicles[i].position_ned)
                     distance[i] = float(np.linalg.norm(pos - goal))
@@ -437,9 +455,10 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                     state, error = _agent_state(st.get(ids[i]))
                     if error and i not in arrival:
                         errors[ids[i]] = error
-                    rows[i].update(state="at goal" if i in arrival else state, distance=distance[i],
-                                   arrived_s=arrival.get(i))
-                if all(i in arrival or ids[i] in errors for i in targets):
+                    rows[i].update(goal=goal_ids[current[i]], state="at goal" if i in arrival else state,
+                                   distance=distance[i], arrived_s=arrival.get(i))
+                flying = [current[i] for i in targets if ids[i] not in errors]
+                if all(i in arrival or ids[i] in errors for i in targets) and len(set(flying)) == len(flying):
                     break
                 dead = _dead_agents(fl)
                 if dead:
@@ -450,12 +469,18 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                 view.show(f"flying: {len(arrival)}/{len(targets)} at their goals", rows)
                 time.sleep(0.1)
             for i in targets:
-                if i not in arrival and ids[i] not in errors:
+                if i not in arrival and ids[i] not in errors:  # the goal it flies to now
                     errors[ids[i]] = (f"not at its goal after {now - t_fly:.0f} s: {distance[i]:.1f} m left, "
                                       f"{rows[i].get('state')}")
             seconds["fly"] = time.monotonic() - t_fly
             seconds["total"] = time.monotonic() - t0
             view.show(f"{len(arrival)}/{n} at their goals", rows)
+            flown = np.array([current.get(i, -1) for i in range(n)], dtype=np.int64)
+            out["flown_assignment"] = flown.tolist()
+            out["settled_in_flight"] = {ids[i]: {"from": goal_ids[int(assignment[i])],
+                                                 "to": goal_ids[g] if g >= 0 else None}
+                                        for i, g in enumerate(flown.tolist()) if g != assignment[i]}
+            out["flown_cost"] = round(float(sum(costs[i, g] for i, g in enumerate(flown) if g >= 0)), 4)
             out["arrived"] = [i in arrival for i in range(n)]
             out["arrival_s"] = [None if i not in arrival else round(arrival[i], 3) for i in range(n)]
             out["distance_left_m"] = [None if i not in distance else round(distance[i], 3) for i in range(n)]
@@ -586,7 +611,11 @@ def _print_summary(result: dict) -> None:
                                                                     strict=True)))
     console.print(f"E = {gap:.2f} % against the optimum (Hungarian on the same costs): cost "
                   f"{result['total_cost']:.2f} vs {result['optimal_cost']:.2f}; "
-                  f"{len(result['conflicts'])} conflict(s) left")
+                  f"{len(result['conflicts'])} conflict(s) left at decision time")
+    if result.get("settled_in_flight"):
+        console.print("settled in flight: " + ", ".join(f"{r} {m['from']} -> {m['to'] or 'none'}"
+                                                        for r, m in result["settled_in_flight"].items())
+                      + f" (cost of the goals flown {result['flown_cost']:.2f})")
     console.print(f"{result['rounds']} rounds over a radio range of {result['comm_range']:.2f} m "
                   f"(density {100 * result['density']:.0f} %): "
                   + ", ".join(f"{ms:.0f}" for ms in result["round_ms"]) + " ms per round; whole assignment "

@@ -121,8 +121,9 @@ class GroundStation:
                          priority=zenoh.Priority.REAL_TIME, express=True)
 
     def publish_goals(self, ids: list[str], positions: np.ndarray, mission: str | None = None) -> wire.GoalSet:
-        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids),
-                             np.asarray(positions, dtype=np.float64))
+        positions = np.asarray(positions, dtype=np.float64)
+        check_geofence(self.cfg, ids, positions)
+        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids), positions)
         self._put(wire.goals_key(self.cfg.fleet), wire.encode(goals))
         return goals
 
@@ -144,6 +145,41 @@ class GroundStation:
                 if robot not in done and robot in robots:
                     done[robot] = entry
         return report(self.cfg, goals, robots, done, joins, ready, goals.issued_at)
+
+    def follow_conflicts(self, result: dict, goals: wire.GoalSet, timeout: float) -> dict:
+        """Conflicts left at decision time are settled in flight when the robots meet (agent
+        `_settle_in_flight`): watch the states (needs watch_state) for up to `timeout` s, until no
+        two robots fly to the same goal. Adds `settled_in_flight` {robot: {from, to}} and
+        `conflicts_now`, and each changed row's `goal_now`; `conflicts` stays what was decided."""
+        mid = goals.mission
+        decided = {r["robot"]: r["goal"] for r in result["assignment"] if r.get("goal_index") is not None}
+
+        def now() -> dict[str, str | None]:
+            cur = dict(decided)
+            for robot in decided:
+                st = self.states.get(robot)
+                # Only a claim in flight (cost set) for this mission says where the robot goes now.
+                if st is not None and st.mission == mid and (st.cost is not None or st.status == "no_goal"):
+                    cur[robot] = st.goal_id
+            return cur
+
+        def clash(cur: dict) -> dict[str, list[str]]:
+            by_goal = collections.defaultdict(list)
+            for robot, g in cur.items():
+                if g is not None:
+                    by_goal[g].append(robot)
+            return {g: rs for g, rs in by_goal.items() if len(rs) > 1}
+
+        if result["conflicts"] and timeout > 0:
+            self.wait(lambda: not clash(now()), timeout)
+        with self._cond:
+            cur = now()
+        result["settled_in_flight"] = {r: {"from": decided[r], "to": g} for r, g in cur.items() if g != decided[r]}
+        result["conflicts_now"] = clash(cur)
+        for row in result["assignment"]:
+            if row["robot"] in result["settled_in_flight"]:
+                row["goal_now"] = cur[row["robot"]]
+        return result
 
     def query_assignment(self, mission: str | None = None, timeout: float = 1.0) -> dict:
         """{robot: Done-like entry} from the agents' assignment queryables (the last mission)."""
@@ -228,3 +264,11 @@ def check_enough_goals(goal_count: int, robot_count: int) -> None:
     if goal_count < robot_count:
         raise FleetError(f"fewer goals ({goal_count}) than robots ({robot_count}): not supported "
                          "(every robot needs a goal of its own)")
+
+
+def check_geofence(cfg: FleetConfig, ids, positions: np.ndarray) -> None:
+    """Goals outside the fleet geofence are refused before they are published (the agents refuse them too)."""
+    outside = [str(g) for g, p in zip(ids, positions, strict=True) if not cfg.inside_geofence(p)]
+    if outside:
+        raise FleetError(f"{len(outside)} goal(s) outside the fleet geofence {list(cfg.geofence_min)} .. "
+                         f"{list(cfg.geofence_max)}: {', '.join(outside[:5])}")

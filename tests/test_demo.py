@@ -82,6 +82,8 @@ def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
         assert batched["assignment"][0].tolist() == result["assignment"]
 
     assert result["arrived"] == [True] * n, result["errors"]
+    # Conflicts left at decision time were settled on the way: every drone at a goal of its own.
+    assert sorted(result["flown_assignment"]) == list(range(n)), result
     assert all(t is not None and t > 0 for t in result["arrival_s"])
     want_gap = gap_percent(inst.costs, np.array([result["assignment"]]), hungarian(inst.costs))[0]
     assert result["gap_percent"] == pytest.approx(want_gap, abs=1e-3)

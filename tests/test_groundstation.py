@@ -98,3 +98,27 @@ def test_goals_send_status_and_commands_against_running_agents(tmp_path):
                         "--ready-timeout", "1")
         result = json.loads(out.stdout)
         assert result["missing"] == {"r4": "not running"} and result["decided"] == 4
+
+
+def test_conflict_left_by_a_split_graph_is_settled_in_flight(tmp_path):
+    """Two robots 30 m apart with an 8 m radio cannot hear each other at decision time; their costs are
+    the same, so they pick the same goal. Flying (kinematic vehicles), they come into range and the
+    greedy rule settles it: a tie, so r0 (lower index) keeps it and r1 takes the other goal."""
+    model = random_model(tmp_path / "model.npz")
+    goals = tmp_path / "goals.yaml"
+    goals.write_text("goals:\n  - {id: near, x: 0, y: 0, z: 5}\n  - {id: far, x: 0, y: 40, z: 5}\n")
+    with launch(tmp_path / "fleet", [[-15, 0, 0], [15, 0, 0]], model=model, round_timeout=2.0,
+                neighbours={"mode": "range", "range": 8.0}, autopilot={"kind": "kinematic", "speed_max": 10.0}) as fl:
+        out = fleet_cli("goals", "send", goals, "--config", fl.config_path, "--json", "--follow", "40")
+        assert out.returncode == 0, out.stderr
+        result = json.loads(out.stdout)
+        decided = {r["robot"]: r["goal"] for r in result["assignment"]}
+        assert decided["r0"] == decided["r1"] and list(result["conflicts"].values()) == [["r0", "r1"]], result
+        other = {"near", "far"} - {decided["r0"]}
+        assert result["settled_in_flight"] == {"r1": {"from": decided["r0"], "to": other.pop()}}, result
+        assert result["conflicts_now"] == {}
+        status = fleet_cli("status", "--config", fl.config_path, "--json")
+        rows = {r["robot"]: r for r in json.loads(status.stdout)}
+        assert {rows["r0"]["goal"], rows["r1"]["goal"]} == {"near", "far"}, rows
+        assert rows["r0"]["goal"] == decided["r0"] and rows["r1"]["status"] == "flying"
+    assert "gave goal" in fl.log("r1") and "gave goal" not in fl.log("r0")

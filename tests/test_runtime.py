@@ -266,3 +266,31 @@ def test_a_mission_whose_goal_set_never_came_is_sat_out(tmp_path, model):
         st = states(fl)
     assert st["r0"].status == "idle" and st["r0"].info["counters"]["dropped"].get("sat_out") == 1
     assert math.isfinite(st["r0"].time)
+
+
+def test_goal_outside_the_geofence_is_refused_not_clamped(tmp_path, model):
+    """The ground station refuses such goals in one line; a goal set that gets through anyway (here
+    published around its check) is refused by the agents before any setpoint."""
+    from fleet.errors import FleetError
+
+    fence = {"min": [-10, -10, 0], "max": [10, 10, 20]}
+    with launch(tmp_path, [[0, 0, 0], [3, 0, 0]], model=model, geofence=fence, round_timeout=2.0) as fl:
+        outside = np.array([[50.0, 0, 5], [0, 60.0, 5]])
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            with pytest.raises(FleetError, match=r"2 goal\(s\) outside the fleet geofence .*: g0, g1"):
+                gs.publish_goals(goal_ids(2), outside)
+            g = wire.GoalSet(fl.cfg.fleet, "mfence", time.time(), tuple(goal_ids(2)), outside)
+            gs._put(wire.goals_key(fl.cfg.fleet), wire.encode(g))
+            rep = gs.collect(g, set(fl.cfg.robot_ids), 20.0)
+        assert rep["decided"] == 2
+        st = states(fl)
+        out = subprocess.run([sys.executable, "-m", "fleet.cli", "status", "--config", str(fl.config_path)],
+                             capture_output=True, text=True, timeout=60)
+    for r in ("r0", "r1"):
+        assert st[r].status == "goal_refused", st[r]
+        assert "outside the fleet geofence" in st[r].info["error"]
+        assert st[r].info["autopilot"]["mode"] == "idle"  # no setpoint was sent
+        assert "refused: goal" in fl.log(r)
+    assert out.returncode == 0 and "r0: goal g" in out.stdout
+    assert "outside the fleet geofence" in " ".join(out.stdout.split())  # rich wraps at 80 columns
