@@ -29,6 +29,8 @@ def messages():
     yield wire.command_key("demo"), wire.Command("demo", "rtl", None, 2.0, "c2")
     yield wire.state_key("demo", "r1"), wire.State("demo", "r1", 3.0, (1.0, 2.0, 3.0), "idle", None, None, None,
                                                    {"counters": {"invalid": 0}, "timings": {"rounds_ms": [1.0]}})
+    yield wire.state_key("demo", "r2"), wire.State("demo", "r2", 3.0, (1.0, 2.0, 3.0), "flying", "m1", 1, "b", {},
+                                                   12.25)  # a claim in flight
     yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False)
     yield wire.join_key("demo", "m1", "r2"), wire.Join("demo", "m1", "r2", None, True)
     yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False,
@@ -92,6 +94,11 @@ def bad_messages():
     claim = wire.Claim("demo", "m1", "r1", 0, 2, 1.0, -1)
     yield "range", *tamper(ck, claim, cost=math.inf)
     yield "not_finite", *tamper(ck, claim, cost=math.nan)
+    sk = wire.state_key("demo", "r1")
+    state = wire.State("demo", "r1", 1.0, None, "flying", "m1", 2, "c", {}, 4.0)
+    yield "range", *tamper(sk, state, cost=-1.0)
+    yield "range", *tamper(sk, state, goal=None)  # a claim without a goal
+    yield "not_finite", *tamper(sk, state, cost=math.inf)
     gk = wire.goals_key("demo")
     goals = wire.GoalSet("demo", "m1", 1.0, ("a", "b"), np.zeros((2, 3)))
     yield "schema", *tamper(gk, goals, ids=["a", "a"])
