@@ -155,23 +155,16 @@ def autopilot_entry(vehicle, opts: DemoOptions, plan: Plan, origin) -> dict:
 
 
 def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, vehicles, model: Path, origin) -> Path:
-    """groundstation.launch's fleet config (ports, Zenoh file, timeouts) with MAVLink autopilot links
-    instead of its static positions."""
-    import yaml
-
+    """groundstation.launch's fleet config (ports, Zenoh file, timeouts) with one MAVLink autopilot
+    link per simulated vehicle."""
     from groundstation.launch import write_fleet_config
 
     lo, hi = fleet_geofence(plan, opts.altitude)
-    path = write_fleet_config(workdir, plan.robot_pos.tolist(), fleet="demo", model=model,
+    return write_fleet_config(workdir, plan.robot_pos.tolist(), fleet="demo", model=model,
                               neighbours={"mode": "range", "range": plan.comm_range},
                               round_timeout=ROUND_TIMEOUT, barrier_timeout=BARRIER_TIMEOUT,
-                              geofence={"min": lo, "max": hi})
-    data = yaml.safe_load(path.read_text())
-    for entry, vehicle in zip(data["robots"], vehicles, strict=True):
-        entry["autopilot"] = autopilot_entry(vehicle, opts, plan, origin)
-    data["rounds"] = opts.rounds  # the agents then refuse a model of another L
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+                              geofence={"min": lo, "max": hi}, rounds=opts.rounds,
+                              autopilot=[autopilot_entry(v, opts, plan, origin) for v in vehicles])
 
 
 def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:

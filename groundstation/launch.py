@@ -62,24 +62,33 @@ def _loopback_zenoh(workdir: Path) -> Path:
 def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", ids: list[str] | None = None,
                        neighbours: dict | None = None, round_timeout: float = 0.5, barrier_timeout: float = 2.0,
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
+                       rounds: int | None = None,
                        zenoh: str | Path | None = None, geofence: dict | None = None,
-                       robot_zenoh: dict[str, str | Path] | None = None, autopilot: str | dict = "static") -> Path:
+                       robot_zenoh: dict[str, str | Path] | None = None,
+                       autopilot: str | dict | list[str | dict] = "static") -> Path:
     """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports.
     `robot_zenoh` gives some robots their own Zenoh file. `autopilot`: "static" (the vehicle stays
-    put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), or a dict of
-    agent.autopilot options used for every robot (start_position is filled in)."""
+    put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), a dict of agent.autopilot
+    options used for every robot (a kinematic one gets its start_position filled in), or a list of
+    those, one per robot (e.g. each its own MAVLink link)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
     ids = ids or [f"r{i}" for i in range(n)]
     if len(ids) != n:
         raise FleetError("one id per position")
+    if isinstance(autopilot, list | tuple):
+        if len(autopilot) != n:
+            raise FleetError(f"autopilot: one entry per robot ({n}), got {len(autopilot)}")
+        autopilots = list(autopilot)
+    else:
+        autopilots = [autopilot] * n
     ports = free_ports(n + 1)
     proto = "tls" if secure else "tcp"
     data = {
         "fleet": fleet,
-        "robots": [{"id": rid, "listen": f"{proto}/127.0.0.1:{port}", "autopilot": _autopilot(autopilot, pos)}
-                   for rid, pos, port in zip(ids, positions, ports[1:], strict=True)],
+        "robots": [{"id": rid, "listen": f"{proto}/127.0.0.1:{port}", "autopilot": _autopilot(kind, pos)}
+                   for rid, pos, port, kind in zip(ids, positions, ports[1:], autopilots, strict=True)],
         "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
         "neighbours": neighbours or {"mode": "all"},
         "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
@@ -94,6 +103,8 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         data["geofence"] = geofence
     if secure:
         data["certs"] = str(workdir / "certs")
+    if rounds is not None:
+        data["rounds"] = rounds  # the agents then refuse a model of another L
     path = workdir / "fleet.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     if secure:
@@ -107,8 +118,14 @@ def _autopilot(kind: str | dict, pos) -> dict:
     pos = [float(v) for v in pos]
     if kind == "static":
         return {"kind": "static", "position": pos}
-    options = {"kind": "kinematic"} if kind == "kinematic" else dict(kind)
-    return options | {"start_position": pos + [0.0] * (3 - len(pos))}
+    if kind == "kinematic":
+        kind = {"kind": "kinematic"}
+    if not isinstance(kind, dict):
+        raise FleetError(f"autopilot must be 'static', 'kinematic' or a mapping of options, got {kind!r}")
+    options = dict(kind)
+    if options.get("kind") == "kinematic":  # the point vehicle starts where the robot stands
+        options.setdefault("start_position", pos + [0.0] * (3 - len(pos)))
+    return options
 
 
 def random_model(path: str | Path, seed: int = 0, variant: str = "fleet") -> Path:

@@ -122,3 +122,20 @@ def test_conflict_left_by_a_split_graph_is_settled_in_flight(tmp_path):
         assert {rows["r0"]["goal"], rows["r1"]["goal"]} == {"near", "far"}, rows
         assert rows["r0"]["goal"] == decided["r0"] and rows["r1"]["status"] == "flying"
     assert "gave goal" in fl.log("r1") and "gave goal" not in fl.log("r0")
+
+
+def test_fleet_config_takes_one_autopilot_per_robot(tmp_path):
+    from agent import config as fleet_config
+    from fleet.errors import FleetError
+    from groundstation.launch import write_fleet_config
+
+    link = {"kind": "mavlink", "url": "udpin:127.0.0.1:14541", "system_id": 2}
+    path = write_fleet_config(tmp_path, [[0, 0, 0], [5, 0, 0], [9, 1, 0]], rounds=5,
+                              autopilot=["static", link, {"kind": "kinematic", "speed_max": 3.0}])
+    cfg = fleet_config.load(path)
+    assert cfg.rounds == 5
+    assert [r.autopilot for r in cfg.robots] == [
+        {"kind": "static", "position": [0.0, 0.0, 0.0]}, link,
+        {"kind": "kinematic", "speed_max": 3.0, "start_position": [9.0, 1.0, 0.0]}]
+    with pytest.raises(FleetError, match="one entry per robot"):
+        write_fleet_config(tmp_path, [[0, 0, 0]], autopilot=["static", "static"])
