@@ -174,6 +174,8 @@ class Agent:
 
     def _on_state(self, sample) -> None:
         """Other robots' states: kept for settling conflicts in flight (read on the state tick)."""
+        if self.mission is not None:  # not read during a mission: no decoding on its hot path
+            return
         key = str(sample.key_expr)
         try:
             msg = wire.decode(key, sample.payload.to_bytes())
