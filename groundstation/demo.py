@@ -440,6 +440,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                             targets.pop(i)
                             distance.pop(i, None)
                             rows[i].update(goal="none", state="no_goal", distance=None, arrived_s=None)
+                shared_now = {g for g in current.values() if list(current.values()).count(g) > 1}
                 for i, goal in targets.items():
                     pos = frames[i].local_ned_to_fleet_enu(vehicles[i].position_ned)
                     distance[i] = float(np.linalg.norm(pos - goal))
@@ -448,7 +449,8 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                     state, error = _agent_state(st.get(ids[i]))
                     if error and i not in arrival:
                         errors[ids[i]] = error
-                    rows[i].update(goal=goal_ids[current[i]], state="at goal" if i in arrival else state,
+                    label = goal_ids[current[i]] + (" [yellow](shared)[/yellow]" if current[i] in shared_now else "")
+                    rows[i].update(goal=label, state="at goal" if i in arrival else state,
                                    distance=distance[i], arrived_s=arrival.get(i))
                 flying = [current[i] for i in targets if ids[i] not in errors]
                 if all(i in arrival or ids[i] in errors for i in targets) and len(set(flying)) == len(flying):
