@@ -4,6 +4,9 @@ One thread runs the missions, as plain sequential code:
 
     goal set -> join (start barrier) -> L DGNN-GA rounds -> resolution rounds -> done -> autopilot
 
+and, while flying, conflicts left over (robots that could not hear each other) are settled on the
+state ticks with the robots that come into range (`_settle_in_flight`, the RobotResolver rule).
+
 Each wait is bounded: the barrier by `barrier_timeout`, each round by `round_timeout` (a
 neighbour that did not speak is left out of that round, logged and counted; a neighbour whose
 liveliness token is gone is not waited for at all). A newer goal set aborts the running mission
