@@ -24,6 +24,7 @@ No torch here: the model runs through fleet.robot in numpy.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import signal
@@ -176,7 +177,7 @@ class Agent:
                 self._wake.notify()
 
     def _on_state(self, sample) -> None:
-        """Other robots' states: kept for settling conflicts in flight (read on the state tick)."""
+        """Other robots' claims in flight (flight/*): kept for settling conflicts (read on the state tick)."""
         if self.mission is not None:  # not read during a mission: no decoding on its hot path
             return
         key = str(sample.key_expr)
@@ -430,6 +431,9 @@ class Agent:
         state = wire.State(self.cfg.fleet, self.id, time.time(), None if pos is None else tuple(map(float, pos)),
                            self.status, mission, self.goal, self.goal_id, info, cost)
         self._publish(wire.state_key(self.cfg.fleet, self.id), state, realtime=False)
+        if cost is not None:  # the claim in flight, for the other agents
+            self._publish(wire.flight_key(self.cfg.fleet, self.id), dataclasses.replace(state, info={}),
+                          realtime=False)
 
     def _record_assignment(self, done: wire.Done, goals: wire.GoalSet) -> None:
         """Keep the decisions of the latest mission for the assignment queryable (under the lock)."""
@@ -702,7 +706,7 @@ class Agent:
                     # Our own publications need no decoding: remote ones only.
                     session.declare_subscriber(f"fleet/*/{fleet}/mission/**", self._on_mission,
                                                allowed_origin=zenoh.Locality.REMOTE),
-                    session.declare_subscriber(wire.state_key(fleet), self._on_state,
+                    session.declare_subscriber(wire.flight_key(fleet), self._on_state,
                                                allowed_origin=zenoh.Locality.REMOTE)]
             live = session.liveliness()
             live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),

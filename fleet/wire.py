@@ -74,6 +74,13 @@ def state_key(fleet: str, robot: str = "*") -> str:
     return f"{prefix(fleet)}/state/{robot}"
 
 
+def flight_key(fleet: str, robot: str = "*") -> str:
+    """A state (kind `state`, no info) published only while the robot flies to a goal it claims:
+    what the agents subscribe to for settling conflicts in flight. A key of its own, so that the
+    periodic states are not routed to every agent, least of all during a mission."""
+    return f"{prefix(fleet)}/flight/{robot}"
+
+
 def assignment_key(fleet: str, robot: str = "*") -> str:
     """Queryable: each agent serves the last mission's assignment as it knows it."""
     return f"{prefix(fleet)}/assignment/{robot}"
@@ -108,7 +115,7 @@ class Key:
     round: int | None = None
 
 
-_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state)/([^/]+)"
+_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight)/([^/]+)"
                   r"|mission/([^/]+)/(?:(join|done)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
 _CLAIM_KIND = {"round": "round", "resolve": "claim"}
 

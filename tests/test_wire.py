@@ -61,6 +61,8 @@ def test_keys_are_versioned_and_scoped():
     assert wire.round_key("demo", "m1", 3, "r1") == "fleet/v1/demo/mission/m1/round/3/r1"
     k = wire.parse_key("fleet/v1/demo/mission/m1/resolve/2/r7")
     assert (k.kind, k.fleet, k.mission, k.round, k.robot) == ("claim", "demo", "m1", 2, "r7")
+    k = wire.parse_key(wire.flight_key("demo", "r3"))  # a state message on the agents' own key
+    assert (k.kind, k.robot) == ("state", "r3") and wire.flight_key("demo", "r3") == "fleet/v1/demo/flight/r3"
     with pytest.raises(wire.WireError) as e:
         wire.parse_key("fleet/v2/demo/gs/goals")
     assert e.value.reason == "version"
