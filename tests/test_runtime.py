@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -168,6 +169,9 @@ def test_malformed_and_foreign_messages_are_rejected_and_counted(tmp_path, model
                 wire.claim_key(fleet, m, 0, "r1"): wire.encode(wire.Claim(fleet, m, "r2", 0, 1, 1.0, -1)),
                 f"fleet/v9/{fleet}/mission/{m}/round/0/r1": wire.encode(good),
                 wire.goals_key(fleet): b"\xa5hello",
+                # A claim in flight with a negative cost: refused, never settles anything.
+                wire.flight_key(fleet, "r1"): msgpack.packb(msgpack.unpackb(wire.encode(wire.State(
+                    fleet, "r1", 1.0, (0.0, 0.0, 0.0), "flying", m, 0, "g0", {}, 1.0))) | {"cost": -1.0}),
             }
             bad[wire.round_key(fleet, "mx", 2, "r1")] = wire.encode(wire.Round(
                 fleet, "mx", "r1", 2, good.goals, np.full((3, 32), np.nan, np.float32), good.log_costs))
@@ -180,7 +184,7 @@ def test_malformed_and_foreign_messages_are_rejected_and_counted(tmp_path, model
     assert rep2["decided"] == n and not rep2["conflicts"]
     for rid in ("r0", "r2"):  # r1 ignores messages that claim to be its own
         reasons = st[rid].info["counters"]["invalid_by_reason"]
-        for reason in ("not_msgpack", "unknown_sender", "mismatch", "version", "not_finite"):
+        for reason in ("not_msgpack", "unknown_sender", "mismatch", "version", "not_finite", "range"):
             assert reasons.get(reason, 0) >= 1, (rid, reason, reasons)
     assert sum(st["r1"].info["counters"]["invalid_by_reason"].values()) >= 4
     for p in fl.procs.values():
