@@ -1,9 +1,9 @@
 """The `fleet` command line (Typer).
 
-Each part of the project registers its own commands from its own module (`register(app)`), so
-this file stays an index. Heavy imports (torch, zenoh, pymavlink) happen inside the commands,
-which keeps `fleet --help` instant. A `FleetError` anywhere becomes one clear line and exit
-code 2, never a traceback.
+Each part of the project registers its own commands from its own module (`register(app)`), so this
+file stays an index; `agent` and `groundstation` come in through entry points. Heavy imports (torch,
+zenoh, pymavlink) happen inside the commands, which keeps `fleet --help` quick. A `FleetError`
+anywhere becomes one clear line and exit code 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -24,18 +24,16 @@ app = typer.Typer(
 
 
 def _register_all() -> None:
-    from fleet import commands_learning
+    """The core's own commands, then every part that declares itself in the `fleet.commands` entry-point
+    group (pyproject.toml): the agent and the ground station plug in without the core importing them."""
+    from importlib.metadata import entry_points
+
+    from fleet import commands_learning, commands_sim
 
     commands_learning.register(app)
-    for module in ("fleet.commands_sim", "agent.commands", "agent.vehicle_commands", "groundstation.commands",
-                   "groundstation.demo"):
-        try:
-            mod = __import__(module, fromlist=["register"])
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue  # that part of the project is not installed in this tree
-        mod.register(app)
+    commands_sim.register(app)
+    for ep in sorted(entry_points(group="fleet.commands"), key=lambda e: e.name):
+        ep.load()(app)
 
 
 _register_all()

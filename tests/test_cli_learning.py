@@ -71,3 +71,16 @@ def test_information_limit_is_exact_with_full_communication_and_local_without():
     np.testing.assert_array_equal(information_limit(full, 1), hungarian(costs))
     alone = Instances(costs, np.repeat(np.eye(6, dtype=bool)[None], 3, 0))
     np.testing.assert_array_equal(information_limit(alone, 5), costs.argmin(-1))
+
+
+def test_the_core_never_imports_agent_or_groundstation():
+    import ast
+    from pathlib import Path
+
+    core = Path(__file__).resolve().parents[1] / "fleet"
+    for path in core.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            for name in names:
+                assert name.split(".")[0] not in ("agent", "groundstation"), f"{path.name} imports {name}"
