@@ -48,17 +48,20 @@ def main() -> None:
                   str(args.test_graphs), "--out", str(res), "--json")
         cells = json.loads((res / "results.json").read_text())["cells"]
         summary[name] = cells
-    print("\nFig. 4: test F1 (%) at N = 10 per density bin, paper variant, for each L  [information limit]")
+    print("\nFig. 4: test F1 (%) at N = 10 per density bin, paper variant, for each L: the paper's F1 (s > 0.5) /"
+          " decoded F1 (each robot's best goal) [information limit]")
     for name, cells in summary.items():
         if name.startswith("paper-L"):
-            line = "  ".join(f"{100 * c['f1']:5.1f}[{100 * c['limit_f1']:5.1f}]" for c in cells)
+            line = "  ".join(f"{100 * c['f1']:4.1f}/{100 * c['decoded_f1']:4.1f}[{100 * c['limit_f1']:5.1f}]"
+                             for c in cells)
             print(f"  {name:<16} mean {100 * np.mean([c['f1'] for c in cells]):5.1f}   {line}")
     print("\nFig. 5: ablations at N = 10, L = 5 (paper: nonlinear > MFLinear ~ UFLinear > MFULinear)")
     for name in ("paper-L5", "paper-mflinear", "paper-uflinear", "paper-mfulinear"):
         if name in summary:
             cells = summary[name]
             print(f"  {name:<16} mean F1 {100 * np.mean([c['f1'] for c in cells]):5.1f} %   "
-                  f"min {100 * np.min([c['f1'] for c in cells]):5.1f} %")
+                  f"min {100 * np.min([c['f1'] for c in cells]):5.1f} %   "
+                  f"decoded F1 {100 * np.mean([c['decoded_f1'] for c in cells]):5.1f} %")
     plot(summary, args.out)
 
 

@@ -61,7 +61,8 @@ def make_test_sets(sizes: Sequence[int], bins: Sequence[tuple[float, float]], gr
 def information_limit(inst: Instances, rounds: int) -> np.ndarray:
     """Each robot's goal when it solves the exact assignment over the robots within `rounds` hops."""
     b, n, m = inst.costs.shape
-    near = hops(inst.adjacency) <= rounds
+    h = hops(inst.adjacency)
+    near = (h <= rounds) & (h < n)  # hops() marks unreachable robots with N
     out = np.empty((b, n), dtype=np.int64)
     for bi in range(b):
         for i in range(n):

@@ -70,7 +70,9 @@ def test_information_limit_is_exact_with_full_communication_and_local_without():
     full = Instances(costs, np.ones((3, 6, 6), dtype=bool))
     np.testing.assert_array_equal(information_limit(full, 1), hungarian(costs))
     alone = Instances(costs, np.repeat(np.eye(6, dtype=bool)[None], 3, 0))
-    np.testing.assert_array_equal(information_limit(alone, 5), costs.argmin(-1))
+    # However many rounds: robots that cannot reach each other never learn anything of each other.
+    for rounds in (1, 5, 6, 50):
+        np.testing.assert_array_equal(information_limit(alone, rounds), costs.argmin(-1))
 
 
 def test_the_core_never_imports_agent_or_groundstation():
