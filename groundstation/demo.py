@@ -604,9 +604,10 @@ def _print_summary(result: dict) -> None:
     console.print("assignment: " + ", ".join(
         f"{r} -> {goals[g] if g >= 0 else 'none'}" for r, g in zip(result["robot_ids"], result["assignment"],
                                                                     strict=True)))
-    console.print(f"E = {gap:.2f} % against the optimum (Hungarian on the same costs): cost "
-                  f"{result['total_cost']:.2f} vs {result['optimal_cost']:.2f}; "
-                  f"{len(result['conflicts'])} conflict(s) left at decision time")
+    # E % counts each conflict settled (as `fleet assign` does), never a shared goal twice, so the
+    # decision-time sum (total_cost) is not what it compares: print the optimum it is measured against.
+    console.print(f"E = {gap:.2f} % against the optimum (Hungarian on the same costs, total cost "
+                  f"{result['optimal_cost']:.2f}); {len(result['conflicts'])} conflict(s) left at decision time")
     if result.get("settled_in_flight"):
         console.print("settled in flight: " + ", ".join(f"{r} {m['from']} -> {m['to'] or 'none'}"
                                                         for r, m in result["settled_in_flight"].items())
