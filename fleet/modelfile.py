@@ -68,3 +68,15 @@ def read_model_file(path: str | Path | None = None) -> ModelFile:
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, TypeError) as exc:
         raise ModelFileError(f"{path} is not a readable fleet model file ({exc})") from None
     return ModelFile(config, weights, meta)
+
+
+def model_for_rounds(rounds: int) -> Path:
+    """The shipped model trained for this many rounds ("default" first)."""
+    found = {}
+    for name, path in shipped_models().items():
+        found.setdefault(read_model_file(path).config.rounds, []).append((name != "default", name, path))
+    if rounds not in found:
+        have = ", ".join(str(r) for r in sorted(found)) or "none"
+        raise ModelFileError(f"no shipped DGNN-GA model for L = {rounds} rounds (shipped: L = {have}); "
+                             f"train one with `fleet train --rounds {rounds}` and pass --checkpoint")
+    return sorted(found[rounds])[0][2]

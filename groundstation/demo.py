@@ -122,21 +122,14 @@ def plan_instance(opts: DemoOptions, seed: int) -> Plan:
 
 def resolve_model(checkpoint: Path | None, rounds: int) -> Path:
     """The model file the agents run: --checkpoint, else a shipped model for L = rounds (no torch here)."""
-    from fleet.modelfile import read_model_file, shipped_models
+    from fleet.modelfile import model_for_rounds, read_model_file
 
     if checkpoint is not None:
         model_rounds = read_model_file(checkpoint).config.rounds
         if model_rounds != rounds:
             raise FleetError(f"{checkpoint} is a model for L = {model_rounds} rounds: pass --rounds {model_rounds}")
         return checkpoint.resolve()
-    found = {}
-    for name, path in shipped_models().items():
-        found.setdefault(read_model_file(path).config.rounds, []).append((name != "default", name, path))
-    if rounds not in found:
-        have = ", ".join(str(r) for r in sorted(found)) or "none"
-        raise FleetError(f"no shipped DGNN-GA model for L = {rounds} rounds (shipped: L = {have}); "
-                         "pass --checkpoint FILE (a model from `fleet train`)")
-    return sorted(found[rounds])[0][2]
+    return model_for_rounds(rounds)
 
 
 def fleet_geofence(plan: Plan, altitude: float) -> tuple[list[float], list[float]]:

@@ -11,23 +11,11 @@ from fleet.errors import FleetError
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
 from fleet.model import from_model_file
-from fleet.modelfile import read_model_file, shipped_models
+from fleet.modelfile import model_for_rounds, read_model_file
 from fleet.robot import keep_edges
 
 # Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
 CHUNK_FLOATS = 1e8
-
-
-def model_for_rounds(rounds: int) -> Path:
-    """The shipped model trained for this many rounds ("default" first)."""
-    found = {}
-    for name, path in shipped_models().items():
-        found.setdefault(read_model_file(path).config.rounds, []).append((name != "default", name, path))
-    if rounds not in found:
-        have = ", ".join(str(r) for r in sorted(found)) or "none"
-        raise FleetError(f"no shipped DGNN-GA model for L = {rounds} rounds (shipped: L = {have}); "
-                         f"train one with `fleet train --rounds {rounds}` and pass --checkpoint")
-    return sorted(found[rounds])[0][2]
 
 
 class DGNNMethod(Method):
