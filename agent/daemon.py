@@ -497,14 +497,7 @@ class Agent:
         log.info("mission %s in flight: %s gave goal %s up to %s (cost %.3f vs %.3f), now %s", mission, self.id,
                  goals.ids[goal], names[winner], cost, claims[winner][1], self.goal_id or "none")
         self._update_table(self.id, new, self.goal_id, new_cost, goals)
-        if new >= 0:
-            self._fly(goals.positions[new])
-        else:
-            self.status = "no_goal"
-            try:
-                self.autopilot.hold()
-            except Exception as exc:
-                log.error("autopilot refused hold: %s", exc)
+        self._fly_or_hold(goals, new)
 
     def _update_table(self, robot: str, goal: int, goal_id: str | None, cost: float, goals: wire.GoalSet) -> None:
         with self._wake:
@@ -678,14 +671,18 @@ class Agent:
         self._flight = (m.id, m.goals, resolver)
         log.info("mission %s: goal %s (DGNN choice %s) after %d rounds and %d resolution rounds, %.1f ms",
                  m.id, goal_id, m.goals.ids[choice], self.rounds, res_rounds, self.last_timings["total_ms"])
+        self._fly_or_hold(m.goals, goal)
+
+    def _fly_or_hold(self, goals: wire.GoalSet, goal: int) -> None:
+        """Fly to the goal decided, or hold where we are when no goal is left for this robot."""
         if goal >= 0:
-            self._fly(m.goals.positions[goal])
-        else:
-            self.status = "no_goal"
-            try:
-                self.autopilot.hold()
-            except Exception as exc:
-                log.error("autopilot refused hold: %s", exc)
+            self._fly(goals.positions[goal])
+            return
+        self.status = "no_goal"
+        try:
+            self.autopilot.hold()
+        except Exception as exc:  # a refusing autopilot must not stop the agent
+            log.error("autopilot refused hold: %s", exc)
 
     def _send_round(self, m: Mission, robot: RobotDGNN, r: int) -> None:
         out = robot.message()
