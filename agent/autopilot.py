@@ -379,17 +379,21 @@ class Autopilot(abc.ABC):
     def go_to(self, goal_enu: np.ndarray) -> None:
         """Fly to a goal in the fleet frame. Outside the geofence or malformed: AutopilotError, nothing sent."""
 
-    @abc.abstractmethod
     def hold(self) -> None:
         """Stop and hold position (PX4 AUTO.LOITER, ArduPilot BRAKE)."""
+        self._action("hold")
 
-    @abc.abstractmethod
     def land(self) -> None:
         """Land where it is."""
+        self._action("land")
 
-    @abc.abstractmethod
     def rtl(self) -> None:
         """Return to the vehicle's home (launch point) and land."""
+        self._action("rtl")
+
+    @abc.abstractmethod
+    def _action(self, action: str) -> None:
+        """Carry out "hold", "land" or "rtl"; refusals go to status(), never raise past the link."""
 
     @abc.abstractmethod
     def failsafe(self, reason: str) -> None:
@@ -645,14 +649,6 @@ class MavlinkAutopilot(Autopilot):
             self._detail = "starting"
             self._requests.put(("goto", self._generation, None))
 
-    def hold(self) -> None:
-        self._request_action("hold")
-
-    def land(self) -> None:
-        self._request_action("land")
-
-    def rtl(self) -> None:
-        self._request_action("rtl")
 
     def failsafe(self, reason: str) -> None:
         self._require_started()
@@ -660,7 +656,7 @@ class MavlinkAutopilot(Autopilot):
         with self._lock:
             self._failsafe = {"reason": str(reason), "action": action, "time": time.time(), "sent": True}
         log.warning("system %d: failsafe (%s): %s", self.config.system_id, reason, action)
-        self._request_action(action)
+        self._action(action)
 
     def status(self) -> dict:
         with self._lock:
@@ -1336,7 +1332,7 @@ class MavlinkAutopilot(Autopilot):
             return [1, *PX4_ACTION_MODES[action]]
         return [1, ARDUCOPTER_ACTION_MODES[action]]
 
-    def _request_action(self, action: str) -> None:
+    def _action(self, action: str) -> None:
         self._require_started()
         with self._lock:
             self._generation += 1
@@ -1489,15 +1485,6 @@ class KinematicAutopilot(Autopilot):
                 self._waypoints = [goal]
                 self._state = "flying"
             self._advance()
-
-    def hold(self) -> None:
-        self._action("hold")
-
-    def land(self) -> None:
-        self._action("land")
-
-    def rtl(self) -> None:
-        self._action("rtl")
 
     def failsafe(self, reason: str) -> None:
         self._require_started()
