@@ -22,24 +22,22 @@ def register(app: typer.Typer) -> None:
     app.command("sim")(sim)
 
 
-def _ints(text: str, what: str) -> tuple[int, ...]:
+def _numbers(text: str, what: str, cast, kind: str) -> tuple:
     try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
+        values = tuple(cast(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise FleetError(f"{what} must be a comma-separated list of integers, got {text!r}") from None
+        raise FleetError(f"{what} must be a comma-separated list of {kind}, got {text!r}") from None
     if not values:
         raise FleetError(f"{what} is empty")
     return values
+
+
+def _ints(text: str, what: str) -> tuple[int, ...]:
+    return _numbers(text, what, int, "integers")
 
 
 def _floats(text: str, what: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise FleetError(f"{what} must be a comma-separated list of numbers, got {text!r}") from None
-    if not values:
-        raise FleetError(f"{what} is empty")
-    return values
+    return _numbers(text, what, float, "numbers")
 
 
 def sim(
