@@ -414,6 +414,16 @@ class Autopilot(abc.ABC):
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _accepted_goal(self, goal_enu) -> np.ndarray:
+        """_checked_goal, with a refusal recorded in status() and the log before it is raised."""
+        try:
+            return self._checked_goal(goal_enu)
+        except AutopilotError as exc:
+            with self._lock:
+                self._error = str(exc)
+            log.warning("system %d: %s", self.config.system_id, exc)
+            raise
+
     def _checked_goal(self, goal_enu) -> np.ndarray:
         """The goal as a 3-vector (a 2-vector gets z = takeoff_alt), or AutopilotError if malformed or fenced off."""
         try:
@@ -623,13 +633,7 @@ class MavlinkAutopilot(Autopilot):
 
     def go_to(self, goal_enu: np.ndarray) -> None:
         self._require_started()
-        try:
-            goal = self._checked_goal(goal_enu)
-        except AutopilotError as exc:
-            with self._lock:
-                self._error = str(exc)
-            log.warning("system %d: %s", self.config.system_id, exc)
-            raise
+        goal = self._accepted_goal(goal_enu)
         with self._lock:
             if not self._connected:
                 raise AutopilotError(f"system {self.config.system_id}: no link to the autopilot "
@@ -1463,12 +1467,7 @@ class KinematicAutopilot(Autopilot):
 
     def go_to(self, goal_enu: np.ndarray) -> None:
         self._require_started()
-        try:
-            goal = self._checked_goal(goal_enu)
-        except AutopilotError as exc:
-            with self._lock:
-                self._error = str(exc)
-            raise
+        goal = self._accepted_goal(goal_enu)
         with self._lock:
             self._advance()
             self._goal = goal
