@@ -27,6 +27,8 @@ def assign(
     checkpoint: Path | None = typer.Option(None, help="dgnn model file (default: the shipped model)"),
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
+    exchanges_max: int | None = typer.Option(None, "--exchanges-max",
+                                             help="cap on message exchanges in all (method + resolution)"),
     as_json: bool = typer.Option(False, "--json", help="print a JSON summary"),
 ) -> None:
     """Assign goals to robots for every instance of a file, with one method."""
@@ -36,6 +38,8 @@ def assign(
 
     if rounds < 0:
         raise FleetError(f"--rounds must be >= 0, got {rounds}")
+    if exchanges_max is not None and exchanges_max < 0:
+        raise FleetError(f"--exchanges-max must be >= 0, got {exchanges_max}")
     inst = load(inp)
     options = {}
     if method == "dgnn" and checkpoint is not None:
@@ -45,12 +49,13 @@ def assign(
     except UnknownMethod as exc:
         raise FleetError(str(exc)) from None
     t0 = time.perf_counter()
-    result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve)
+    result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve, exchanges_max=exchanges_max)
     seconds = time.perf_counter() - t0
     arrays = {"assignment": result.assignment.astype(np.int64),
               "conflicts": result.conflicts.astype(np.int64),
               "rounds_used": result.choice.rounds_used.astype(np.int64),
-              "resolution_rounds": result.resolution_rounds.astype(np.int64)}
+              "resolution_rounds": result.resolution_rounds.astype(np.int64),
+              "exchanges": result.exchanges.astype(np.int64)}
     if result.choice.scores is not None:
         arrays["scores"] = result.choice.scores.astype(np.float32)
     try:
@@ -63,7 +68,8 @@ def assign(
         "method": method, "rounds": rounds, "instances": inst.batch, "robots": inst.robots,
         "goals": inst.goals, "seconds": round(seconds, 4),
         "conflict_free": float(result.conflict_free.mean()),
-        "gap_percent_mean": float(gap.mean()), "out": str(out),
+        "gap_percent_mean": float(gap.mean()), "exchanges_mean": float(result.exchanges.mean()),
+        "exchanges_max": int(result.exchanges.max()), "out": str(out),
     }
     if as_json:
         typer.echo(json.dumps(summary))

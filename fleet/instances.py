@@ -245,3 +245,58 @@ def hops(adjacency: np.ndarray) -> np.ndarray:
         reach |= new
         frontier = frontier.astype(np.int64)
     return dist
+
+
+def generate_varied(batch: int, robots: int, goals: int | None = None, cost: str = "sqdist",
+                    density: float | tuple[float, float] = (0.2, 1.0), seed: int | None = None,
+                    clustered: float = 0.5, clusters: int = 3, min_sep: float = 1.0) -> tuple[Instances, np.ndarray]:
+    """A second generator, unlike the paper's: the arena grows as 2 sqrt(N) + 4 m (not with the
+    point count at a fixed density of points), and a share `clustered` of the goals lies in a few
+    Gaussian clusters (sigma a tenth of the arena) instead of uniformly. Models are evaluated on it
+    without ever being trained on it. Same contract as `generate`.
+    """
+    goals = robots if goals is None else goals
+    if robots < 2 or goals < robots:
+        raise InstanceError(f"need at least 2 robots and as many goals, got {robots} and {goals}")
+    if cost not in COST_FAMILIES:
+        raise InstanceError(f"unknown cost family {cost!r}; choose one of {COST_FAMILIES}")
+    lo, hi = (density, density) if np.isscalar(density) else density
+    if not (0.0 <= lo <= hi <= 1.0) or not 0.0 <= clustered <= 1.0:
+        raise InstanceError(f"density and clustered must lie in [0, 1], got {density}, {clustered}")
+    rng = np.random.default_rng(seed)
+    if batch > 64:  # bounded memory: the separation check holds [B, N + M, N + M] distances
+        parts = [generate_varied(min(64, batch - s), robots, goals, cost, density, int(rng.integers(2**63)),
+                                 clustered, clusters, min_sep) for s in range(0, batch, 64)]
+        return (Instances(*(np.concatenate([getattr(p[0], f) for p in parts])
+                            for f in ("costs", "adjacency", "robot_pos", "goal_pos"))),
+                np.concatenate([p[1] for p in parts]))
+    side = 2.0 * float(np.sqrt(robots)) + 4.0
+    pts = rng.uniform(0.0, side, size=(batch, robots + goals, 2))
+    centres = rng.uniform(0.15 * side, 0.85 * side, size=(batch, clusters, 2))
+    in_cluster = np.zeros((batch, robots + goals), dtype=bool)
+    in_cluster[:, robots + goals - int(round(clustered * goals)):] = True
+
+    def draw(mask: np.ndarray) -> None:
+        bi, pi = np.nonzero(mask)
+        uniform = rng.uniform(0.0, side, size=(bi.size, 2))
+        centre = centres[bi, rng.integers(0, clusters, size=bi.size)]
+        near = np.clip(centre + rng.normal(0.0, side / 10, size=(bi.size, 2)), 0.0, side)
+        pts[bi, pi] = np.where(in_cluster[bi, pi][:, None], near, uniform)
+
+    draw(in_cluster)
+    for _ in range(10_000):
+        d = np.linalg.norm(pts[:, :, None] - pts[:, None, :], axis=-1)
+        bad = np.triu(d < min_sep, k=1).any(axis=1)
+        if not bad.any():
+            break
+        draw(bad)
+    else:
+        raise InstanceError(f"could not place {robots + goals} points {min_sep} m apart in a {side:.1f} m arena")
+    robot_pos, goal_pos = pts[:, :robots], pts[:, robots:]
+    comm_range = range_for_density(robot_pos, rng.uniform(lo, hi, size=batch))
+    adjacency = disk_graph(robot_pos, comm_range)
+    if cost == "sqdist":
+        costs = ((robot_pos[:, :, None] - goal_pos[:, None, :]) ** 2).sum(-1)
+    else:
+        costs = rng.uniform(0.0, 1.0, size=(batch, robots, goals))
+    return Instances(costs, adjacency, robot_pos, goal_pos), comm_range

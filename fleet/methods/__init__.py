@@ -1,5 +1,10 @@
 """Assignment methods behind one interface.
 
+Two forms of each decentralized method: `Method` (this file), batched over instances for
+`fleet assign`, `fleet eval` and `fleet sim`; and `RobotMethod` (fleet.methods.per_robot), one
+robot's side, which the agents run. ROBOT_REGISTRY names the per-robot classes; tests hold the two
+forms equal (`fleet.methods.per_robot.run_robots` runs the per-robot form on a batch).
+
 A method fills in `choose`: what each robot would pick after at most L synchronous rounds of
 one-hop communication over the adjacency (a centralized method ignores both). `assign` then runs
 the shared greedy conflict resolution (`fleet.resolve`) unless told not to. New methods register
@@ -29,6 +34,11 @@ REGISTRY: dict[str, str] = {
     "dcapt": "fleet.methods.dcapt:DCAPTMethod",
 }
 
+# name -> "module:Class" of the per-robot form (fleet.methods.per_robot.RobotMethod); none imports torch.
+ROBOT_REGISTRY: dict[str, str] = {
+    "dgnn": "fleet.methods.dgnn_robot:DGNNRobot",
+}
+
 
 @dataclasses.dataclass
 class Choice:
@@ -46,6 +56,12 @@ class AssignResult:
     choice: Choice  # the method's own output before resolution
     resolution_rounds: np.ndarray  # int [B]
     conflicts: np.ndarray  # int [B]: robots still sharing a goal with another at the end
+    method_exchanges: np.ndarray  # int [B]: message exchanges of the method itself
+
+    @property
+    def exchanges(self) -> np.ndarray:
+        """Message exchanges in all: the method's plus the resolution's."""
+        return self.method_exchanges + self.resolution_rounds
 
     @property
     def conflict_free(self) -> np.ndarray:
@@ -57,20 +73,53 @@ class Method:
 
     name: ClassVar[str] = ""
     decentralized: ClassVar[bool] = True
+    exchanges_per_round: ClassVar[int] = 1  # LH, D-CAPT: a request and a reply
+    # Deterministic, round-independent steps: the method's exchanges are counted to its fixed point
+    # (`Choice.rounds_used`); otherwise every round of the budget counts.
+    fixed_point: ClassVar[bool] = False
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         raise NotImplementedError
 
+    def method_exchanges(self, choice: Choice, rounds: int) -> np.ndarray:
+        if not self.decentralized:
+            return np.zeros_like(choice.rounds_used)
+        used = choice.rounds_used if self.fixed_point else np.full_like(choice.rounds_used, rounds)
+        return used * self.exchanges_per_round
+
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
-               resolution_rounds: int | None = None) -> AssignResult:
+               resolution_rounds: int | None = None, exchanges_max: int | None = None) -> AssignResult:
+        """Choose with at most `rounds` rounds, then resolve; `exchanges_max` caps both together
+        (the method gets min(rounds, cap // exchanges per round) rounds, the resolution the rest)."""
         if rounds < 0:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
+        if exchanges_max is not None:
+            if exchanges_max < 0:
+                raise ValueError(f"exchanges_max must be >= 0, got {exchanges_max}")
+            rounds = min(rounds, exchanges_max // self.exchanges_per_round)
         choice = self.choose(inst, rounds, np.random.default_rng(seed))
+        used = self.method_exchanges(choice, rounds)
         if resolve_conflicts and self.decentralized:
-            res = resolve(choice.assignment, inst.costs, inst.adjacency, max_rounds=resolution_rounds)
-            return AssignResult(res.assignment, choice, res.rounds, res.conflicts)
+            if exchanges_max is None:
+                res = resolve(choice.assignment, inst.costs, inst.adjacency, max_rounds=resolution_rounds)
+            else:  # per instance: what the cap leaves after the method's own exchanges
+                res = resolve_capped(choice.assignment, inst, np.maximum(exchanges_max - used, 0))
+            return AssignResult(res.assignment, choice, res.rounds, res.conflicts, used)
         zero = np.zeros(inst.batch, dtype=np.int64)
-        return AssignResult(choice.assignment.copy(), choice, zero, count_conflicts(choice.assignment))
+        return AssignResult(choice.assignment.copy(), choice, zero, count_conflicts(choice.assignment), used)
+
+
+def resolve_capped(choice: np.ndarray, inst: Instances, budget: np.ndarray):
+    """`resolve` with a round budget per instance (grouped by budget)."""
+    from fleet.resolve import Resolution
+
+    assignment = np.asarray(choice, dtype=np.int64).copy()
+    rounds = np.zeros(inst.batch, dtype=np.int64)
+    for cap in np.unique(budget):
+        idx = np.flatnonzero(budget == cap)
+        res = resolve(assignment[idx], inst.costs[idx], inst.adjacency[idx], max_rounds=int(cap))
+        assignment[idx], rounds[idx] = res.assignment, res.rounds
+    return Resolution(assignment, rounds, count_conflicts(assignment))
 
 
 class UnknownMethod(ValueError):
@@ -79,6 +128,14 @@ class UnknownMethod(ValueError):
 
 def method_names() -> list[str]:
     return list(REGISTRY)
+
+
+def robot_method(name: str) -> type:
+    """The per-robot class (fleet.methods.per_robot.RobotMethod) of a method the fleet can fly."""
+    if name not in ROBOT_REGISTRY:
+        raise UnknownMethod(f"method {name!r} has no per-robot form; the fleet flies {', '.join(ROBOT_REGISTRY)}")
+    module, cls = ROBOT_REGISTRY[name].split(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def get_method(name: str, **options) -> Method:

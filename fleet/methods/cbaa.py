@@ -145,6 +145,7 @@ class CBAAMethod(Method):
     """Consensus-Based Auction Algorithm: one auction and one consensus exchange per round."""
 
     name = "cbaa"
+    fixed_point = True
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         score = -inst.costs

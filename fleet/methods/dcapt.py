@@ -111,6 +111,7 @@ class DCAPTMethod(Method):
     """Random one-to-one start, then pair-wise goal swaps along mutual greedy proposals."""
 
     name = "dcapt"
+    exchanges_per_round = 2
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         assignment, rounds_used, converged = run_improvement(

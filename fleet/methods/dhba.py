@@ -49,6 +49,7 @@ class DHBAMethod(Method):
     """Every robot floods the cost rows it knows and solves the assignment over them."""
 
     name = "dhba"
+    fixed_point = True
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         b, n, _ = inst.costs.shape

@@ -112,6 +112,7 @@ class LocalHungarianMethod(Method):
     """Random one-to-one start, then one exact assignment per leader's group and round."""
 
     name = "lh"
+    exchanges_per_round = 2
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         assignment, rounds_used, converged = run_improvement(

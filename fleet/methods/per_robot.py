@@ -1,0 +1,326 @@
+"""One robot's side of a round-based assignment method: what the agent on a drone runs.
+
+A `RobotMethod` is pure computation for one robot of one mission. It knows its own cost row, who
+its one-hop neighbours are, and what they sent; nothing else. An exchange is:
+
+    msg = robot.message()        # what it sends this exchange (a dict of named fields)
+    robot.step(received)         # {neighbour index: that neighbour's message of the same exchange}
+
+`decision()` is its goal (-1: none). A neighbour whose message did not arrive is simply missing
+from `received`. A method whose step is deterministic and independent of the exchange index (DHBA,
+CBAA, the auction, the resolution) reaches a fixed point; it sets `fixed_point = True`, and each of
+its messages carries `changed`, the latest exchange at which its sender knows that some robot of
+its part of the graph changed (-1: none). A robot may stop once `done()`: after exchange r no
+change happened at exchange r - hops or later, so every later exchange repeats the same state
+(see `settled`). A robot that stopped stands by its last message: its neighbours reuse it.
+
+`run_robots` runs every robot of a batch of instances this way, synchronously, on the instance's
+adjacency: the reference the agents' runtime must equal, and what tests hold the batched
+`fleet.methods.Method` implementations equal to.
+
+Messages are dicts of numpy arrays and Python scalars. Each class lists its fields in `fields`, so
+the wire layer can validate any method's messages by the same code (`check_message`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+
+from fleet.resolve import RobotResolver
+
+Message = dict[str, Any]
+
+
+class MessageError(ValueError):
+    """A neighbour's message that does not fit this method or mission; `reason` is a counter name."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One message field. kind: "int" / "float" scalar, or a tensor dtype ("<f8", "<f4", "<i4").
+    shape: per dimension an int, or a bound name: "M" (<= goals), "N" (<= robots), "K" (<= goals),
+    any other name stands for a bound of its own the method checks in `check`."""
+
+    kind: str
+    shape: tuple[int | str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotContext:
+    """What a robot knows of the mission besides its costs: all of it local or shared by design."""
+
+    robot: int  # this robot's index among the participants (ids in fleet order); ties go to the lower
+    robots: int  # N, participants
+    goals: int  # M
+    neighbours: tuple[int, ...]  # one-hop neighbours (indices, increasing), itself excluded
+    hops: int  # diameter of the robot's part of the communication graph (from the joins)
+    rounds: int  # L: the method's round budget (one round = `exchanges_per_round` exchanges)
+    start: np.ndarray | None = None  # shared random one-to-one start [N] (LH, D-CAPT): from the mission seed
+    msg_bytes: int | None = None  # cap on one message (None: unlimited)
+
+
+def settled(exchange: int, hops: int, changed: int) -> bool:
+    """May a robot of a fixed-point method stop after exchange `exchange` (0-based)?
+
+    A change of a robot d hops away at exchange t reaches us at exchange t + d (each message carries
+    the latest change its sender knows of). After exchange r we know every change of exchanges
+    <= r - hops anywhere in our part of the graph. If none happened at r - hops, that exchange
+    changed nothing anywhere, so every later one is the same fixed point.
+    """
+    return exchange - hops >= 0 and changed < exchange - hops
+
+
+class RobotMethod:
+    """Base class of one robot's side of a method. Subclasses fill in `message`, `update`, `decision`."""
+
+    name: ClassVar[str] = ""
+    fields: ClassVar[dict[str, Field]] = {}
+    exchanges_per_round: ClassVar[int] = 1
+    fixed_point: ClassVar[bool] = False  # deterministic, exchange-independent steps: may stop early
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, **options):
+        costs = np.asarray(costs, dtype=np.float64)
+        if costs.shape != (ctx.goals,) or not np.isfinite(costs).all() or (costs < 0).any():
+            raise ValueError(f"a robot's costs must be {ctx.goals} finite non-negative numbers")
+        self.ctx = ctx
+        self.costs = costs
+        self.exchange = 0  # exchanges completed
+        self.changed = -1  # latest exchange at which a change is known (fixed-point methods)
+        self._stopped = False
+
+    @property
+    def budget(self) -> int:
+        """Exchanges this method may use: its round budget times its exchanges per round."""
+        return self.ctx.rounds * self.exchanges_per_round
+
+    # -- what subclasses fill in
+
+    def message(self) -> Message:
+        """This exchange's message (its fields as in `fields`; `changed` is added by `outgoing`)."""
+        raise NotImplementedError
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        """Apply one exchange; True if this robot's state changed (fixed-point methods)."""
+        raise NotImplementedError
+
+    def decision(self) -> int:
+        raise NotImplementedError
+
+    def check(self, msg: Message) -> None:
+        """Semantic checks of a neighbour's message beyond the field schema (index ranges, ...)."""
+
+    # -- what the runtime calls
+
+    def outgoing(self) -> Message:
+        msg = self.message()
+        if self.fixed_point:
+            msg["changed"] = self.changed
+        return msg
+
+    def step(self, received: Mapping[int, Message]) -> None:
+        """Finish the current exchange with the neighbours' messages of it (own message excluded)."""
+        if self.fixed_point:
+            for msg in received.values():
+                self.changed = max(self.changed, int(msg.get("changed", -1)))
+        if self.update(received) and self.fixed_point:
+            self.changed = self.exchange
+        if self.fixed_point and settled(self.exchange, self.ctx.hops, self.changed):
+            self._stopped = True
+        self.exchange += 1
+
+    def done(self) -> bool:
+        """No further exchange is needed: the budget is spent, or (fixed-point methods) settled."""
+        return self._stopped or self.exchange >= self.budget
+
+    def exchanges_used(self) -> int:
+        """Exchanges that carried information: to the fixed point for fixed-point methods, else all."""
+        return self.changed + 1 if self.fixed_point else self.exchange
+
+
+# ---------------------------------------------------------------------------- validation
+
+def check_message(cls: type[RobotMethod], msg: Any, robots: int, goals: int) -> Message:
+    """Validate a decoded message against a method's field schema; raises MessageError."""
+    if not isinstance(msg, dict):
+        raise MessageError("schema", "a method message is a map")
+    fields = dict(cls.fields)
+    if cls.fixed_point:
+        fields["changed"] = Field("int")
+    extra = set(msg) - set(fields)
+    if extra:
+        raise MessageError("schema", f"unknown field(s) {sorted(extra)} for {cls.name}")
+    bounds = {"M": goals, "N": robots, "K": goals}
+    for name, f in fields.items():
+        if name not in msg:
+            raise MessageError("schema", f"missing field {name!r} for {cls.name}")
+        v = msg[name]
+        if f.kind == "int":
+            if not isinstance(v, int | np.integer) or isinstance(v, bool):
+                raise MessageError("schema", f"{name} must be an integer")
+        elif f.kind == "float":
+            if not isinstance(v, float | int | np.floating) or isinstance(v, bool) or np.isnan(v):
+                raise MessageError("schema", f"{name} must be a number")
+        else:
+            if not isinstance(v, np.ndarray) or v.dtype != np.dtype(f.kind) or v.ndim != len(f.shape):
+                raise MessageError("shape", f"{name} must be a {len(f.shape)}-D {f.kind} tensor")
+            for size, want in zip(v.shape, f.shape, strict=True):
+                if isinstance(want, int):
+                    if size != want:
+                        raise MessageError("shape", f"{name} has size {size}, expected {want}")
+                elif want in bounds and size > bounds[want]:
+                    raise MessageError("shape", f"{name} has size {size} > {want} = {bounds[want]}")
+            if v.dtype.kind == "f" and np.isnan(v).any():
+                raise MessageError("not_finite", f"{name} has NaN")
+    return msg
+
+
+# ---------------------------------------------------------------------------- the synchronous reference
+
+def component_hops(adjacency: np.ndarray) -> np.ndarray:
+    """Per robot, the diameter of its connected component (hops), int [N]. adjacency [N, N] bool."""
+    n = adjacency.shape[0]
+    ecc = np.zeros(n, dtype=np.int64)
+    comp = np.full(n, -1, dtype=np.int64)
+    for s in range(n):
+        dist = np.full(n, -1, dtype=np.int64)
+        dist[s] = 0
+        todo = deque([s])
+        while todo:
+            a = todo.popleft()
+            for b in np.flatnonzero(adjacency[a]):
+                if dist[b] < 0:
+                    dist[b] = dist[a] + 1
+                    todo.append(b)
+        ecc[s] = dist.max()
+        if comp[s] < 0:
+            comp[dist >= 0] = s
+    hops = np.zeros(n, dtype=np.int64)
+    for c in np.unique(comp):
+        hops[comp == c] = ecc[comp == c].max()
+    return hops
+
+
+def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray | None = None,
+             msg_bytes: int | None = None) -> list[RobotContext]:
+    """The RobotContext of every robot of one instance (adjacency [N, N] with its diagonal)."""
+    n = adjacency.shape[0]
+    hops = component_hops(adjacency)
+    return [RobotContext(i, n, goals, tuple(int(k) for k in np.flatnonzero(adjacency[i]) if k != i), int(hops[i]),
+                         rounds, None if start is None else np.asarray(start, dtype=np.int64), msg_bytes)
+            for i in range(n)]
+
+
+def run_exchanges(robots: Sequence[RobotMethod], max_exchanges: int | None = None) -> int:
+    """Run robots of one instance synchronously until all are done; returns the exchanges run.
+
+    A robot that is done stands by its last message (its neighbours keep receiving it)."""
+    last: dict[int, Message] = {}
+    ran = 0
+    while not all(r.done() for r in robots) and (max_exchanges is None or ran < max_exchanges):
+        out = {}
+        for r in robots:
+            if not r.done():
+                out[r.ctx.robot] = last[r.ctx.robot] = r.outgoing()
+        for r in robots:
+            if not r.done():
+                r.step({k: last[k] for k in r.ctx.neighbours if k in last})
+        ran += 1
+    return ran
+
+
+class ResolutionRobot(RobotMethod):
+    """The shared greedy conflict resolution (fleet.resolve) as exchanges of claims (goal, cost)."""
+
+    name = "resolve"
+    fields = {"goal": Field("int"), "cost": Field("float")}
+    fixed_point = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, choice: int):
+        super().__init__(ctx, costs)
+        self.resolver = RobotResolver(ctx.robot, self.costs, choice)
+
+    def message(self) -> Message:
+        goal, cost = self.resolver.claim()
+        return {"goal": goal, "cost": cost}
+
+    def check(self, msg: Message) -> None:
+        goal, cost = int(msg["goal"]), float(msg["cost"])
+        if not -1 <= goal < self.ctx.goals or (goal < 0) != bool(np.isinf(cost)) or cost < 0:
+            raise MessageError("range", "a claim is a goal of this set at a finite cost >= 0, or -1 at inf")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        return self.resolver.step({k: (int(m["goal"]), float(m["cost"])) for k, m in received.items()})
+
+    def decision(self) -> int:
+        return self.resolver.choice
+
+
+@dataclasses.dataclass
+class RobotsResult:
+    """What `run_robots` returns, per instance (the batched `AssignResult` has the same fields)."""
+
+    assignment: np.ndarray  # int [B, N] after the resolution (the method's choice without it)
+    choice: np.ndarray  # int [B, N]: the method's own decision before resolution
+    method_exchanges: np.ndarray  # int [B]: exchanges of the method (to its fixed point where it has one)
+    resolution_rounds: np.ndarray  # int [B]
+    scores: np.ndarray | None = None  # float [B, N, M] where the method has them (dgnn)
+
+    @property
+    def exchanges(self) -> np.ndarray:
+        return self.method_exchanges + self.resolution_rounds
+
+
+def effective_rounds(cls: type[RobotMethod], rounds: int, exchanges_max: int | None) -> int:
+    """The method's rounds once a cap on the exchanges in all is applied."""
+    if exchanges_max is None:
+        return rounds
+    return max(0, min(rounds, exchanges_max // cls.exchanges_per_round))
+
+
+def resolution_budget(robots: int, method_exchanges: int, exchanges_max: int | None) -> int:
+    """Resolution rounds left: N by default, what the cap leaves after the method otherwise."""
+    return robots if exchanges_max is None else max(0, exchanges_max - method_exchanges)
+
+
+def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray, rounds: int, *,
+               start: np.ndarray | None = None, resolve: bool = True, exchanges_max: int | None = None,
+               msg_bytes: int | None = None, **options) -> RobotsResult:
+    """Every robot of every instance run apart, one RobotMethod each, synchronously on the adjacency.
+
+    costs [B, N, M], adjacency [B, N, N]; start [B, N] is the shared random start (LH, D-CAPT)."""
+    b, n, m = costs.shape
+    rounds = effective_rounds(cls, rounds, exchanges_max)
+    assignment = np.full((b, n), -1, dtype=np.int64)
+    choice = np.full((b, n), -1, dtype=np.int64)
+    method_ex = np.zeros(b, dtype=np.int64)
+    res_rounds = np.zeros(b, dtype=np.int64)
+    scores = None
+    for bi in range(b):
+        ctxs = contexts(adjacency[bi], m, rounds, None if start is None else start[bi], msg_bytes)
+        robots = [cls(ctx, costs[bi, i], **options) for i, ctx in enumerate(ctxs)]
+        run_exchanges(robots)
+        choice[bi] = [r.decision() for r in robots]
+        method_ex[bi] = max(r.exchanges_used() for r in robots)
+        if hasattr(robots[0], "scores"):
+            if scores is None:
+                scores = np.zeros((b, n, m))
+            scores[bi] = [r.scores() for r in robots]
+        if not resolve:
+            assignment[bi] = choice[bi]
+            continue
+        budget = resolution_budget(n, int(method_ex[bi]), exchanges_max)
+        res = [ResolutionRobot(dataclasses.replace(ctx, rounds=budget), costs[bi, i], int(choice[bi, i]))
+               for i, ctx in enumerate(ctxs)]
+        run_exchanges(res)
+        assignment[bi] = [r.decision() for r in res]
+        res_rounds[bi] = max(r.exchanges_used() for r in res)
+    return RobotsResult(assignment, choice, method_ex, res_rounds, scores)
