@@ -38,10 +38,9 @@ def start(
 ) -> None:
     """Run this robot's agent: join every mission the ground station starts, until SIGTERM."""
     from agent import config as fleet_config
-    from agent.daemon import serve
+    from agent.daemon import plan_from_config, serve
     from agent.static_link import make_autopilot
     from agent.transport import zenoh_config
-    from fleet.robot import Weights
 
     level = getattr(logging, log_level.upper(), None)
     if not isinstance(level, int):
@@ -50,10 +49,10 @@ def start(
     rid = _robot_id(cfg, robot_id)
     logging.basicConfig(level=level, stream=sys.stderr,
                         format=f"%(asctime)s {rid} %(levelname)s %(message)s")
-    weights = Weights.load(cfg.model)
+    plan = plan_from_config(cfg)
     zc = zenoh_config(cfg, rid)
     autopilot = make_autopilot(cfg.robot(rid).autopilot, rid)
-    serve(cfg, rid, zc, autopilot, weights)
+    serve(cfg, rid, zc, autopilot, plan)
 
 
 @certs_app.command("init")

@@ -14,6 +14,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fleet.errors import FleetError
 from fleet.wire import ID_PATTERN
 
@@ -41,9 +43,22 @@ class RobotEntry:
 
 @dataclasses.dataclass(frozen=True)
 class Neighbours:
+    """The fleet's link rule; calling it answers whether robots a and b (at pa, pb) hear each other
+    (fleet.mission.Link), as fleet.instances.disk_graph does for mode range."""
+
     mode: str = "all"  # all: everyone reachable; range: disk graph; list: explicit links
     range: float = math.inf
     links: dict[str, frozenset[str]] = dataclasses.field(default_factory=dict)
+
+    def __call__(self, a: str, b: str, pa, pb) -> bool:
+        if self.mode == "all":
+            return True
+        if self.mode == "list":
+            return b in self.links.get(a, ())
+        if pa is None or pb is None:
+            return False
+        d = np.asarray(pa, dtype=np.float64) - np.asarray(pb, dtype=np.float64)
+        return bool(np.linalg.norm(d) <= self.range)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +68,10 @@ class FleetConfig:
     neighbours: Neighbours
     ground_station: str = "ground-station"
     ground_station_listen: tuple[str, ...] = ()
-    rounds: int | None = None  # L; None = the model's
+    rounds: int | None = None  # L; None = the model's (dgnn) or DEFAULT_ROUNDS
+    method: str = "dgnn"  # the assignment method the agents run (fleet.methods.ROBOT_REGISTRY)
+    exchanges_max: int | None = None  # cap on a mission's message exchanges, method and resolution together
+    msg_bytes: int | None = None  # cap on one robot's message in one exchange (None: unlimited)
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     state_period: float = 0.25  # s between state messages
@@ -119,7 +137,8 @@ def _path(base: Path, value: Any, key: str) -> Path | None:
     return p if p.is_absolute() else base / p
 
 
-KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "round_timeout", "barrier_timeout",
+KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
+              "round_timeout", "barrier_timeout",
               "state_period", "model", "zenoh", "certs", "geofence", "schema"}
 
 
@@ -183,6 +202,19 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     rounds = data.get("rounds")
     if rounds is not None and (isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1):
         raise ConfigError(f"{where}: rounds must be a positive integer (or left out: the model's L)")
+    method = data.get("method", "dgnn")
+    from fleet.methods import ROBOT_REGISTRY
+
+    if method not in ROBOT_REGISTRY:
+        raise ConfigError(f"{where}: method {method!r} is not one the fleet runs; choose one of "
+                          + ", ".join(ROBOT_REGISTRY))
+    caps = {}
+    for key in ("exchanges_max", "msg_bytes"):
+        v = data.get(key)
+        low = 0 if key == "exchanges_max" else 1
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < low):
+            raise ConfigError(f"{where}: {key} must be a positive integer (or left out: no cap)")
+        caps[key] = v
     fence = data.get("geofence")
     fmin = fmax = None
     if fence is not None:
@@ -196,6 +228,7 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     return FleetConfig(
         fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
         ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
+        method=method, exchanges_max=caps["exchanges_max"], msg_bytes=caps["msg_bytes"],
         round_timeout=_number(data, "round_timeout", 0.5, where),
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
         state_period=_number(data, "state_period", 0.25, where),

@@ -1,24 +1,27 @@
 """The agent daemon: one per drone. It takes part in every mission the ground station starts.
 
-One thread runs the missions, as plain sequential code:
+The mission itself is fleet.mission.MissionProtocol, a pure state machine: this file is the I/O
+around it. One thread (the agent thread) runs the missions:
 
-    goal set -> join (start barrier) -> L DGNN-GA rounds -> resolution rounds -> done -> autopilot
+    goal set -> protocol.start -> publish; wait until protocol.can_advance() or its deadline;
+    protocol.poll -> publish ... -> Decided -> autopilot
 
 and, while flying, conflicts left over (robots that could not hear each other) are settled on the
 state ticks with the robots that come into range (`_settle_in_flight`, the RobotResolver rule).
+The method is the fleet config's `method` (any of fleet.methods.ROBOT_REGISTRY).
 
-Each wait is bounded: the barrier by `barrier_timeout`, each round by `round_timeout` (a
-neighbour that did not speak is left out of that round, logged and counted; a neighbour whose
-liveliness token is gone is not waited for at all). A newer goal set aborts the running mission
-wherever it is (`Superseded`), and messages of missions that are not the current one are dropped.
-Every message is validated by fleet.wire first; an invalid one is dropped and counted by reason.
+A newer goal set aborts the running mission wherever it is (`Superseded`), and messages of
+missions that are not the current one are dropped (or kept briefly for a goal set not yet here).
+Every message is validated by fleet.wire first, then by the protocol against the method's message
+schema; an invalid one is dropped and counted by reason.
 
-Threads: the Zenoh callbacks decode what arrives and file mission messages under `_wake`'s lock,
-and wake the agent thread only when the predicate it waits for holds (a wake-up per message cost
-a quarter of a bare round's CPU on two cores). Goal sets, commands and query replies are queued
-for the agent thread. The agent thread never calls Zenoh while holding the lock.
+Threads: the Zenoh callbacks decode what arrives and hand mission messages to the protocol under
+`_wake`'s lock (filing only), and wake the agent thread only when the protocol can advance (a
+wake-up per message cost a quarter of a bare round's CPU on two cores). Goal sets, commands and
+query replies are queued for the agent thread. Callbacks never call Zenoh; the agent thread never
+calls Zenoh while holding the lock.
 
-No torch here: the model runs through fleet.robot in numpy.
+No torch here: DGNN-GA runs through fleet.robot in numpy.
 """
 
 from __future__ import annotations
@@ -34,10 +37,9 @@ import time
 import numpy as np
 
 from agent.config import FleetConfig
-from agent.mission import clique_settled, diameter, neighbour_graph, resolution_done, sq_distances
 from fleet import wire
+from fleet.mission import Decided, MissionProtocol, Note, Plan
 from fleet.resolve import RobotResolver
-from fleet.robot import RobotDGNN, RoundMessage, Weights
 
 log = logging.getLogger("fleet.agent")
 
@@ -74,40 +76,21 @@ class Counters:
                 "settled_in_flight": self.settled_in_flight}
 
 
-class Mission:
-    def __init__(self, goals: wire.GoalSet, expected: set[str], rounds: int):
-        self.goals = goals
-        self.id = goals.mission
-        self.arrived = time.time()
-        self.arrived_mono = time.monotonic()
-        self.expected = expected
-        self.joins: dict[str, wire.Join] = {}
-        self.rounds: dict[int, dict[str, wire.Round]] = {r: {} for r in range(rounds)}
-        self.claims: dict[int, dict[str, wire.Claim]] = {}  # filled under the lock
-        self.done: dict[str, wire.Done] = {}
-        self.participants: list[str] = []
-
-
 class Agent:
-    def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, weights: Weights):
+    def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, plan: Plan):
         self.cfg = cfg
         self.id = robot_id
         self.index = cfg.index(robot_id)
         self.fleet_ids = set(cfg.robot_ids)
         self.autopilot = autopilot
-        self.weights = weights
-        self.rounds = weights.config.rounds
-        if cfg.rounds is not None and cfg.rounds != self.rounds:
-            from fleet.errors import FleetError
-
-            raise FleetError(f"the fleet config asks for L = {cfg.rounds} rounds but the model has {self.rounds}")
+        self.plan = plan
         self.counters = Counters()
         self._inbox: collections.deque = collections.deque()
         self._wake = threading.Condition()
         self._stop = threading.Event()
         self.ready_robots: set[str] = set()  # robots with a ready token (fleet members only)
         self.alive_robots: set[str] = set()
-        self.mission: Mission | None = None
+        self.mission: MissionProtocol | None = None
         self._pending: wire.GoalSet | None = None
         self._last_order: tuple[float, str] = (-math.inf, "")  # newest goal set seen
         self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
@@ -126,7 +109,6 @@ class Agent:
         self._last_goals: wire.GoalSet | None = None  # goal set of the last mission we decided
         self._next_state = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
-        self._hear: frozenset[str] | None = None  # this mission's neighbours, once the barrier is past
         # The goal being flown: (mission id, goal set, its RobotResolver with what it lost), so that
         # conflicts left after the resolution rounds are settled when the robots meet on the way.
         self._flight: tuple[str, wire.GoalSet, RobotResolver] | None = None
@@ -155,8 +137,9 @@ class Agent:
         key = str(sample.key_expr)
         try:
             k = wire.parse_key(key)
-            m, hear = self.mission, self._hear
-            if (hear is not None and m is not None and k.mission == m.id and k.kind in ("round", "claim")
+            m = self.mission
+            hear = None if m is None else m.hear
+            if (hear is not None and k.mission == m.goals.mission and k.kind in ("round", "claim")
                     and k.robot not in hear):
                 # A participant we do not hear in this mission's graph: dropped before decoding.
                 with self._wake:
@@ -167,7 +150,7 @@ class Agent:
             with self._wake:
                 self.counters.reject(exc.reason, key, str(exc))
             return
-        if not isinstance(msg, wire.Join | wire.Round | wire.Claim | wire.Done):
+        if not isinstance(msg, wire.Join | wire.Exchange | wire.Done):
             with self._wake:
                 self.counters.reject("mismatch", key, "not a mission message")
             return
@@ -204,10 +187,15 @@ class Agent:
             return
         group = self.ready_robots if key.split("/")[-2] == "ready" else self.alive_robots
         with self._wake:
+            m = self.mission if group is self.ready_robots else None
             if sample.kind == zenoh.SampleKind.PUT:
                 group.add(robot)
+                if m is not None:
+                    m.joined(robot)
             else:
                 group.discard(robot)
+                if m is not None:
+                    m.left(robot)
                 if group is self.ready_robots and robot != self.id:
                     log.info("robot %s left (liveliness token gone)", robot)
             self._wake.notify()
@@ -316,8 +304,10 @@ class Agent:
             self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
             return
         m = self.mission
-        if m is not None and msg.mission == m.id:
-            self._file(m, key, msg)
+        if m is not None and msg.mission == m.goals.mission:
+            m.receive(msg, time.monotonic())
+            if isinstance(msg, wire.Done) and msg.robot in m.done:
+                self._record_assignment(msg, m.goals)
         elif isinstance(msg, wire.Done) and self._last_goals is not None and msg.mission == self._last_goals.mission:
             self._record_assignment(msg, self._last_goals)  # a decision that came after ours
         elif msg.mission in self._finished:
@@ -336,38 +326,6 @@ class Agent:
                     self._early_count -= len(msgs)
             self._early[msg.mission].append((key, msg))
             self._early_count += 1
-
-    def _file(self, m: Mission, key: str, msg) -> None:
-        if isinstance(msg, wire.Join):
-            m.joins.setdefault(msg.robot, msg)
-            if msg.round0 is None:
-                return
-            msg = msg.round0
-        if msg.robot not in m.participants and m.participants:
-            self.counters.dropped["not_participant"] += 1
-            return
-        if isinstance(msg, wire.Round):
-            if msg.round >= self.rounds:
-                self.counters.reject("range", key, f"round {msg.round} >= L = {self.rounds}")
-                return
-            try:
-                wire.check_round(msg, len(m.goals.ids), self.weights.config.features,
-                                 self.weights.config.edges_per_robot)
-            except wire.WireError as exc:
-                self.counters.reject(exc.reason, key, str(exc))
-                return
-            m.rounds[msg.round].setdefault(msg.robot, msg)
-        elif isinstance(msg, wire.Claim):
-            if msg.goal >= len(m.goals.ids):
-                self.counters.reject("range", key, f"goal {msg.goal} outside the goal set")
-                return
-            if msg.round >= len(self.fleet_ids):
-                self.counters.reject("range", key, f"resolution round {msg.round} >= N")
-                return
-            m.claims.setdefault(msg.round, {}).setdefault(msg.robot, msg)
-        elif isinstance(msg, wire.Done):
-            m.done.setdefault(msg.robot, msg)
-            self._record_assignment(msg, m.goals)
 
     def _check_early(self, now: float) -> None:
         """Missions others run whose goal set never reached us: tell them we sit out."""
@@ -422,7 +380,7 @@ class Agent:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
         if self.status == "goal_refused" and self.refusal:
             info["error"] = self.refusal[:256]
-        mission = self.mission.id if self.mission else self._last_order[1] or None
+        mission = self.mission.goals.mission if self.mission else self._last_order[1] or None
         cost = None  # our claim in flight: only for the goal of the mission the state names
         f = self._flight
         if f is not None and self.mission is None and self.status == "flying" and f[0] == mission:
@@ -539,139 +497,87 @@ class Agent:
     def _start_mission(self) -> None:
         with self._wake:
             goals, self._pending = self._pending, None
-            expected = (self.ready_robots & self.fleet_ids) | {self.id}
-            m = self.mission = Mission(goals, expected, self.rounds)
+            now = time.monotonic()
+            m = self.mission = MissionProtocol(self.id, goals, self.plan, self.ready_robots & self.fleet_ids, now,
+                                               time.time() - now)
             self.counters.missions += 1
-            for key, msg in self._early.pop(goals.mission, []):
-                self._early_count -= 1
-                self._file(m, key, msg)
+            early = self._early.pop(goals.mission, [])
+            self._early_count -= len(early)
             self._early_seen.pop(goals.mission, None)
         self.held_by = None  # a new goal set is an explicit instruction to fly again
         self._flight = None  # the old mission's claim ends with the new goal set
         try:
-            self._run(m)
+            self._run(m, early)
         except Superseded:
-            log.info("mission %s superseded by %s", m.id, self._pending.mission if self._pending else "?")
+            log.info("mission %s superseded by %s", goals.mission, self._pending.mission if self._pending else "?")
             raise
         finally:
             with self._wake:
-                self._hear = None
-                self._finished.append(m.id)
+                self._absorb(m)
+                self._finished.append(goals.mission)
                 if self.mission is m:
                     self.mission = None
 
-    def _run(self, m: Mission) -> None:
-        cfg, fleet = self.cfg, self.cfg.fleet
-        t0 = time.monotonic()
+    def _run(self, m: MissionProtocol, early: list) -> None:
         self.status = "joining"
         try:
             pos = self.autopilot.position_enu()
         except Exception as exc:
             log.error("no position from the autopilot: %s", exc)
             pos = None
-        if pos is None or not np.isfinite(np.asarray(pos, dtype=np.float64)).all():
-            log.warning("sitting out mission %s: no position", m.id)
-            self._publish(wire.join_key(fleet, m.id, self.id), wire.Join(fleet, m.id, self.id, None, True))
+        # Every agent is subscribed since it declared ready, so an agent still finishing an older
+        # mission keeps the messages of this one until it starts here (`early`).
+        with self._wake:
+            out = m.start(pos, time.monotonic())
+            for _key, msg in early:
+                m.receive(msg, time.monotonic())
+        self._emit(m, out)
+        if m.phase == "sat_out":
             self.status = "sat_out"
             return
-        pos = tuple(float(v) for v in np.asarray(pos, dtype=np.float64).reshape(-1)[:3])
-        # Round 0 needs nothing from the others: it travels in the join, so that the barrier and
-        # round 0 cost one exchange. Every agent is subscribed since it declared ready, so an
-        # agent still finishing an older mission keeps it until this mission starts there.
-        costs = sq_distances(pos, m.goals.positions)
-        robot = RobotDGNN(self.weights, costs)
-        out = robot.message()
-        join = wire.Join(fleet, m.id, self.id, pos, False,
-                         wire.Round(fleet, m.id, self.id, 0, out.goals, out.embedding, out.log_costs))
-        with self._wake:
-            m.joins[self.id] = join
-        self._publish(wire.join_key(fleet, m.id, self.id), join)
-
-        # Start barrier: everyone that was ready when the goals came has joined (or left, or sat out).
-        def barrier() -> bool:
-            return all(r in m.joins or r not in self.ready_robots for r in m.expected)
-
-        if not self._pump(t0 + cfg.barrier_timeout, barrier):
-            missing = sorted(r for r in m.expected if r not in m.joins)
-            log.warning("mission %s: start barrier timed out without %s", m.id, ", ".join(missing))
-        with self._wake:
-            m.participants = sorted((r for r, j in m.joins.items() if not j.sit_out), key=self.cfg.index)
-            positions = {r: m.joins[r].position for r in m.participants}
-        graph = neighbour_graph(m.participants, positions, cfg.neighbours)
-        nbrs = sorted(graph[self.id], key=self.cfg.index)
-        self._hear = frozenset(nbrs)
-        t_barrier = time.monotonic()
-
-        # L rounds of DGNN-GA.
-        self.status = "computing"
-        round_ms, timeouts = [], 0
-        for r in range(self.rounds):
-            ts = time.monotonic()
-            if r > 0:
-                self._send_round(m, robot, r)
-            got = m.rounds[r]
-            self._pump(ts + cfg.round_timeout,
-                       lambda got=got: all(n in got or n not in self.ready_robots for n in nbrs))
-            missing = [n for n in nbrs if n not in got]
-            if missing:
-                timeouts += len(missing)
-                log.warning("mission %s round %d: went on without %s", m.id, r, ", ".join(missing))
-            robot.step([RoundMessage(got[n].goals, got[n].embedding, got[n].log_costs) for n in nbrs if n in got])
-            round_ms.append(round(1000 * (time.monotonic() - ts), 3))
-        choice = robot.choice()
-        scores = robot.scores()
-
-        # Conflict resolution with the neighbours (fleet.resolve's rule), stopping at the fixed point.
-        self.status = "resolving"
-        hops = diameter(graph)
-        resolver = RobotResolver(self.index, costs, choice)
-        last_change = -1
-        res_rounds = 0
-        for r in range(len(m.participants)):
-            ts = time.monotonic()
-            goal, cost = resolver.claim()
-            self._publish(wire.claim_key(fleet, m.id, r, self.id),
-                          wire.Claim(fleet, m.id, self.id, r, goal, cost, last_change))
+        while m.result is None:
+            deadline = m.deadline()
+            self._pump(math.inf if deadline is None else deadline, m.can_advance)
+            if m.phase in ("round", "resolve"):
+                self.status = "computing" if m.phase == "round" else "resolving"
             with self._wake:
-                got = m.claims.setdefault(r, {})
-            self._pump(ts + cfg.round_timeout,
-                       lambda got=got: all(n in got or n in m.done or n not in self.ready_robots for n in nbrs))
-            claims = {}
-            for n in nbrs:
-                if n in got:
-                    claims[self.cfg.index(n)] = (got[n].goal, got[n].cost)
-                    last_change = max(last_change, got[n].last_change)
-                elif n in m.done:  # finished before us: its decision is its claim from now on
-                    claims[self.cfg.index(n)] = (m.done[n].goal, m.done[n].cost)
-                else:
-                    timeouts += 1
-            settled = hops <= 1 and clique_settled(goal, claims)
-            if resolver.step(claims):
-                last_change = r
-            res_rounds = r + 1
-            if settled or resolution_done(r, hops, last_change):
-                break
-        self.counters.timeouts += timeouts
-        goal, cost = resolver.claim()
-        decided = time.time()
-        t_end = time.monotonic()
-        self.last_timings = {
-            "arrived": m.arrived, "decided": decided, "total_ms": round(1000 * (t_end - m.arrived_mono), 3),
-            "barrier_ms": round(1000 * (t_barrier - t0), 3), "rounds_ms": round_ms, "resolve_rounds": res_rounds,
-            "timeouts": timeouts, "neighbours": len(nbrs), "participants": len(m.participants)}
-        goal_id = m.goals.ids[goal] if goal >= 0 else None
-        done = wire.Done(fleet, m.id, self.id, goal, goal_id, cost, choice, pos, scores.astype(np.float32),
-                         tuple(m.participants), self.last_timings)
-        self._publish(wire.done_key(fleet, m.id, self.id), done)
+                out = m.poll(time.monotonic())
+            self._emit(m, out)
+
+    def _emit(self, m: MissionProtocol, out: list) -> None:
+        """Publish what the protocol produced, log its notes, act on its decision."""
+        for item in out:
+            if isinstance(item, Note):
+                (log.warning if item.level == "warning" else log.info)("%s", item.text)
+            elif isinstance(item, Decided):
+                self._decided(m, item.done)
+            else:
+                self._publish(wire.message_key(item), item)
+
+    def _absorb(self, m: MissionProtocol) -> None:
+        """The protocol's counters become the agent's (under the lock)."""
+        for reason, n in m.invalid.items():
+            self.counters.invalid[reason] += n
+        for reason, n in m.dropped.items():
+            self.counters.dropped[reason] += n
+        self.counters.timeouts += m.timeouts
+        m.invalid.clear()
+        m.dropped.clear()
+        m.timeouts = 0
+
+    def _decided(self, m: MissionProtocol, done: wire.Done) -> None:
+        t = self.last_timings = dict(done.timings)
         with self._wake:
-            m.done[self.id] = done
             self._last_goals = m.goals
             self._record_assignment(done, m.goals)
-        self.goal, self.goal_id = goal, goal_id
-        self._flight = (m.id, m.goals, resolver)
-        log.info("mission %s: goal %s (DGNN choice %s) after %d rounds and %d resolution rounds, %.1f ms",
-                 m.id, goal_id, m.goals.ids[choice], self.rounds, res_rounds, self.last_timings["total_ms"])
-        self._fly_or_hold(m.goals, goal)
+            self._absorb(m)
+        self.goal, self.goal_id = (done.goal, done.goal_id) if done.goal >= 0 else (None, None)
+        self._flight = (m.goals.mission, m.goals, m.resolution.resolver)
+        choice = m.goals.ids[done.choice] if done.choice >= 0 else "none"
+        log.info("mission %s: goal %s (%s choice %s) after %d exchanges (%d resolution rounds), %.1f ms",
+                 m.goals.mission, done.goal_id, m.plan.method, choice, done.exchanges, t["resolve_rounds"],
+                 t["total_ms"])
+        self._fly_or_hold(m.goals, done.goal)
 
     def _fly_or_hold(self, goals: wire.GoalSet, goal: int) -> None:
         """Fly to the goal decided, or hold where we are when no goal is left for this robot."""
@@ -683,11 +589,6 @@ class Agent:
             self.autopilot.hold()
         except Exception as exc:  # a refusing autopilot must not stop the agent
             log.error("autopilot refused hold: %s", exc)
-
-    def _send_round(self, m: Mission, robot: RobotDGNN, r: int) -> None:
-        out = robot.message()
-        self._publish(wire.round_key(self.cfg.fleet, m.id, r, self.id),
-                      wire.Round(self.cfg.fleet, m.id, self.id, r, out.goals, out.embedding, out.log_costs))
 
     # ------------------------------------------------------------------ main loop
 
@@ -739,9 +640,31 @@ class Agent:
                 self.session = None
 
 
-def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, weights: Weights) -> None:
+DEFAULT_ROUNDS = 5  # L of a method other than dgnn when the fleet config names none
+
+
+def plan_from_config(cfg: FleetConfig) -> Plan:
+    """How this fleet runs its missions: method, rounds, caps and timeouts from the config; the
+    DGNN-GA weights when the method uses them (loaded once, before the agent joins the fleet)."""
+    from fleet.errors import FleetError
+
+    options, rounds = {}, cfg.rounds
+    if cfg.method in ("dgnn", "dgnn-auction"):
+        from fleet.robot import Weights
+
+        weights = options["weights"] = Weights.load(cfg.model)
+        if cfg.method == "dgnn":
+            if rounds is not None and rounds != weights.config.rounds:
+                raise FleetError(f"the fleet config asks for L = {rounds} rounds but the model "
+                                 f"{cfg.model or 'shipped'} has {weights.config.rounds}")
+            rounds = weights.config.rounds
+    return Plan(tuple(cfg.robot_ids), cfg.method, DEFAULT_ROUNDS if rounds is None else rounds, cfg.neighbours,
+                cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes)
+
+
+def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan) -> None:
     """Run an agent until SIGTERM or SIGINT; the session is always closed on the way out."""
-    agent = Agent(cfg, robot_id, autopilot, weights)
+    agent = Agent(cfg, robot_id, autopilot, plan)
     previous = {s: signal.signal(s, agent.stop) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def start_vehicle() -> None:

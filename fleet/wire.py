@@ -20,7 +20,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: method exchanges of any method (Exchange), decisions name their method
 KEY_VERSION = "v1"
 ID_PATTERN = r"[A-Za-z0-9_-]{1,32}"
 MISSION_PATTERN = r"[A-Za-z0-9_-]{1,64}"
@@ -28,8 +28,11 @@ MAX_PAYLOAD = 1 << 20  # bytes: a goal set of a few thousand goals fits; anythin
 MAX_GOALS = 4096
 COMMANDS = ("land", "hold", "rtl")
 TENSOR_DTYPES = ("<f4", "<f8", "<i4")
+MAX_FIELDS = 16  # fields of one method message
+METHOD_PATTERN = r"[a-z][a-z0-9-]{0,31}"
 
 _ID = re.compile(ID_PATTERN)
+_METHOD = re.compile(METHOD_PATTERN)
 _MISSION = re.compile(MISSION_PATTERN)
 
 
@@ -106,6 +109,18 @@ def done_key(fleet: str, mission: str, robot: str) -> str:
     return f"{prefix(fleet)}/mission/{mission}/done/{robot}"
 
 
+def message_key(msg) -> str:
+    """The key a mission message (Join, Exchange, Done) is published on."""
+    if isinstance(msg, Join):
+        return join_key(msg.fleet, msg.mission, msg.robot)
+    if isinstance(msg, Exchange):
+        make = round_key if msg.phase == "round" else claim_key
+        return make(msg.fleet, msg.mission, msg.round, msg.robot)
+    if isinstance(msg, Done):
+        return done_key(msg.fleet, msg.mission, msg.robot)
+    raise TypeError(f"not a mission message: {type(msg).__name__}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Key:
     kind: str  # goals, command, state, join, round, claim, done
@@ -157,7 +172,7 @@ def pack_tensor(a: np.ndarray, dtype: str) -> dict:
     return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int) -> np.ndarray:
+def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int, allow_inf: bool = False) -> np.ndarray:
     # Written for speed: an agent decodes (N-1) x 3 of these per round.
     if type(obj) is not dict or len(obj) != 3:
         raise WireError("schema", f"{field} is not a tensor {{dtype, shape, data}}")
@@ -173,8 +188,8 @@ def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int)
     a = np.frombuffer(data, dtype=dt)
     if ndim != 1:
         a = a.reshape(shape)
-    if dt[1] == "f" and not np.isfinite(a).all():
-        raise WireError("not_finite", f"{field} has NaN or inf")
+    if dt[1] == "f" and not (np.isfinite(a).all() or (allow_inf and not np.isnan(a).any())):
+        raise WireError("not_finite", f"{field} has NaN" + ("" if allow_inf else " or inf"))
     return a
 
 
@@ -224,41 +239,32 @@ class State:
 class Join:
     """Start barrier of a mission: the robot has the goal set (or sits the mission out).
 
-    It may carry the robot's round-0 message, which needs nothing from the others: the barrier
-    and round 0 then cost one message instead of two."""
+    It may carry the robot's exchange-0 message when the method needs nothing of the mission's
+    graph for it (DGNN-GA): the barrier and exchange 0 then cost one message instead of two."""
 
     fleet: str
     mission: str
     robot: str
     position: tuple[float, float, float] | None
     sit_out: bool
-    round0: Round | None = None
+    round0: Exchange | None = None
 
 
 @dataclasses.dataclass(frozen=True)
-class Round:
-    """One DGNN-GA communication round of one robot: its H_edges for the goals it kept."""
+class Exchange:
+    """One exchange of one robot: a round of the mission's method (`phase` "round") or of the
+    conflict resolution ("resolve"). `fields` are the method's message (fleet.methods.per_robot:
+    each method lists its fields; scalars are ints or floats, tensors numpy arrays). `final`: the
+    sender has stopped this phase and stands by this message for every later exchange of it."""
 
     fleet: str
     mission: str
     robot: str
+    phase: str  # "round" or "resolve"
     round: int
-    goals: np.ndarray  # int32 [K]
-    embedding: np.ndarray  # float32 [K, F]
-    log_costs: np.ndarray  # float32 [K]
-
-
-@dataclasses.dataclass(frozen=True)
-class Claim:
-    """One conflict resolution round: the goal a robot claims and what it costs it."""
-
-    fleet: str
-    mission: str
-    robot: str
-    round: int
-    goal: int  # -1 = none
-    cost: float  # inf when goal is -1
-    last_change: int  # latest resolution round in which the sender knows that anyone changed (-1: none)
+    method: str
+    fields: dict
+    final: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,11 +277,13 @@ class Done:
     goal: int  # after conflict resolution, -1 = none
     goal_id: str | None
     cost: float  # inf when goal is -1
-    choice: int  # the DGNN-GA choice before resolution
+    choice: int  # the method's choice before resolution
     position: tuple[float, float, float]  # where the robot was when it computed its costs
-    scores: np.ndarray  # float32 [M]: s_ij of the decoder
+    scores: np.ndarray  # float32 [M]: s_ij of the decoder (dgnn); empty for other methods
     participants: tuple[str, ...]
     timings: dict  # arrived, decided (unix s), rounds_ms, resolve_rounds, timeouts, ...
+    method: str = "dgnn"
+    exchanges: int = 0  # message exchanges that carried information: the method's plus the resolution's
 
 
 def _base(kind: str, fleet: str) -> dict:
@@ -307,27 +315,39 @@ def encode(msg) -> bytes:
         d = _base("join", msg.fleet) | {"mission": msg.mission, "robot": msg.robot,
                                         "pos": _position(msg.position), "sit_out": bool(msg.sit_out)}
         if msg.round0 is not None:
-            d |= _round_fields(msg.round0)
-    elif isinstance(msg, Round):
-        d = _base("round", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "round": int(msg.round)}
-        d |= _round_fields(msg)
-    elif isinstance(msg, Claim):
-        d = _base("claim", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "round": int(msg.round),
-                                         "goal": int(msg.goal), "cost": float(msg.cost),
-                                         "last_change": int(msg.last_change)}
+            d["round0"] = _exchange_fields(msg.round0)
+    elif isinstance(msg, Exchange):
+        d = _base(_PHASE_KIND[msg.phase], msg.fleet) | {"mission": msg.mission, "robot": msg.robot,
+                                                        "round": int(msg.round)} | _exchange_fields(msg)
     elif isinstance(msg, Done):
         d = _base("done", msg.fleet) | {"mission": msg.mission, "robot": msg.robot, "goal": int(msg.goal),
                                         "goal_id": msg.goal_id, "cost": float(msg.cost), "choice": int(msg.choice),
                                         "pos": _position(msg.position), "scores": pack_tensor(msg.scores, "<f4"),
-                                        "participants": list(msg.participants), "timings": msg.timings}
+                                        "participants": list(msg.participants), "timings": msg.timings,
+                                        "method": msg.method, "exchanges": int(msg.exchanges)}
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     return _pack(d)
 
 
-def _round_fields(msg: Round) -> dict:
-    return {"goals": pack_tensor(msg.goals, "<i4"), "emb": pack_tensor(msg.embedding, "<f4"),
-            "lc": pack_tensor(msg.log_costs, "<f4")}
+_PHASE_KIND = {"round": "round", "resolve": "claim"}
+_KIND_PHASE = {v: k for k, v in _PHASE_KIND.items()}
+_DTYPE_NAME = {np.dtype("<f8"): "<f8", np.dtype("<f4"): "<f4", np.dtype("<i4"): "<i4"}
+
+
+def _exchange_fields(msg: Exchange) -> dict:
+    return {"method": msg.method, "final": bool(msg.final),
+            "fields": {name: _pack_value(name, v) for name, v in msg.fields.items()}}
+
+
+def _pack_value(name: str, v):
+    if isinstance(v, np.ndarray):
+        if v.dtype not in _DTYPE_NAME:
+            raise TypeError(f"field {name}: dtype {v.dtype} is not one of {TENSOR_DTYPES}")
+        return pack_tensor(v, _DTYPE_NAME[v.dtype])
+    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+        raise TypeError(f"field {name}: {type(v).__name__} is not an int, a float or a tensor")
+    return int(v) if isinstance(v, int | np.integer) else float(v)
 
 
 def encode_assignment(fleet: str, robot: str, mission: str | None, table: dict[str, dict]) -> bytes:
@@ -478,32 +498,41 @@ def _state(k: Key, d: dict) -> State:
 def _join(k: Key, d: dict) -> Join:
     sit_out = _field(d, "sit_out", bool)
     round0 = None
-    if "emb" in d:
+    if d.get("round0") is not None:
         if sit_out:
-            raise WireError("schema", "a robot that sits out sends no round 0")
-        round0 = _round(Key("round", k.fleet, k.robot, k.mission, 0), d)
+            raise WireError("schema", "a robot that sits out sends no exchange 0")
+        round0 = _exchange(Key("round", k.fleet, k.robot, k.mission, 0), _field(d, "round0", dict) | {"round": 0})
     return Join(k.fleet, k.mission, k.robot, _pos(d, "pos", optional=sit_out), sit_out, round0)
 
 
-def _round(k: Key, d: dict) -> Round:
-    goals = unpack_tensor(_field(d, "goals", dict), "goals", "<i4", 1)
-    emb = unpack_tensor(_field(d, "emb", dict), "emb", "<f4", 2)
-    lc = unpack_tensor(_field(d, "lc", dict), "lc", "<f4", 1)
-    n = goals.shape[0]
-    if n < 1 or emb.shape[0] != n or lc.shape[0] != n:
-        raise WireError("shape", f"goals {goals.shape}, emb {emb.shape}, lc {lc.shape} disagree")
-    values = goals.tolist()
-    if min(values) < 0 or max(values) >= MAX_GOALS or len(set(values)) != n:
-        raise WireError("range", "goal indices must be distinct and non-negative")
-    return Round(k.fleet, k.mission, k.robot, k.round, goals, emb, lc)
-
-
-def _claim(k: Key, d: dict) -> Claim:
-    goal = _int(d, "goal", -1, MAX_GOALS - 1)
-    cost = _finite(d, "cost", allow_inf=True)
-    if (goal < 0) != math.isinf(cost) or cost < 0:
-        raise WireError("range", "cost must be finite and >= 0 for a goal, inf for none")
-    return Claim(k.fleet, k.mission, k.robot, k.round, goal, cost, _int(d, "last_change", -1, 9999))
+def _exchange(k: Key, d: dict) -> Exchange:
+    """The generic part of a method message: its method, its fields (scalars and tensors, NaN
+    refused, inf allowed: "no bid" and "no goal" are infinite); the method checks the rest."""
+    method = _field(d, "method", str)
+    if not _METHOD.fullmatch(method):
+        raise WireError("schema", f"method name {method[:40]!r}")
+    fields = _field(d, "fields", dict)
+    if len(fields) > MAX_FIELDS:
+        raise WireError("schema", f"{len(fields)} fields, at most {MAX_FIELDS}")
+    out = {}
+    for name, v in fields.items():
+        if not isinstance(name, str) or not 0 < len(name) <= 16:
+            raise WireError("schema", "field names are short strings")
+        if isinstance(v, dict):
+            ndim = len(v.get("shape", ())) if isinstance(v.get("shape"), list) else -1
+            if not 1 <= ndim <= 2:
+                raise WireError("shape", f"{name} must be a 1-D or 2-D tensor")
+            out[name] = unpack_tensor(v, name, TENSOR_DTYPES, ndim, allow_inf=True)
+        elif isinstance(v, bool) or not isinstance(v, int | float):
+            raise WireError("schema", f"field {name!r} is a {type(v).__name__}, not a number or a tensor")
+        elif isinstance(v, float) and math.isnan(v):
+            raise WireError("not_finite", f"{name} is NaN")
+        elif isinstance(v, int) and not -(1 << 31) <= v < (1 << 31):
+            raise WireError("range", f"{name} = {v} is out of range")
+        else:
+            out[name] = v
+    return Exchange(k.fleet, k.mission, k.robot, _KIND_PHASE[k.kind], k.round, method, out,
+                    _field(d, "final", bool))
 
 
 def _done(k: Key, d: dict) -> Done:
@@ -515,13 +544,16 @@ def _done(k: Key, d: dict) -> Done:
     if not all(isinstance(p, str) and _ID.fullmatch(p) for p in participants):
         raise WireError("schema", "participants must be robot ids")
     scores = unpack_tensor(_field(d, "scores", dict), "scores", "<f4", 1)
+    method = _field(d, "method", str)
+    if not _METHOD.fullmatch(method):
+        raise WireError("schema", "method name")
     return Done(k.fleet, k.mission, k.robot, goal, _str_or_none(d, "goal_id"), cost,
                 _int(d, "choice", -1, MAX_GOALS - 1), _pos(d, "pos"), scores, tuple(participants),
-                _scalar_map(d.get("timings", {}), "timings"))
+                _scalar_map(d.get("timings", {}), "timings"), method, _int(d, "exchanges", 0, 1 << 20))
 
 
-_DECODERS = {"goals": _goals, "command": _command, "state": _state, "join": _join, "round": _round,
-             "claim": _claim, "done": _done}
+_DECODERS = {"goals": _goals, "command": _command, "state": _state, "join": _join, "round": _exchange,
+             "claim": _exchange, "done": _done}
 
 
 def decode_assignment(payload: bytes) -> dict:
@@ -545,14 +577,3 @@ def decode_assignment(payload: bytes) -> dict:
     if mission is not None and (not isinstance(mission, str) or not _MISSION.fullmatch(mission)):
         raise WireError("schema", "mission id")
     return {"robot": d.get("robot"), "mission": mission, "table": table}
-
-
-def check_round(msg: Round, goal_count: int, features: int, max_kept: int) -> None:
-    """What a round message must satisfy for this mission's model (beyond the schema)."""
-    k = msg.goals.shape[0]
-    if k > max_kept or k > goal_count:
-        raise WireError("shape", f"{k} kept goals, at most {min(max_kept, goal_count)}")
-    if msg.embedding.shape[1] != features:
-        raise WireError("shape", f"embedding width {msg.embedding.shape[1]}, the model has F = {features}")
-    if int(msg.goals.max()) >= goal_count:
-        raise WireError("range", f"goal index {int(msg.goals.max())} outside this goal set of {goal_count}")

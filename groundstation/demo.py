@@ -66,6 +66,7 @@ class DemoOptions:
     checkpoint: Path | None = None
     save_instance: Path | None = None
     workdir: Path | None = None
+    method: str = "dgnn"
 
     def check(self) -> None:
         """A user mistake is one clear line, before anything starts."""
@@ -73,6 +74,10 @@ class DemoOptions:
             raise FleetError(f"--robots must be in 2..{MAX_ROBOTS}, got {self.robots}")
         if self.rounds < 1:
             raise FleetError(f"--rounds must be at least 1, got {self.rounds}")
+        from fleet.methods import ROBOT_REGISTRY
+
+        if self.method not in ROBOT_REGISTRY:
+            raise FleetError(f"--method must be one the fleet runs ({', '.join(ROBOT_REGISTRY)}), got {self.method!r}")
         if self.autopilot not in AUTOPILOTS:
             raise FleetError(f"--autopilot must be px4 or ardupilot, got {self.autopilot!r}")
         for name, value in (("--speed", self.speed), ("--altitude", self.altitude),
@@ -156,7 +161,7 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, vehicles, mo
     return write_fleet_config(workdir, plan.robot_pos.tolist(), fleet="demo", model=model,
                               neighbours={"mode": "range", "range": plan.comm_range},
                               round_timeout=ROUND_TIMEOUT, barrier_timeout=BARRIER_TIMEOUT,
-                              geofence={"min": lo, "max": hi}, rounds=opts.rounds,
+                              geofence={"min": lo, "max": hi}, rounds=opts.rounds, method=opts.method,
                               autopilot=[autopilot_entry(v, opts, plan, origin) for v in vehicles])
 
 
@@ -179,9 +184,9 @@ def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:
 
 
 def agent_costs(positions: np.ndarray, goal_pos: np.ndarray) -> np.ndarray:
-    """The cost matrix the agents used: horizontal squared distances (agent.mission.sq_distances)
+    """The cost matrix the agents used: horizontal squared distances (fleet.mission.sq_distances)
     from the position each agent joined with. Altitude is flown, not priced."""
-    from agent.mission import sq_distances
+    from fleet.mission import sq_distances
 
     return np.stack([sq_distances(p, goal_pos) for p in positions])
 
@@ -192,8 +197,8 @@ def costs_match(costs: np.ndarray, reported: list[tuple[int, int, float]]) -> bo
 
 
 def adjacency_of(ids: list[str], positions: np.ndarray, neighbours) -> np.ndarray:
-    """The communication graph as the agents compute it (agent.mission.neighbour_graph), diagonal true."""
-    from agent.mission import neighbour_graph
+    """The communication graph as the agents compute it (fleet.mission.neighbour_graph), diagonal true."""
+    from fleet.mission import neighbour_graph
 
     graph = neighbour_graph(ids, dict(zip(ids, positions.tolist(), strict=True)), neighbours)
     index = {r: i for i, r in enumerate(ids)}
@@ -321,7 +326,8 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
     from groundstation.station import GroundStation
 
     opts.check()
-    model = resolve_model(opts.checkpoint, opts.rounds)
+    # The model's L is the mission's only for dgnn; dgnn-auction runs the model's own L first.
+    model = resolve_model(opts.checkpoint, opts.rounds) if opts.method == "dgnn" else opts.checkpoint
     if opts.save_instance is not None:
         try:
             opts.save_instance.parent.mkdir(parents=True, exist_ok=True)
@@ -335,10 +341,10 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
     ids = [f"r{i}" for i in range(n)]
     goal_ids = [f"g{j}" for j in range(n)]
     seconds: dict[str, float] = {}
-    out: dict = {"robots": n, "rounds": opts.rounds, "seed": seed, "autopilot": opts.autopilot,
-                 "speed_m_s": opts.speed, "altitude_m": opts.altitude, "arena_m": round(plan.side, 3),
-                 "comm_range": round(plan.comm_range, 4), "checkpoint": str(model), "robot_ids": ids,
-                 "goal_ids": goal_ids}
+    out: dict = {"robots": n, "method": opts.method, "rounds": opts.rounds, "seed": seed,
+                 "autopilot": opts.autopilot, "speed_m_s": opts.speed, "altitude_m": opts.altitude,
+                 "arena_m": round(plan.side, 3), "comm_range": round(plan.comm_range, 4),
+                 "checkpoint": None if model is None else str(model), "robot_ids": ids, "goal_ids": goal_ids}
     rows = [{"robot": r} for r in ids]
 
     workdir = opts.workdir or Path(tempfile.mkdtemp(prefix="fleet-demo-"))
@@ -545,7 +551,8 @@ def register(app: typer.Typer) -> None:
 
 def demo(
     robots: int = typer.Option(5, "--robots", "-n", help="drones (simulated vehicles and agents)"),
-    rounds: int = typer.Option(5, "--rounds", "-L", help="DGNN-GA communication rounds L (the model's)"),
+    rounds: int = typer.Option(5, "--rounds", "-L", help="the method's rounds L (dgnn: the model's)"),
+    method: str = typer.Option("dgnn", "--method", "-m", help="the assignment method the agents run"),
     seed: int | None = typer.Option(None, help="seed of the positions and goals (default: random, printed)"),
     comm_range: float | None = typer.Option(
         None, "--comm-range", help=f"radio range in m (default: the range of a graph with {DEFAULT_DENSITY:.0%} "
@@ -567,7 +574,7 @@ def demo(
     Check the result with `fleet assign --method dgnn --in FILE` on the --save-instance file.
     """
     opts = DemoOptions(robots, rounds, seed, comm_range, autopilot, speed, altitude, arena, checkpoint,
-                       save_instance, workdir)
+                       save_instance, workdir, method)
     opts.check()
     try:
         with _interrupts_stop_cleanly():

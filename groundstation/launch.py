@@ -62,7 +62,8 @@ def _loopback_zenoh(workdir: Path) -> Path:
 def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", ids: list[str] | None = None,
                        neighbours: dict | None = None, round_timeout: float = 0.5, barrier_timeout: float = 2.0,
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
-                       rounds: int | None = None,
+                       rounds: int | None = None, method: str | None = None, exchanges_max: int | None = None,
+                       msg_bytes: int | None = None,
                        zenoh: str | Path | None = None, geofence: dict | None = None,
                        robot_zenoh: dict[str, str | Path] | None = None,
                        autopilot: str | dict | list[str | dict] = "static") -> Path:
@@ -105,6 +106,9 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         data["certs"] = str(workdir / "certs")
     if rounds is not None:
         data["rounds"] = rounds  # the agents then refuse a model of another L
+    for key, value in (("method", method), ("exchanges_max", exchanges_max), ("msg_bytes", msg_bytes)):
+        if value is not None:
+            data[key] = value
     path = workdir / "fleet.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     if secure:

@@ -14,10 +14,10 @@ import time
 import numpy as np
 
 from agent.config import FleetConfig
-from agent.mission import sq_distances
 from agent.transport import zenoh_config
 from fleet import wire
 from fleet.errors import FleetError
+from fleet.mission import sq_distances
 
 
 def new_mission_id() -> str:

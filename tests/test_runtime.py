@@ -159,22 +159,24 @@ def test_malformed_and_foreign_messages_are_rejected_and_counted(tmp_path, model
             g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), fl.cfg.robot_ids)
             assert rep["decided"] == n
             fleet, m = fl.cfg.fleet, g.mission
-            good = wire.Round(fleet, m, "r1", 0, np.arange(3, dtype=np.int32),
-                              np.zeros((3, 32), np.float32), np.zeros(3, np.float32))
+            fields = {"goals": np.arange(3, dtype=np.int32), "emb": np.zeros((3, 32), np.float32),
+                      "lc": np.zeros(3, np.float32)}
+            good = wire.Exchange(fleet, m, "r1", "round", 0, "dgnn", fields)
             bad = {
                 wire.round_key(fleet, m, 0, "r1"): b"\x00 not msgpack",
                 wire.round_key(fleet, m, 1, "r1"): wire.encode(good)[:-5],
                 wire.round_key(fleet, m, 0, "intruder"): wire.encode(
-                    wire.Round(fleet, m, "intruder", 0, good.goals, good.embedding, good.log_costs)),
-                wire.claim_key(fleet, m, 0, "r1"): wire.encode(wire.Claim(fleet, m, "r2", 0, 1, 1.0, -1)),
+                    wire.Exchange(fleet, m, "intruder", "round", 0, "dgnn", fields)),
+                wire.claim_key(fleet, m, 0, "r1"): wire.encode(
+                    wire.Exchange(fleet, m, "r2", "resolve", 0, "resolve", {"goal": 1, "cost": 1.0})),
                 f"fleet/v9/{fleet}/mission/{m}/round/0/r1": wire.encode(good),
                 wire.goals_key(fleet): b"\xa5hello",
                 # A claim in flight with a negative cost: refused, never settles anything.
                 wire.flight_key(fleet, "r1"): msgpack.packb(msgpack.unpackb(wire.encode(wire.State(
                     fleet, "r1", 1.0, (0.0, 0.0, 0.0), "flying", m, 0, "g0", {}, 1.0))) | {"cost": -1.0}),
             }
-            bad[wire.round_key(fleet, "mx", 2, "r1")] = wire.encode(wire.Round(
-                fleet, "mx", "r1", 2, good.goals, np.full((3, 32), np.nan, np.float32), good.log_costs))
+            bad[wire.round_key(fleet, "mx", 2, "r1")] = wire.encode(wire.Exchange(
+                fleet, "mx", "r1", "round", 2, "dgnn", fields | {"emb": np.full((3, 32), np.nan, np.float32)}))
             for key, payload in bad.items():
                 gs.session.put(key, payload)
             time.sleep(0.5)

@@ -1,4 +1,4 @@
-"""The wire format (fleet.wire) and the agents' pure mission helpers (agent.mission): no network."""
+"""The wire format (fleet.wire) and the pure mission helpers (fleet.mission): no network."""
 
 from __future__ import annotations
 
@@ -9,18 +9,35 @@ import numpy as np
 import pytest
 
 from agent.config import Neighbours
-from agent.mission import clique_settled, diameter, neighbour_graph, resolution_done, sq_distances
 from fleet import wire
 from fleet.instances import disk_graph, generate
-from fleet.resolve import RobotResolver, resolve
+from fleet.methods.per_robot import ResolutionRobot, contexts, run_exchanges
+from fleet.mission import diameter, neighbour_graph, sq_distances
+from fleet.resolve import resolve
 
 F, K = 32, 10
 
 
 def round_msg(robot="r1", rnd=0, k=K, f=F, mission="m1"):
     rng = np.random.default_rng(0)
-    return wire.Round("demo", mission, robot, rnd, rng.permutation(20)[:k].astype(np.int32),
-                      rng.normal(size=(k, f)).astype(np.float32), rng.normal(size=k).astype(np.float32))
+    fields = {"goals": rng.permutation(20)[:k].astype(np.int32), "emb": rng.normal(size=(k, f)).astype(np.float32),
+              "lc": rng.normal(size=k).astype(np.float32)}
+    return wire.Exchange("demo", mission, robot, "round", rnd, "dgnn", fields)
+
+
+def claim_msg(rnd=0, goal=2, cost=1.0, changed=-1):
+    fields = {"goal": goal, "cost": cost, "changed": changed}
+    return wire.Exchange("demo", "m1", "r1", "resolve", rnd, "resolve", fields)
+
+
+def same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, wire.Exchange):
+        return all(same(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)
+    return a == b
 
 
 def messages():
@@ -36,11 +53,13 @@ def messages():
     yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False,
                                                        round_msg(rnd=0))
     yield wire.round_key("demo", "m1", 3, "r1"), round_msg(rnd=3)
-    yield wire.claim_key("demo", "m1", 2, "r1"), wire.Claim("demo", "m1", "r1", 2, 4, 12.5, 1)
-    yield wire.claim_key("demo", "m1", 0, "r1"), wire.Claim("demo", "m1", "r1", 0, -1, math.inf, -1)
+    yield wire.round_key("demo", "m1", 3, "r1"), wire.Exchange("demo", "m1", "r1", "round", 3, "cbaa", {
+        "bids": np.array([-np.inf, -2.5]), "winners": np.array([2, 0], np.int32), "changed": 1}, True)
+    yield wire.claim_key("demo", "m1", 2, "r1"), claim_msg(2, 4, 12.5, 1)
+    yield wire.claim_key("demo", "m1", 0, "r1"), claim_msg(0, -1, math.inf, -1)
     yield wire.done_key("demo", "m1", "r1"), wire.Done("demo", "m1", "r1", 1, "b", 3.0, 0, (0.0, 0.0, 0.0),
                                                        np.array([0.2, 0.7], np.float32), ("r1", "r2"),
-                                                       {"total_ms": 12.0, "rounds_ms": [1.0, 2.0]})
+                                                       {"total_ms": 12.0, "rounds_ms": [1.0, 2.0]}, "dhba", 7)
 
 
 @pytest.mark.parametrize("key,msg", list(messages()), ids=lambda v: v if isinstance(v, str) else "")
@@ -48,13 +67,8 @@ def test_every_message_round_trips(key, msg):
     back = wire.decode(key, wire.encode(msg))
     assert type(back) is type(msg)
     for field in msg.__dataclass_fields__:
-        a, b = getattr(msg, field), getattr(back, field)
-        if isinstance(a, np.ndarray):
-            assert a.dtype == b.dtype and np.array_equal(a, b)
-        elif isinstance(a, wire.Round):
-            assert np.array_equal(a.embedding, b.embedding) and np.array_equal(a.goals, b.goals)
-        else:
-            assert a == b, field
+        assert same(getattr(msg, field), getattr(back, field)), field
+    assert wire.message_key(msg) == key if isinstance(msg, wire.Join | wire.Exchange | wire.Done) else True
 
 
 def test_keys_are_versioned_and_scoped():
@@ -79,23 +93,29 @@ def bad_messages():
     good = msgpack.unpackb(wire.encode(msg))
     yield "not_msgpack", key, b"\xc1\xff garbage"
     yield "schema", key, msgpack.packb([1, 2, 3])
-    yield "version", *tamper(key, msg, v=2)
+    yield "version", *tamper(key, msg, v=wire.SCHEMA_VERSION - 1)  # an agent of the previous schema
     yield "mismatch", *tamper(key, msg, robot="r2")
     yield "mismatch", *tamper(key, msg, fleet="other")
     yield "mismatch", *tamper(key, msg, round=1)
     yield "mismatch", *tamper(key, msg, kind="claim")
-    nan = good["emb"] | {"data": np.full((K, F), np.nan, np.float32).tobytes()}
-    yield "not_finite", *tamper(key, msg, emb=nan)
-    yield "shape", *tamper(key, msg, emb=good["emb"] | {"shape": [K, F + 1]})
-    yield "dtype", *tamper(key, msg, emb=good["emb"] | {"dtype": "<f8"})
-    yield "range", *tamper(key, msg, goals=wire.pack_tensor(np.full(K, 3, np.int32), "<i4"))
-    yield "schema", *tamper(key, msg, goals="nope")
+    emb = good["fields"]["emb"]
+    nan = emb | {"data": np.full((K, F), np.nan, np.float32).tobytes()}
+    yield "not_finite", *tamper(key, msg, fields=good["fields"] | {"emb": nan})
+    yield "shape", *tamper(key, msg, fields=good["fields"] | {"emb": emb | {"shape": [K, F + 1]}})
+    yield "dtype", *tamper(key, msg, fields=good["fields"] | {"emb": emb | {"dtype": "<f2"}})
+    yield "shape", *tamper(key, msg, fields=good["fields"] | {"emb": emb | {"shape": [1, K, F]}})
+    yield "schema", *tamper(key, msg, fields=good["fields"] | {"goals": "nope"})
+    yield "schema", *tamper(key, msg, fields={f"f{i}": 1 for i in range(wire.MAX_FIELDS + 1)})
+    yield "schema", *tamper(key, msg, method="DROP TABLE")
+    yield "range", *tamper(key, msg, fields={"x": 1 << 40})
+    yield "not_finite", *tamper(key, msg, fields={"x": math.nan})
+    yield "schema", *tamper(key, msg, final="yes")
     yield "bad_key", "fleet/v1/demo/mission/m*1/round/0/r1", wire.encode(msg)
     yield "foreign", "other/v1/demo/gs/goals", wire.encode(msg)
     ck = wire.claim_key("demo", "m1", 0, "r1")
-    claim = wire.Claim("demo", "m1", "r1", 0, 2, 1.0, -1)
-    yield "range", *tamper(ck, claim, cost=math.inf)
-    yield "not_finite", *tamper(ck, claim, cost=math.nan)
+    claim = claim_msg()
+    yield "not_finite", *tamper(ck, claim, fields={"goal": 2, "cost": math.nan, "changed": -1})
+    yield "mismatch", *tamper(ck, claim, kind="round")
     sk = wire.state_key("demo", "r1")
     state = wire.State("demo", "r1", 1.0, None, "flying", "m1", 2, "c", {}, 4.0)
     yield "range", *tamper(sk, state, cost=-1.0)
@@ -110,7 +130,7 @@ def bad_messages():
                             command="selfdestruct")
 
 
-@pytest.mark.parametrize("reason,key,payload", list(bad_messages()))
+@pytest.mark.parametrize("reason,key,payload", list(bad_messages()), ids=lambda v: v if len(str(v)) < 40 else "")
 def test_invalid_messages_are_rejected_with_their_reason(reason, key, payload):
     with pytest.raises(wire.WireError) as e:
         wire.decode(key, payload)
@@ -135,15 +155,6 @@ def test_random_bytes_only_ever_raise_wire_errors():
             pass
 
 
-def test_round_checked_against_the_mission_model():
-    msg = round_msg()
-    wire.check_round(msg, goal_count=20, features=F, max_kept=K)
-    for kwargs in ({"goal_count": 5}, {"features": F + 1}, {"max_kept": K - 1}):
-        args = {"goal_count": 20, "features": F, "max_kept": K} | kwargs
-        with pytest.raises(wire.WireError):
-            wire.check_round(msg, **args)
-
-
 def test_neighbour_graph_is_the_instances_disk_graph():
     inst, comm_range = generate(5, 8, density=(0.2, 0.8), seed=3)
     for b in range(5):
@@ -164,37 +175,12 @@ def test_diameter():
 
 
 def distributed_resolve(choice, costs, adjacency):
-    """What the agents do: per-robot resolvers, one-hop claims carrying the last known change,
-    each robot stopping on its own by resolution_done / clique_settled."""
-    n = costs.shape[0]
-    ids = [str(i) for i in range(n)]
-    graph = {ids[i]: {ids[k] for k in range(n) if k != i and adjacency[i, k]} for i in range(n)}
-    hops = diameter(graph)
-    robots = [RobotResolver(i, costs[i], choice[i]) for i in range(n)]
-    last = [-1] * n
-    active = set(range(n))
-    final = {}
-    for r in range(n):
-        if not active:
-            break
-        claims = {i: (robots[i].claim(), last[i]) for i in active}
-        claims.update({i: (final[i], None) for i in final})
-        stopping = set()
-        new_last = list(last)
-        for i in active:
-            seen = {k: claims[k][0] for k in range(n) if k != i and adjacency[i, k]}
-            heard = [claims[k][1] for k in seen if claims[k][1] is not None]
-            settled = hops <= 1 and clique_settled(robots[i].choice, seen)
-            new_last[i] = max([last[i], *heard])
-            if robots[i].step(seen):
-                new_last[i] = r
-            if settled or resolution_done(r, hops, new_last[i]):
-                stopping.add(i)
-        last = new_last
-        for i in stopping:
-            final[i] = robots[i].claim()
-        active -= stopping
-    return [r.choice for r in robots], r
+    """What the agents run (fleet.methods.per_robot.ResolutionRobot), each robot apart, each one
+    stopping on its own at the fixed point it can detect (or on a clique, at once)."""
+    n, m = costs.shape
+    robots = [ResolutionRobot(ctx, costs[i], int(choice[i])) for i, ctx in enumerate(contexts(adjacency, m, n))]
+    run_exchanges(robots)
+    return [r.decision() for r in robots], max(r.exchanges_used() for r in robots)
 
 
 @pytest.mark.parametrize("density", [0.1, 0.4, 1.0])
@@ -204,5 +190,6 @@ def test_early_stop_reaches_the_batched_fixed_point(density):
     start = rng.integers(0, 9, size=(40, 9))
     batched = resolve(start, inst.costs, inst.adjacency)
     for b in range(40):
-        got, _ = distributed_resolve(start[b], inst.costs[b], inst.adjacency[b])
+        got, rounds = distributed_resolve(start[b], inst.costs[b], inst.adjacency[b])
         assert got == batched.assignment[b].tolist()
+        assert rounds == batched.rounds[b]

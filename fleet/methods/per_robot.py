@@ -66,6 +66,9 @@ class RobotContext:
     rounds: int  # L: the method's round budget (one round = `exchanges_per_round` exchanges)
     start: np.ndarray | None = None  # shared random one-to-one start [N] (LH, D-CAPT): from the mission seed
     msg_bytes: int | None = None  # cap on one message (None: unlimited)
+    # The mission's communication graph [N, N] bool as the joins give it (topology, no costs): LH and
+    # D-CAPT read their neighbours' neighbour lists from it (who leads a group, which pairs can swap).
+    graph: np.ndarray | None = None
 
 
 def settled(exchange: int, hops: int, changed: int) -> bool:
@@ -86,6 +89,7 @@ class RobotMethod:
     fields: ClassVar[dict[str, Field]] = {}
     exchanges_per_round: ClassVar[int] = 1
     fixed_point: ClassVar[bool] = False  # deterministic, exchange-independent steps: may stop early
+    needs_start: ClassVar[bool] = False  # reads ctx.start, the shared random start (see `shared_start`)
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, **options):
         costs = np.asarray(costs, dtype=np.float64)
@@ -118,6 +122,11 @@ class RobotMethod:
     def check(self, msg: Message) -> None:
         """Semantic checks of a neighbour's message beyond the field schema (index ranges, ...)."""
 
+    def fixed_now(self, received: Mapping[int, Message]) -> bool:
+        """A fixed-point method may know from this exchange's messages alone that nothing changes
+        any more (the resolution on a clique): it then stops without the confirming exchanges."""
+        return False
+
     # -- what the runtime calls
 
     def outgoing(self) -> Message:
@@ -128,12 +137,13 @@ class RobotMethod:
 
     def step(self, received: Mapping[int, Message]) -> None:
         """Finish the current exchange with the neighbours' messages of it (own message excluded)."""
+        final = self.fixed_point and self.fixed_now(received)
         if self.fixed_point:
             for msg in received.values():
                 self.changed = max(self.changed, int(msg.get("changed", -1)))
         if self.update(received) and self.fixed_point:
             self.changed = self.exchange
-        if self.fixed_point and settled(self.exchange, self.ctx.hops, self.changed):
+        if final or (self.fixed_point and settled(self.exchange, self.ctx.hops, self.changed)):
             self._stopped = True
         self.exchange += 1
 
@@ -214,9 +224,20 @@ def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray |
     """The RobotContext of every robot of one instance (adjacency [N, N] with its diagonal)."""
     n = adjacency.shape[0]
     hops = component_hops(adjacency)
+    graph = np.asarray(adjacency, dtype=bool)
     return [RobotContext(i, n, goals, tuple(int(k) for k in np.flatnonzero(adjacency[i]) if k != i), int(hops[i]),
-                         rounds, None if start is None else np.asarray(start, dtype=np.int64), msg_bytes)
+                         rounds, None if start is None else np.asarray(start, dtype=np.int64), msg_bytes, graph)
             for i in range(n)]
+
+
+def shared_start(cls: type[RobotMethod], batch: int, robots: int, goals: int, seed: int) -> np.ndarray | None:
+    """The shared random start [B, N] a method needs (None if it needs none), as the batched
+    `Method.assign(..., seed=seed)` draws it: callers need not know which methods read it."""
+    if not cls.needs_start:
+        return None
+    from fleet.methods._common import initial_assignment
+
+    return initial_assignment(batch, robots, goals, np.random.default_rng(seed))
 
 
 def run_exchanges(robots: Sequence[RobotMethod], max_exchanges: int | None = None) -> int:
@@ -259,6 +280,12 @@ class ResolutionRobot(RobotMethod):
 
     def update(self, received: Mapping[int, Message]) -> bool:
         return self.resolver.step({k: (int(m["goal"]), float(m["cost"])) for k, m in received.items()})
+
+    def fixed_now(self, received: Mapping[int, Message]) -> bool:
+        # Every robot of a clique hears all the others: if their claims are distinct goals, nobody
+        # loses one and nobody changes, which is the fixed point `fleet.resolve.resolve` stops at.
+        goals = [self.resolver.choice] + [int(m["goal"]) for m in received.values()]
+        return self.ctx.hops <= 1 and min(goals) >= 0 and len(set(goals)) == len(goals)
 
     def decision(self) -> int:
         return self.resolver.choice

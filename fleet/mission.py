@@ -1,0 +1,423 @@
+"""One robot's side of one mission, as a pure state machine: messages and clock readings in,
+messages to publish and the decision out. No sockets, no threads, no clock of its own.
+
+    protocol = MissionProtocol(me, goals, plan, ready, now)
+    out = protocol.start(position, now)      # the join (with exchange 0 when the method allows)
+    protocol.receive(msg, now)               # every validated wire message of this mission
+    protocol.left(robot) / protocol.joined(robot)   # liveliness of the fleet's ready tokens
+    if protocol.can_advance(): out = protocol.poll(now)
+    out = protocol.poll(now)                 # also when `deadline()` has passed
+
+The phases: the start barrier (every robot that was ready when the goal set came has joined, sat
+out or left), the method's exchanges (any RobotMethod of fleet.methods.ROBOT_REGISTRY), the
+shared conflict resolution (fleet.methods.per_robot.ResolutionRobot), the decision. Each exchange
+waits for the neighbours' messages of that exchange, until a neighbour is known to have stopped
+(a `final` message or its decision stands for it), has left (its ready token is gone), or the
+round timeout passes; then it goes on without the missing ones, and says so. Late messages (of an
+exchange already finished) and duplicates are dropped and counted. The I/O layer (agent/daemon.py)
+publishes what `start` and `poll` return and flies the decision.
+
+Every agent computes the mission's communication graph from the same data (the joins), so all
+agree on who is whose neighbour without a central step; ids in fleet order index the robots, as
+the rows of the instance `fleet assign` would get (`MissionProtocol.instance`).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import inspect
+import zlib
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+
+import numpy as np
+
+from fleet import wire
+from fleet.methods import robot_method
+from fleet.methods.per_robot import (
+    MessageError,
+    ResolutionRobot,
+    RobotContext,
+    RobotMethod,
+    check_message,
+    component_hops,
+    effective_rounds,
+    resolution_budget,
+    shared_start,
+)
+
+Link = Callable[[str, str, tuple, tuple], bool]  # (robot a, robot b, position a, position b) -> they hear each other
+
+
+def sq_distances(position, goal_positions: np.ndarray) -> np.ndarray:
+    """The robot's costs: horizontal (ENU x, y) squared distance to every goal, the planar costs the
+    model was trained on. Altitude is flown, not priced: goals are at flight altitude and drones
+    stand on the ground, and a z term would add the same ~altitude² to every cost."""
+    p = np.asarray(position, dtype=np.float64).reshape(-1)
+    d = np.asarray(goal_positions, dtype=np.float64)[:, :2] - p[None, :2]
+    return (d ** 2).sum(-1)
+
+
+def neighbour_graph(participants: Iterable[str], positions: Mapping[str, object], link: Link) -> dict[str, set[str]]:
+    """Who hears whom among the participants, by the fleet's link rule on the joined positions."""
+    ids = list(participants)
+    graph: dict[str, set[str]] = {r: set() for r in ids}
+    for i, a in enumerate(ids):
+        for b in ids[i + 1:]:
+            if link(a, b, positions[a], positions[b]):
+                graph[a].add(b)
+                graph[b].add(a)
+    return graph
+
+
+def diameter(graph: Mapping[str, set[str]]) -> int:
+    """Largest hop distance between two robots that can reach each other (0 without links)."""
+    best = 0
+    for start in graph:
+        seen = {start: 0}
+        todo = deque([start])
+        while todo:
+            a = todo.popleft()
+            for b in graph[a]:
+                if b not in seen:
+                    seen[b] = seen[a] + 1
+                    todo.append(b)
+        best = max(best, max(seen.values()))
+    return best
+
+
+def mission_seed(mission: str) -> int:
+    """The seed every robot derives from the mission id for a method's shared random start
+    (LH, D-CAPT): `fleet assign --seed` with this value reproduces it."""
+    return zlib.crc32(mission.encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How the fleet runs its missions (from the fleet config): the same for every robot."""
+
+    fleet_ids: tuple[str, ...]  # the fleet's robots, in fleet order
+    method: str
+    rounds: int  # the method's round budget L
+    link: Link
+    barrier_timeout: float
+    round_timeout: float
+    options: Mapping = dataclasses.field(default_factory=dict)  # method options (the dgnn weights)
+    exchanges_max: int | None = None
+    msg_bytes: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Note:
+    """Something the I/O layer should log."""
+
+    level: str  # "info" or "warning"
+    text: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Decided:
+    done: wire.Done
+
+
+class MissionProtocol:
+    """One robot's side of one mission (see the module docstring)."""
+
+    def __init__(self, me: str, goals: wire.GoalSet, plan: Plan, ready: Iterable[str], now: float,
+                 wall_offset: float = 0.0):
+        """`now` is the caller's clock (monotonic); `wall_offset` turns it into unix time for the
+        decision's timings (`arrived`, `decided`), which the ground station compares across robots."""
+        self.me, self.goals, self.plan = me, goals, plan
+        self.wall_offset = wall_offset
+        self.fleet = goals.fleet
+        self.order = {r: i for i, r in enumerate(plan.fleet_ids)}
+        self.cls: type[RobotMethod] = robot_method(plan.method)
+        self.options = {k: v for k, v in plan.options.items() if k in inspect.signature(self.cls).parameters}
+        self.ready = set(ready) | {me}
+        self.expected = set(self.ready)
+        self.arrived = now
+        self.phase = "new"  # new, join, round, resolve, decided, sat_out
+        self.joins: dict[str, wire.Join] = {}
+        self.inbox: dict[str, dict[int, dict[str, wire.Exchange]]] = {"round": {}, "resolve": {}}
+        self.final: dict[str, dict[str, wire.Exchange]] = {"round": {}, "resolve": {}}
+        self.done: dict[str, wire.Done] = {}
+        self.invalid: collections.Counter = collections.Counter()
+        self.dropped: collections.Counter = collections.Counter()
+        self.timeouts = 0
+        self.participants: list[str] = []
+        self.neighbours: list[str] = []
+        self.hear: frozenset[str] | None = None  # neighbours, once the barrier is past
+        self.robot: RobotMethod | None = None
+        self.resolution: ResolutionRobot | None = None
+        self.position: tuple[float, float, float] | None = None
+        self.costs: np.ndarray | None = None
+        self.exchange = 0
+        self.phase_started = now
+        self._deadline: float | None = None
+        self.rounds_ms: list[float] = []
+        self.barrier_ms = 0.0
+        self.choice = -1
+        self.method_exchanges = 0
+        self.result: wire.Done | None = None
+
+    # ------------------------------------------------------------------ events in
+
+    def start(self, position, now: float) -> list:
+        """The robot's position (None: it has none, and sits the mission out) -> the join."""
+        self.phase_started = now
+        if position is None or not np.isfinite(np.asarray(position, dtype=np.float64)).all():
+            self.phase = "sat_out"
+            return [wire.Join(self.fleet, self.goals.mission, self.me, None, True),
+                    Note("warning", f"sitting out mission {self.goals.mission}: no position")]
+        self.position = tuple(float(v) for v in np.asarray(position, dtype=np.float64).reshape(-1)[:3])
+        self.costs = sq_distances(self.position, self.goals.positions)
+        round0 = None
+        if getattr(self.cls, "early_message", False):
+            # The method's exchange 0 needs nothing of the graph: it rides on the join.
+            self.robot = self._make_robot(self._context(provisional=True))
+            round0 = self._exchange("round", 0, self.robot.outgoing())
+        join = wire.Join(self.fleet, self.goals.mission, self.me, self.position, False, round0)
+        self.joins[self.me] = join
+        self.phase = "join"
+        self._deadline = now + self.plan.barrier_timeout
+        return [join]
+
+    def receive(self, msg, now: float) -> None:
+        """File one validated wire message of this mission (Join, Exchange or Done). Cheap: the
+        work happens in `poll`. Messages that do not fit are dropped and counted by reason."""
+        if msg.robot == self.me or msg.mission != self.goals.mission:
+            return
+        if msg.robot not in self.order:
+            self.invalid["unknown_sender"] += 1
+            return
+        if self.participants and msg.robot not in self.participants and not isinstance(msg, wire.Join):
+            self.dropped["not_participant"] += 1
+            return
+        if isinstance(msg, wire.Join):
+            if msg.robot in self.joins:
+                self.dropped["duplicate"] += 1
+                return
+            if msg.round0 is not None and not self._valid(msg.round0):
+                return  # an invalid part invalidates the whole join: its position is not used either
+            if self.phase not in ("new", "join"):
+                self.dropped["late"] += 1
+                return
+            self.joins[msg.robot] = msg
+            if msg.round0 is not None:
+                self.inbox["round"].setdefault(0, {})[msg.robot] = msg.round0
+        elif isinstance(msg, wire.Exchange):
+            if self.hear is not None and msg.robot not in self.hear:
+                self.dropped["not_neighbour"] += 1
+                return
+            if not self._valid(msg):
+                return
+            if self._past(msg.phase, msg.round):
+                self.dropped["late"] += 1
+                return
+            box = self.inbox[msg.phase].setdefault(msg.round, {})
+            if msg.robot in box:
+                self.dropped["duplicate"] += 1
+                return
+            box[msg.robot] = msg
+            if msg.final:
+                self.final[msg.phase].setdefault(msg.robot, msg)
+        elif isinstance(msg, wire.Done):
+            if msg.goal >= len(self.goals.ids):
+                self.invalid["range"] += 1
+                return
+            self.done.setdefault(msg.robot, msg)
+
+    def left(self, robot: str) -> None:
+        """A robot's ready token is gone: it is not waited for any more."""
+        self.ready.discard(robot)
+
+    def joined(self, robot: str) -> None:
+        self.ready.add(robot)
+
+    def deadline(self) -> float | None:
+        return self._deadline if self.phase in ("join", "round", "resolve") else None
+
+    def can_advance(self) -> bool:
+        """Whether `poll` would make progress now (what the I/O layer waits for, under its lock)."""
+        if self.phase == "join":
+            return all(r in self.joins or r not in self.ready for r in self.expected)
+        if self.phase in ("round", "resolve"):
+            return all(self._heard(self.phase, n) is not None or self._gone(n) for n in self.neighbours)
+        return False
+
+    def poll(self, now: float) -> list:
+        """Advance as far as the messages received (and the clock) allow; returns what to publish
+        (wire messages), Notes, and at the end one Decided."""
+        out: list = []
+        while self.phase in ("join", "round", "resolve"):
+            ready = self.can_advance()
+            if not ready and (self._deadline is None or now < self._deadline):
+                break
+            if self.phase == "join":
+                self._after_barrier(now, ready, out)
+            else:
+                self._finish_exchange(now, out)
+        return out
+
+    # ------------------------------------------------------------------ phases
+
+    def _after_barrier(self, now: float, complete: bool, out: list) -> None:
+        if not complete:
+            missing = sorted(r for r in self.expected if r not in self.joins)
+            out.append(Note("warning", f"mission {self.goals.mission}: start barrier timed out without "
+                                       + ", ".join(missing)))
+        self.participants = sorted((r for r, j in self.joins.items() if not j.sit_out), key=self.order.__getitem__)
+        positions = {r: self.joins[r].position for r in self.participants}
+        self.graph = neighbour_graph(self.participants, positions, self.plan.link)
+        self.neighbours = sorted(self.graph[self.me], key=self.order.__getitem__)
+        self.hear = frozenset(self.neighbours)
+        self.index = {r: i for i, r in enumerate(self.participants)}
+        self.barrier_ms = 1000 * (now - self.phase_started)
+        ctx = self._context()
+        sent = self.robot is not None  # exchange 0 went out with the join
+        if sent:
+            self.robot.ctx = ctx  # the provisional context of exchange 0 becomes the mission's
+        else:
+            self.robot = self._make_robot(ctx)
+            self._recheck("round")
+        self._start_phase("round", now, out, first_sent=sent)
+
+    def _start_phase(self, phase: str, now: float, out: list, first_sent: bool = False) -> None:
+        self.phase, self.exchange, self.phase_started = phase, 0, now
+        robot = self.robot if phase == "round" else self.resolution
+        if robot.done():  # a budget of 0 exchanges
+            self._end_phase(now, out)
+            return
+        if not first_sent:
+            out.append(self._exchange(phase, 0, robot.outgoing()))
+        self._exchange_started = now
+        self._deadline = now + self.plan.round_timeout
+
+    def _finish_exchange(self, now: float, out: list) -> None:
+        phase, e = self.phase, self.exchange
+        robot = self.robot if phase == "round" else self.resolution
+        received, missing = {}, []
+        for n in self.neighbours:
+            msg = self._heard(phase, n)
+            if msg is not None:
+                received[self.index[n]] = msg
+            elif not self._gone(n):
+                missing.append(n)
+        if missing:
+            self.timeouts += len(missing)
+            out.append(Note("warning", f"mission {self.goals.mission} {phase} {e}: went on without "
+                                       + ", ".join(missing)))
+        robot.step(received)
+        if phase == "round":
+            self.rounds_ms.append(round(1000 * (now - self._exchange_started), 3))
+        if robot.done():
+            if robot.exchange < robot.budget:  # stopped at its fixed point: it stands by its message
+                out.append(self._exchange(phase, e + 1, robot.outgoing(), final=True))
+            self._end_phase(now, out)
+            return
+        self.exchange = e + 1
+        out.append(self._exchange(phase, e + 1, robot.outgoing()))
+        self._exchange_started = now
+        self._deadline = now + self.plan.round_timeout
+
+    def _end_phase(self, now: float, out: list) -> None:
+        if self.phase == "round":
+            self.choice = self.robot.decision()
+            self.method_exchanges = self.robot.exchanges_used()
+            budget = resolution_budget(len(self.participants), self.method_exchanges, self.plan.exchanges_max)
+            self.resolution = ResolutionRobot(dataclasses.replace(self._context(), rounds=budget), self.costs,
+                                              self.choice)
+            self._recheck("resolve")
+            self._start_phase("resolve", now, out)
+            return
+        self._decide(now, out)
+
+    def _decide(self, now: float, out: list) -> None:
+        self.phase = "decided"
+        self._deadline = None
+        goal, cost = self.resolution.resolver.claim()
+        scores = self.robot.scores() if hasattr(self.robot, "scores") else np.zeros(0)
+        res_rounds = self.resolution.exchanges_used()
+        timings = {"arrived": self.arrived + self.wall_offset, "decided": now + self.wall_offset,
+                   "total_ms": round(1000 * (now - self.arrived), 3), "barrier_ms": round(self.barrier_ms, 3),
+                   "rounds_ms": self.rounds_ms[:256], "resolve_rounds": res_rounds,
+                   "exchanges_sent": self.robot.exchange + self.resolution.exchange, "timeouts": self.timeouts,
+                   "neighbours": len(self.neighbours), "participants": len(self.participants)}
+        self.result = wire.Done(self.fleet, self.goals.mission, self.me, goal,
+                                self.goals.ids[goal] if goal >= 0 else None, cost, self.choice, self.position,
+                                np.asarray(scores, dtype=np.float32), tuple(self.participants), timings,
+                                self.plan.method, self.method_exchanges + res_rounds)
+        out.append(self.result)
+        out.append(Decided(self.result))
+
+    # ------------------------------------------------------------------ helpers
+
+    def _context(self, provisional: bool = False) -> RobotContext:
+        m = len(self.goals.ids)
+        rounds = effective_rounds(self.cls, self.plan.rounds, self.plan.exchanges_max)
+        if provisional:
+            return RobotContext(0, len(self.expected), m, (), 0, rounds, None, self.plan.msg_bytes)
+        n = len(self.participants)
+        adjacency = np.eye(n, dtype=bool)
+        for r, nbrs in self.graph.items():
+            for k in nbrs:
+                adjacency[self.index[r], self.index[k]] = True
+        me = self.index[self.me]
+        start = shared_start(self.cls, 1, n, m, mission_seed(self.goals.mission))
+        return RobotContext(me, n, m, tuple(self.index[k] for k in self.neighbours), int(component_hops(adjacency)[me]),
+                            rounds, None if start is None else start[0], self.plan.msg_bytes, adjacency)
+
+    def _make_robot(self, ctx: RobotContext) -> RobotMethod:
+        return self.cls(ctx, self.costs, **self.options)
+
+    def _exchange(self, phase: str, rnd: int, fields: dict, final: bool = False) -> wire.Exchange:
+        method = self.plan.method if phase == "round" else ResolutionRobot.name
+        return wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
+
+    def _valid(self, msg: wire.Exchange) -> bool:
+        cls = self.cls if msg.phase == "round" else ResolutionRobot
+        want = self.plan.method if msg.phase == "round" else ResolutionRobot.name
+        robot = self.robot if msg.phase == "round" else self.resolution
+        try:
+            if msg.method != want:
+                raise MessageError("method", f"{msg.robot} runs {msg.method!r}, this fleet {want!r}")
+            check_message(cls, msg.fields, len(self.plan.fleet_ids), len(self.goals.ids))
+            if robot is not None:
+                robot.check(msg.fields)
+        except MessageError as exc:
+            self.invalid[exc.reason] += 1
+            return False
+        return True
+
+    def _past(self, phase: str, rnd: int) -> bool:
+        order = ("new", "join", "round", "resolve", "decided")
+        if self.phase not in order:
+            return True
+        if order.index(self.phase) > order.index(phase):
+            return True
+        return self.phase == phase and rnd < self.exchange
+
+    def _heard(self, phase: str, robot: str) -> dict | None:
+        """The message of `robot` that stands for the current exchange, if any."""
+        msg = self.inbox[phase].get(self.exchange, {}).get(robot)
+        if msg is None:
+            fin = self.final[phase].get(robot)
+            if fin is not None and fin.round <= self.exchange:
+                msg = fin
+        if msg is None and phase == "resolve" and robot in self.done:
+            d = self.done[robot]  # finished before us: its decision is its claim from now on
+            return {"goal": d.goal, "cost": d.cost}
+        if msg is None:
+            return None
+        return msg.fields
+
+    def _gone(self, robot: str) -> bool:
+        return robot not in self.ready
+
+    def _recheck(self, phase: str) -> None:
+        """Messages filed before this phase's robot existed get its semantic checks now."""
+        for box in self.inbox[phase].values():
+            for robot in [r for r, msg in box.items() if not self._valid(msg)]:
+                del box[robot]
+                self.final[phase].pop(robot, None)
