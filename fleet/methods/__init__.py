@@ -32,11 +32,13 @@ REGISTRY: dict[str, str] = {
     "dhba": "fleet.methods.dhba:DHBAMethod",
     "lh": "fleet.methods.lh:LocalHungarianMethod",
     "dcapt": "fleet.methods.dcapt:DCAPTMethod",
+    "auction": "fleet.methods.auction:AuctionMethod",
 }
 
 # name -> "module:Class" of the per-robot form (fleet.methods.per_robot.RobotMethod); none imports torch.
 ROBOT_REGISTRY: dict[str, str] = {
     "dgnn": "fleet.methods.dgnn_robot:DGNNRobot",
+    "auction": "fleet.methods.auction:AuctionRobot",
 }
 
 
