@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import inspect
 import zlib
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
@@ -43,6 +42,7 @@ from fleet.methods.per_robot import (
     check_message,
     component_hops,
     effective_rounds,
+    options_for,
     resolution_budget,
     shared_start,
 )
@@ -133,7 +133,7 @@ class MissionProtocol:
         self.fleet = goals.fleet
         self.order = {r: i for i, r in enumerate(plan.fleet_ids)}
         self.cls: type[RobotMethod] = robot_method(plan.method)
-        self.options = {k: v for k, v in plan.options.items() if k in inspect.signature(self.cls).parameters}
+        self.options = options_for(self.cls, plan.options)
         self.ready = set(ready) | {me}
         self.expected = set(self.ready)
         self.arrived = now
@@ -145,6 +145,7 @@ class MissionProtocol:
         self.invalid: collections.Counter = collections.Counter()
         self.dropped: collections.Counter = collections.Counter()
         self.timeouts = 0
+        self._missed: set[tuple[str, int, str]] = set()  # (phase, exchange, neighbour) gone on without
         self.participants: list[str] = []
         self.neighbours: list[str] = []
         self.hear: frozenset[str] | None = None  # neighbours, once the barrier is past
@@ -173,7 +174,7 @@ class MissionProtocol:
         self.position = tuple(float(v) for v in np.asarray(position, dtype=np.float64).reshape(-1)[:3])
         self.costs = sq_distances(self.position, self.goals.positions)
         round0 = None
-        if getattr(self.cls, "early_message", False):
+        if self.cls.early_message:
             # The method's exchange 0 needs nothing of the graph: it rides on the join.
             self.robot = self._make_robot(self._context(provisional=True))
             round0 = self._exchange("round", 0, self.robot.outgoing())
@@ -212,8 +213,10 @@ class MissionProtocol:
                 return
             if not self._valid(msg):
                 return
-            if self._past(msg.phase, msg.round):
+            if (msg.phase, msg.round, msg.robot) in self._missed:  # we went on without it: too late
                 self.dropped["late"] += 1
+                return
+            if self._past(msg.phase, msg.round):
                 return
             box = self.inbox[msg.phase].setdefault(msg.round, {})
             if msg.robot in box:
@@ -306,6 +309,7 @@ class MissionProtocol:
                 missing.append(n)
         if missing:
             self.timeouts += len(missing)
+            self._missed.update((phase, e, n) for n in missing)
             out.append(Note("warning", f"mission {self.goals.mission} {phase} {e}: went on without "
                                        + ", ".join(missing)))
         robot.step(received)
@@ -391,10 +395,9 @@ class MissionProtocol:
         return True
 
     def _past(self, phase: str, rnd: int) -> bool:
+        """An exchange this robot has finished (neighbours may still be at it: nothing to count)."""
         order = ("new", "join", "round", "resolve", "decided")
-        if self.phase not in order:
-            return True
-        if order.index(self.phase) > order.index(phase):
+        if self.phase not in order or order.index(self.phase) > order.index(phase):
             return True
         return self.phase == phase and rnd < self.exchange
 

@@ -15,6 +15,7 @@ class DGNNRobot(RobotMethod):
 
     name = "dgnn"
     fields = {"goals": Field("<i4", ("K",)), "emb": Field("<f4", ("K", "F")), "lc": Field("<f4", ("K",))}
+    early_message = True  # exchange 0 reads only the robot's own costs: it rides on the join
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, weights: Weights):
         super().__init__(ctx, costs)

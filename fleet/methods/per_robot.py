@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -89,6 +89,9 @@ class RobotMethod:
     fields: ClassVar[dict[str, Field]] = {}
     exchanges_per_round: ClassVar[int] = 1
     fixed_point: ClassVar[bool] = False  # deterministic, exchange-independent steps: may stop early
+    # Exchange 0's message reads nothing of the context but the costs and the budget: the agents
+    # send it with the join, before the mission's graph is known (one exchange of latency less).
+    early_message: ClassVar[bool] = False
     needs_start: ClassVar[bool] = False  # reads ctx.start, the shared random start (see `shared_start`)
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, **options):
@@ -240,20 +243,29 @@ def shared_start(cls: type[RobotMethod], batch: int, robots: int, goals: int, se
     return initial_assignment(batch, robots, goals, np.random.default_rng(seed))
 
 
-def run_exchanges(robots: Sequence[RobotMethod], max_exchanges: int | None = None) -> int:
+def options_for(cls: type[RobotMethod], options: Mapping) -> dict:
+    """The options a method's constructor takes, of those a fleet has (the dgnn weights, ...)."""
+    import inspect
+
+    return {k: v for k, v in options.items() if k in inspect.signature(cls).parameters}
+
+
+def run_exchanges(robots: Sequence[RobotMethod], max_exchanges: int | None = None,
+                  drop: Callable[[int, int, int], bool] | None = None) -> int:
     """Run robots of one instance synchronously until all are done; returns the exchanges run.
 
-    A robot that is done stands by its last message (its neighbours keep receiving it)."""
+    A robot that is done stands by its last message (its neighbours keep receiving it).
+    `drop(exchange, sender, receiver)` loses that message (a lost link, a robot gone)."""
     last: dict[int, Message] = {}
     ran = 0
     while not all(r.done() for r in robots) and (max_exchanges is None or ran < max_exchanges):
-        out = {}
         for r in robots:
             if not r.done():
-                out[r.ctx.robot] = last[r.ctx.robot] = r.outgoing()
+                last[r.ctx.robot] = r.outgoing()
         for r in robots:
             if not r.done():
-                r.step({k: last[k] for k in r.ctx.neighbours if k in last})
+                i = r.ctx.robot
+                r.step({k: last[k] for k in r.ctx.neighbours if k in last and not (drop and drop(ran, k, i))})
         ran += 1
     return ran
 
@@ -320,10 +332,12 @@ def resolution_budget(robots: int, method_exchanges: int, exchanges_max: int | N
 
 def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray, rounds: int, *,
                start: np.ndarray | None = None, resolve: bool = True, exchanges_max: int | None = None,
-               msg_bytes: int | None = None, **options) -> RobotsResult:
+               msg_bytes: int | None = None, drop: Callable[[str, int, int, int], bool] | None = None,
+               **options) -> RobotsResult:
     """Every robot of every instance run apart, one RobotMethod each, synchronously on the adjacency.
 
-    costs [B, N, M], adjacency [B, N, N]; start [B, N] is the shared random start (LH, D-CAPT)."""
+    costs [B, N, M], adjacency [B, N, N]; start [B, N] is the shared random start (LH, D-CAPT).
+    `drop(phase, exchange, sender, receiver)` loses messages ("round": the method, "resolve")."""
     b, n, m = costs.shape
     rounds = effective_rounds(cls, rounds, exchanges_max)
     assignment = np.full((b, n), -1, dtype=np.int64)
@@ -334,7 +348,7 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
     for bi in range(b):
         ctxs = contexts(adjacency[bi], m, rounds, None if start is None else start[bi], msg_bytes)
         robots = [cls(ctx, costs[bi, i], **options) for i, ctx in enumerate(ctxs)]
-        run_exchanges(robots)
+        run_exchanges(robots, drop=None if drop is None else lambda e, k, i: drop("round", e, k, i))
         choice[bi] = [r.decision() for r in robots]
         method_ex[bi] = max(r.exchanges_used() for r in robots)
         if hasattr(robots[0], "scores"):
@@ -344,10 +358,12 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
         if not resolve:
             assignment[bi] = choice[bi]
             continue
-        budget = resolution_budget(n, int(method_ex[bi]), exchanges_max)
-        res = [ResolutionRobot(dataclasses.replace(ctx, rounds=budget), costs[bi, i], int(choice[bi, i]))
-               for i, ctx in enumerate(ctxs)]
-        run_exchanges(res)
+        # Each robot's resolution budget from what it knows: its own count of the method's exchanges.
+        res = []
+        for i, (ctx, r) in enumerate(zip(ctxs, robots, strict=True)):
+            budget = resolution_budget(n, r.exchanges_used(), exchanges_max)
+            res.append(ResolutionRobot(dataclasses.replace(ctx, rounds=budget), costs[bi, i], int(choice[bi, i])))
+        run_exchanges(res, drop=None if drop is None else lambda e, k, i: drop("resolve", e, k, i))
         assignment[bi] = [r.decision() for r in res]
         res_rounds[bi] = max(r.exchanges_used() for r in res)
     return RobotsResult(assignment, choice, method_ex, res_rounds, scores)

@@ -1,0 +1,275 @@
+"""The mission protocol (fleet.mission.MissionProtocol) driven without Zenoh: a simulated network
+with a clock, every message through the real wire encoding, for every method the fleet runs.
+
+The reference is fleet.methods.per_robot.run_robots (every robot apart, synchronous), which tests
+in test_per_robot hold equal to the batched `fleet assign` code; here the protocol must equal it,
+also with lost, late, duplicated and reordered messages, and with robots that die mid-mission.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+
+import numpy as np
+import pytest
+
+from fleet import wire
+from fleet.instances import generate
+from fleet.methods import ROBOT_REGISTRY, robot_method
+from fleet.methods.per_robot import options_for, run_robots, shared_start
+from fleet.mission import Decided, MissionProtocol, Note, Plan, mission_seed
+from fleet.robot import Weights
+
+METHODS = list(ROBOT_REGISTRY)
+ROUNDS = {"auction": 60, "dgnn-auction": 40}  # budgets of methods that need more than L = 5 exchanges
+LATENCY = 0.001
+
+
+@pytest.fixture(scope="module")
+def weights():
+    return Weights.load()  # the shipped default model: what the fleet flies
+
+
+class Network:
+    """N protocols on one simulated network: every publication reaches every other robot (as on
+    Zenoh) after LATENCY, unless `lose(msg, receiver)`; `duplicate` delivers everything twice."""
+
+    def __init__(self, inst, b, method, weights, *, rounds=None, round_timeout=1.0, barrier_timeout=2.0,
+                 exchanges_max=None, lose=None, duplicate=False, shuffle_seed=None, dies=None, never_joins=(),
+                 mission="m1"):
+        n, m = inst.costs.shape[1:]
+        self.ids = [f"r{i}" for i in range(n)]
+        index = {r: i for i, r in enumerate(self.ids)}
+        adjacency = inst.adjacency[b]
+        self.goals = wire.GoalSet("t", mission, 1.0, tuple(f"g{j}" for j in range(m)),
+                                  np.c_[inst.goal_pos[b], np.full(m, 5.0)])
+        self.positions = {r: (*inst.robot_pos[b, i], 0.0) for i, r in enumerate(self.ids)}
+        self.plan = Plan(tuple(self.ids), method, rounds or ROUNDS.get(method, 5),
+                         lambda a, c, pa, pc: bool(adjacency[index[a], index[c]]), barrier_timeout, round_timeout,
+                         {"weights": weights}, exchanges_max)
+        self.now = 0.0
+        self.protocols = {r: MissionProtocol(r, self.goals, self.plan, self.ids, self.now) for r in self.ids}
+        self.queue: list = []
+        self.seq = itertools.count()
+        self.lose, self.duplicate = lose, duplicate
+        self.rng = None if shuffle_seed is None else np.random.default_rng(shuffle_seed)
+        self.dies = dies or {}  # robot -> (phase, exchange): it dies right after publishing that
+        self.dead: set[str] = set()
+        self.never_joins = set(never_joins)
+        self.notes: list[Note] = []
+        self.decided: dict[str, wire.Done] = {}
+
+    def publish(self, sender, msg):
+        if sender in self.dead:
+            return
+        payload = wire.encode(msg)
+        for r in self.ids:
+            if r == sender or r in self.dead or (self.lose and self.lose(msg, r)):
+                continue
+            copies = 2 if self.duplicate else 1
+            for _ in range(copies):
+                delay = LATENCY * (1 + (self.rng.random() if self.rng is not None else 0))
+                heapq.heappush(self.queue, (self.now + delay, next(self.seq), r, wire.message_key(msg), payload))
+        if isinstance(msg, wire.Exchange) and self.dies.get(sender) == (msg.phase, msg.round):
+            self.dead.add(sender)
+            for r in self.ids:  # its ready token goes, after its last messages (as a crash's lease ends)
+                if r != sender:
+                    heapq.heappush(self.queue, (self.now + 10 * LATENCY, next(self.seq), r, "left", sender))
+
+    def handle(self, robot, out):
+        for item in out:
+            if isinstance(item, Note):
+                self.notes.append(item)
+            elif isinstance(item, Decided):
+                self.decided[robot] = item.done
+            else:
+                self.publish(robot, item)
+
+    def run(self, limit=120.0):
+        for r, p in self.protocols.items():
+            if r not in self.never_joins:
+                self.handle(r, p.start(self.positions[r], self.now))
+        live = [r for r in self.ids if r not in self.never_joins]
+        while self.now < limit:
+            while self.queue and self.queue[0][0] <= self.now:
+                _, _, r, key, payload = heapq.heappop(self.queue)
+                if r in self.dead or r in self.never_joins:
+                    continue
+                if key == "left":
+                    self.protocols[r].left(payload)
+                else:
+                    self.protocols[r].receive(wire.decode(key, payload), self.now)
+            for r in live:
+                p = self.protocols[r]
+                if r not in self.dead and p.result is None:
+                    self.handle(r, p.poll(self.now))
+            if all(self.protocols[r].result is not None or r in self.dead for r in live) and not self.queue:
+                return self
+            deadlines = [p.deadline() for r, p in self.protocols.items() if r in live and r not in self.dead]
+            upcoming = [t for t in deadlines if t is not None] + ([self.queue[0][0]] if self.queue else [])
+            self.now = max(self.now, min(upcoming, default=self.now))
+        raise AssertionError("the mission did not end")
+
+    def assignment(self):
+        return np.array([self.decided[r].goal if r in self.decided else -2 for r in self.ids])
+
+
+def reference(inst, b, method, weights, rounds=None, drop=None, exchanges_max=None, keep=None):
+    """run_robots on instance b (optionally only the robots `keep`), with the mission's shared start."""
+    cls = robot_method(method)
+    costs, adjacency = inst.costs[b:b + 1], inst.adjacency[b:b + 1]
+    if keep is not None:
+        costs, adjacency = costs[:, keep], adjacency[:, keep][:, :, keep]
+    n, m = costs.shape[1:]
+    start = shared_start(cls, 1, n, m, mission_seed("m1"))
+    return run_robots(cls, costs, adjacency, rounds or ROUNDS.get(method, 5), start=start, drop=drop,
+                      exchanges_max=exchanges_max, **options_for(cls, {"weights": weights}))
+
+
+def instances(n=6, count=3, seed=21):
+    inst, _ = generate(count, n, density=(0.3, 0.9), seed=seed)
+    return inst
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_protocol_equals_the_robots_run_apart(method, weights):
+    inst = instances()
+    for b in range(inst.batch):
+        net = Network(inst, b, method, weights).run()
+        ref = reference(inst, b, method, weights)
+        assert net.assignment().tolist() == ref.assignment[0].tolist()
+        assert [net.decided[r].choice for r in net.ids] == ref.choice[0].tolist()
+        assert max(d.exchanges for d in net.decided.values()) == ref.exchanges[0]
+        assert not [n for n in net.notes if n.level == "warning"]  # nothing timed out
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_duplicated_and_reordered_messages_change_nothing(method, weights):
+    inst = instances(seed=22)
+    net = Network(inst, 0, method, weights, duplicate=True, shuffle_seed=3).run()
+    assert net.assignment().tolist() == reference(inst, 0, method, weights).assignment[0].tolist()
+    assert sum(p.dropped["duplicate"] for p in net.protocols.values()) > 0
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("late", [False, True])
+def test_a_lost_or_late_message_is_the_round_without_that_link(method, weights, late):
+    inst = instances(seed=23)
+    adjacency = inst.adjacency[0]
+    sender, receiver = map(int, np.argwhere(adjacency & ~np.eye(6, dtype=bool))[0])
+    phase, exchange = "round", 1
+    net = Network(inst, 0, method, weights, round_timeout=0.5)
+    delivered = net.publish
+
+    def publish(s, msg):  # the one message goes missing, or arrives after the receiver's deadline
+        hit = (isinstance(msg, wire.Exchange) and s == net.ids[sender] and (msg.phase, msg.round) == (phase, exchange))
+        net.lose = (lambda m, r: r == net.ids[receiver]) if hit else None
+        delivered(s, msg)
+        if hit and late:
+            heapq.heappush(net.queue, (net.now + 0.6, next(net.seq), net.ids[receiver], wire.message_key(msg),
+                                       wire.encode(msg)))
+        net.lose = None
+
+    net.publish = publish
+    net.run()
+    ref = reference(inst, 0, method, weights,
+                    drop=lambda ph, e, k, i: (ph, e, k, i) == (phase, exchange, sender, receiver))
+    p = net.protocols[net.ids[receiver]]
+    if p.robot.budget > exchange and not (robot_method(method).fixed_point and p.robot.exchanges_used() <= exchange):
+        assert p.timeouts == 1
+        assert any("went on without" in n.text for n in net.notes)
+        if late:
+            assert p.dropped["late"] == 1
+    assert net.assignment().tolist() == ref.assignment[0].tolist()
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("phase,exchange", [("round", 1), ("resolve", 0)])
+def test_a_robot_that_dies_mid_mission_is_left_out_from_then_on(method, weights, phase, exchange):
+    inst = instances(n=7, seed=24, count=2)
+    checked = 0
+    for b in range(inst.batch):
+        degree = inst.adjacency[b].sum(1)
+        victim = int(np.argmax(degree))  # the best-connected robot: its loss matters most
+        net = Network(inst, b, method, weights, dies={f"r{victim}": (phase, exchange)}).run()
+
+        def drop(ph, e, k, i, victim=victim):
+            return k == victim and (ph == "resolve" and (phase == "round" or e > exchange)
+                                    or ph == "round" and phase == "round" and e > exchange)
+
+        ref = reference(inst, b, method, weights, drop=drop)
+        others = [i for i in range(7) if i != victim]
+        got = net.assignment()
+        if f"r{victim}" in net.decided:  # it stopped before the exchange it was to die at
+            continue
+        assert got[others].tolist() == ref.assignment[0][others].tolist()
+        # Nobody waited for the round timeout: the ready token's loss is enough.
+        assert net.now < 1.0
+        checked += 1
+    assert checked
+
+
+def test_invalid_messages_are_dropped_counted_and_change_nothing(weights):
+    inst = instances(seed=25)
+    net = Network(inst, 0, "dgnn", weights)
+    real = net.publish
+
+    def publish(s, msg):  # before each real exchange, a forged one under the same sender
+        if isinstance(msg, wire.Exchange) and msg.phase == "round" and s == "r1":
+            bad = [wire.Exchange(msg.fleet, msg.mission, s, "round", msg.round, "dhba", msg.fields),
+                   wire.Exchange(msg.fleet, msg.mission, s, "round", msg.round, "dgnn",
+                                 msg.fields | {"emb": msg.fields["emb"][:, :5]}),
+                   wire.Exchange(msg.fleet, msg.mission, s, "round", msg.round, "dgnn",
+                                 msg.fields | {"goals": msg.fields["goals"] + 1000})]
+            for forged in bad:
+                real(s, forged)
+        real(s, msg)
+
+    net.publish = publish
+    net.run()
+    assert net.assignment().tolist() == reference(inst, 0, "dgnn", weights).assignment[0].tolist()
+    hearers = [p for p in net.protocols.values() if p.me != "r1" and "r1" in p.hear]
+    assert hearers
+    for p in hearers:
+        assert p.invalid["method"] >= 1 and p.invalid["shape"] >= 1 and p.invalid["range"] >= 1, p.invalid
+
+
+def test_a_join_with_an_invalid_exchange_0_is_not_used_at_all(weights):
+    inst = instances(seed=26)
+    net = Network(inst, 0, "dgnn", weights, barrier_timeout=0.5)
+    real = net.publish
+
+    def publish(s, msg):
+        if isinstance(msg, wire.Join) and s == "r2":
+            r0 = msg.round0
+            broken = wire.Exchange(r0.fleet, r0.mission, s, "round", 0, "dgnn", r0.fields | {"lc": r0.fields["lc"][:1]})
+            msg = wire.Join(msg.fleet, msg.mission, s, msg.position, False, broken)
+        real(s, msg)
+
+    net.publish = publish
+    net.run()
+    for r, p in net.protocols.items():
+        if r != "r2":
+            assert "r2" not in p.participants  # its position was not used either
+    keep = [0, 1, 3, 4, 5]
+    ref = reference(inst, 0, "dgnn", weights, keep=keep)
+    assert net.assignment()[keep].tolist() == ref.assignment[0].tolist()
+
+
+def test_the_barrier_goes_on_without_a_robot_that_never_joins(weights):
+    inst = instances(seed=27)
+    net = Network(inst, 0, "dhba", weights, barrier_timeout=0.5, never_joins=["r3"]).run()
+    keep = [0, 1, 2, 4, 5]
+    assert net.assignment()[keep].tolist() == reference(inst, 0, "dhba", weights, keep=keep).assignment[0].tolist()
+    assert any("start barrier timed out without r3" in n.text for n in net.notes)
+    assert 0.5 <= net.now < 1.0
+
+
+def test_a_robot_without_position_sits_out():
+    goals = wire.GoalSet("t", "m1", 1.0, ("a", "b"), np.zeros((2, 3)))
+    plan = Plan(("r0", "r1"), "dhba", 5, lambda *a: True, 1.0, 1.0)
+    p = MissionProtocol("r0", goals, plan, ["r0", "r1"], 0.0)
+    out = p.start(None, 0.0)
+    assert p.phase == "sat_out" and isinstance(out[0], wire.Join) and out[0].sit_out
+    assert p.deadline() is None and p.poll(5.0) == []
