@@ -38,6 +38,10 @@ REGISTRY: dict[str, str] = {
 # name -> "module:Class" of the per-robot form (fleet.methods.per_robot.RobotMethod); none imports torch.
 ROBOT_REGISTRY: dict[str, str] = {
     "dgnn": "fleet.methods.dgnn_robot:DGNNRobot",
+    "dhba": "fleet.methods.dhba:DHBARobot",
+    "cbaa": "fleet.methods.cbaa:CBAARobot",
+    "lh": "fleet.methods.lh:LHRobot",
+    "dcapt": "fleet.methods.dcapt:DCAPTRobot",
     "auction": "fleet.methods.auction:AuctionRobot",
 }
 

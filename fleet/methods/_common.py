@@ -150,3 +150,51 @@ def run_improvement(costs: np.ndarray, adjacency: np.ndarray, rounds: int, rng: 
         assignment = new
     converged = stable(assignment, costs, adjacency)
     return assignment, np.where(converged, last_change, rounds), converged
+
+
+# ---------------------------------------------------------------------------- message bytes
+
+# What one message costs on the wire beyond its fields: the Zenoh key and the exchange's own map
+# (kind, fleet, mission, robot, round, method, final). A fixed allowance, so that a budget means
+# the same for every method.
+ENVELOPE_BYTES = 100
+# The default per-message budget: one Wi-Fi / UDP frame, no fragmentation.
+DEFAULT_MSG_BYTES = 1400
+
+
+def packed_fields(msg: dict) -> dict:
+    """A method message as the wire packs it: tensors as {dtype, shape, data}, scalars as they are."""
+    out = {}
+    for name, v in msg.items():
+        if isinstance(v, np.ndarray):
+            a = np.ascontiguousarray(v)
+            out[name] = {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+        else:
+            out[name] = int(v) if isinstance(v, int | np.integer) else float(v)
+    return out
+
+
+def message_bytes(msg: dict) -> int:
+    """Bytes one message costs: msgpack of its fields plus the envelope allowance."""
+    import msgpack
+
+    return len(msgpack.packb(packed_fields(msg), use_bin_type=True)) + ENVELOPE_BYTES
+
+
+def fields_bound(tensors: dict[str, int], scalars: tuple[str, ...] = ()) -> int:
+    """An upper bound of `message_bytes` for tensors {name: data bytes} (1-D) and int scalars: the
+    msgpack headers at their largest (bin 32, int 32), so that a message sized by it always fits."""
+    names = list(tensors) + list(scalars)
+    size = ENVELOPE_BYTES + (1 if len(names) < 16 else 3) + sum(1 + len(n) for n in names)
+    # {dtype: "<f8", shape: [n], data: bin}: map header, 3 keys, dtype string, one-int list, bin header.
+    per_tensor = 1 + (1 + 5) + 4 + (1 + 5) + 1 + 5 + (1 + 4) + 5
+    return size + sum(per_tensor + nbytes for nbytes in tensors.values()) + 5 * len(scalars)
+
+
+def check_budget(msg_bytes: int | None) -> int | None:
+    """A per-message byte budget as given (None or 0: unlimited); a clear error when it is not one."""
+    if msg_bytes is None or msg_bytes == 0:
+        return None
+    if isinstance(msg_bytes, bool) or not isinstance(msg_bytes, int | np.integer) or msg_bytes < 0:
+        raise ValueError(f"msg_bytes must be a positive number of bytes or None (unlimited), got {msg_bytes!r}")
+    return int(msg_bytes)

@@ -25,14 +25,30 @@ After the last round each robot runs the auction phase once more (no message nee
 outbid in the last round still names a goal; leftover conflicts go to the shared resolution. With
 enough rounds (at most N x diameter) on a connected graph the result is the sequential greedy
 assignment, conflict-free.
+
+Under a per-message byte budget (`msg_bytes`), when a robot's table does not fit in one message
+(16 B a goal: goal, bid, winner), it sends its *news* first: the entries that changed since it
+last sent them, newest first (ties: lower goal), then the most recently changed others up to the
+budget. Max-consensus only needs every improvement to cross every link once, so news sent once is
+enough on a lossless graph; an entry that did not fit stays news until it is sent. So a fixed
+point is reached only once every robot has delivered all its news, and there the tables are the
+unbudgeted CBAA's consensus (conflict-free on a connected graph); the budget only delays the
+rare rounds with more news than fits (typically a handful of bids change per round, while
+~77 entries fit in 1,400 B). The fixed point then also counts a change of what is still to send.
+The batched form under a budget keeps every robot's table explicitly (`choose_tables`); with no
+budget it equals the bid log above, and the per-robot form (`CBAARobot`) equals both.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
+from fleet.methods._common import check_budget, fields_bound
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 
 class BidLog:
@@ -141,15 +157,92 @@ def released(choice: np.ndarray, winners: np.ndarray) -> np.ndarray:
     return np.where(outbid, -1, choice)
 
 
+# ---------------------------------------------------------------------------- under a byte budget
+
+_BASE = fields_bound({"goals": 0, "bids": 0, "winners": 0}, ("changed",))
+_ENTRY = 16  # goal <i4, bid <f8, winner <i4
+
+
+def capacity(msg_bytes: int | None) -> int | None:
+    """Table entries one message may carry (None: all)."""
+    if msg_bytes is None:
+        return None
+    cap = (msg_bytes - _BASE) // _ENTRY
+    if cap < 1:
+        raise ValueError(f"cbaa needs msg_bytes >= {_BASE + _ENTRY} (one bid), got {msg_bytes}")
+    return cap
+
+
+def select(winners: np.ndarray, stamp: np.ndarray, pending: np.ndarray, robots: int,
+           cap: int | None) -> np.ndarray:
+    """The entries [..., M] a robot sends: all it has a winner for, or under the budget its news
+    (pending) newest first, then the most recently changed others; ties by the lower goal."""
+    has = winners < robots
+    if cap is None:
+        return has
+    m = winners.shape[-1]
+    key = ((~pending).astype(np.int64) << 40) + ((1 << 20) - 1 - stamp) * (m + 1) + np.arange(m)
+    key = np.where(has, key, np.int64(1) << 62)
+    rank = np.argsort(np.argsort(key, axis=-1, kind="stable"), axis=-1, kind="stable")
+    return has & (rank < cap)
+
+
+def choose_tables(score: np.ndarray, adjacency: np.ndarray, rounds: int, cap: int | None):
+    """CBAA with every robot's table kept explicitly: (choice, rounds_used, converged)."""
+    b, n, m = score.shape
+    bids = np.full((b, n, m), -np.inf)
+    winners = np.full((b, n, m), n, dtype=np.int64)
+    choice = np.full((b, n), -1, dtype=np.int64)
+    stamp = np.full((b, n, m), -1, dtype=np.int64)
+    pending = np.zeros((b, n, m), dtype=bool)
+    rounds_used = np.full(b, rounds, dtype=np.int64)
+    fixed = np.zeros(b, dtype=bool)
+    for l in range(rounds + 1):
+        bi, ri, goal = auction(score, bids, winners, choice)
+        y, z, x, st, pend = bids.copy(), winners.copy(), choice.copy(), stamp.copy(), pending.copy()
+        y[bi, ri, goal], z[bi, ri, goal], x[bi, ri] = score[bi, ri, goal], ri, goal
+        st[bi, ri, goal], pend[bi, ri, goal] = l + 1, True
+        sent = select(z, st, pend, n, cap)
+        new_y, new_z = y.copy(), z.copy()
+        for k in range(n):  # what neighbour k sent, from the same snapshot
+            yk, zk = y[:, k, None, :], z[:, k, None, :]
+            better = (adjacency[:, :, k, None] & sent[:, k, None, :]
+                      & ((yk > new_y) | ((yk == new_y) & (zk < new_z))))
+            new_y, new_z = np.where(better, yk, new_y), np.where(better, zk, new_z)
+        moved = (new_y != y) | (new_z != z)
+        st = np.where(moved, l + 1, st)
+        pend = (pend & ~sent) | moved
+        x = released(x, new_z)
+        robot_changed = (x != choice) | (new_y != bids).any(axis=2) | (new_z != winners).any(axis=2)
+        if cap is not None:  # news still to send changes what is sent, while the table does not fit
+            robot_changed |= ((new_z < n).sum(axis=2) > cap) & (pend != pending).any(axis=2)
+        unchanged = ~robot_changed.any(axis=1)
+        rounds_used[unchanged & ~fixed] = l
+        fixed |= unchanged
+        if l == rounds or fixed.all():
+            break
+        bids, winners, choice, stamp, pending = new_y, new_z, x, st, pend
+    bi, ri, goal = auction(score, bids, winners, choice)
+    final = choice.copy()
+    final[bi, ri] = goal
+    return final, rounds_used, fixed
+
+
 class CBAAMethod(Method):
     """Consensus-Based Auction Algorithm: one auction and one consensus exchange per round."""
 
     name = "cbaa"
     fixed_point = True
 
+    def __init__(self, msg_bytes: int | None = None):
+        self.msg_bytes = check_budget(msg_bytes)
+        self.cap = capacity(self.msg_bytes)
+
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         score = -inst.costs
         b, n, m = score.shape
+        if self.cap is not None and self.cap < m:  # a full table may not fit: keep every table
+            return Choice(*choose_tables(score, inst.adjacency, rounds, self.cap))
         log = BidLog(b, n)
         choice = np.full((b, n), -1, dtype=np.int64)
         bids, winners = log.tables(m)
@@ -177,3 +270,85 @@ class CBAAMethod(Method):
         final = choice.copy()
         final[bi, ri] = goal
         return Choice(final, rounds_used, fixed)
+
+
+class CBAARobot(RobotMethod):
+    """One robot's CBAA: auction on its table, send the table (its news first under a budget),
+    take the best bid per goal over itself and its neighbours, release a goal it was outbid on.
+
+    Message: `goals`, `bids` (the winning bids, -cost) and `winners` of the goals it knows a winner of.
+    """
+
+    name = "cbaa"
+    fields = {"goals": Field("<i4", ("K",)), "bids": Field("<f8", ("K",)), "winners": Field("<i4", ("K",))}
+    fixed_point = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, msg_bytes: int | None = None):
+        super().__init__(ctx, costs)
+        m = ctx.goals
+        self.cap = capacity(check_budget(ctx.msg_bytes if msg_bytes is None else msg_bytes))
+        if self.cap is not None and self.cap >= m:
+            self.cap = None  # a full table always fits
+        self.score = -self.costs
+        self.bids = np.full(m, -np.inf)
+        self.winners = np.full(m, ctx.robots, dtype=np.int64)
+        self.choice = -1
+        self.stamp = np.full(m, -1, dtype=np.int64)
+        self.pending = np.zeros(m, dtype=bool)
+        self._bid_at: tuple[int, tuple] | None = None
+
+    def _with_bid(self):
+        """The state after this exchange's auction phase: (bids, winners, choice, stamp, pending)."""
+        if self._bid_at is not None and self._bid_at[0] == self.exchange:
+            return self._bid_at[1]
+        y, z, st, pend = self.bids.copy(), self.winners.copy(), self.stamp.copy(), self.pending.copy()
+        x = self.choice
+        bi, _, goal = auction(self.score[None, None], y[None, None], z[None, None], np.array([[x]]))
+        if bi.size:
+            g = int(goal[0])
+            y[g], z[g], x = self.score[g], self.ctx.robot, g
+            st[g], pend[g] = self.exchange + 1, True
+        self._bid_at = (self.exchange, (y, z, x, st, pend))
+        return self._bid_at[1]
+
+    def _sent(self, z, st, pend) -> np.ndarray:
+        return select(z, st, pend, self.ctx.robots, self.cap)
+
+    def message(self) -> Message:
+        y, z, _, st, pend = self._with_bid()
+        goals = np.flatnonzero(self._sent(z, st, pend))
+        return {"goals": goals.astype("<i4"), "bids": y[goals].astype("<f8"), "winners": z[goals].astype("<i4")}
+
+    def check(self, msg: Message) -> None:
+        goals, bids, winners = msg["goals"], msg["bids"], msg["winners"]
+        if not goals.shape == bids.shape == winners.shape:
+            raise MessageError("shape", "goals, bids and winners must have one entry per goal sent")
+        if goals.size and (goals.min() < 0 or goals.max() >= self.ctx.goals or np.unique(goals).size != goals.size):
+            raise MessageError("range", "goals must be distinct goals of this goal set")
+        if winners.size and (winners.min() < 0 or winners.max() >= self.ctx.robots):
+            raise MessageError("range", "winners must be robots of this mission")
+        if not np.isfinite(bids).all() or (bids > 0).any():
+            raise MessageError("range", "bids are -cost: finite and <= 0")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        y, z, x, st, pend = self._with_bid()
+        sent = self._sent(z, st, pend)
+        new_y, new_z = y.copy(), z.copy()
+        for _, msg in sorted(received.items()):
+            g = msg["goals"].astype(np.int64)
+            yk, zk = msg["bids"].astype(np.float64), msg["winners"].astype(np.int64)
+            better = (yk > new_y[g]) | ((yk == new_y[g]) & (zk < new_z[g]))
+            new_y[g[better]], new_z[g[better]] = yk[better], zk[better]
+        moved = (new_y != y) | (new_z != z)
+        st = np.where(moved, self.exchange + 1, st)
+        pend = (pend & ~sent) | moved
+        if x >= 0 and new_z[x] != self.ctx.robot:
+            x = -1  # outbid: release, bid again next exchange
+        changed = bool(x != self.choice or (new_y != self.bids).any() or (new_z != self.winners).any())
+        if self.cap is not None and (new_z < self.ctx.robots).sum() > self.cap:
+            changed |= bool((pend != self.pending).any())
+        self.bids, self.winners, self.choice, self.stamp, self.pending = new_y, new_z, x, st, pend
+        return changed
+
+    def decision(self) -> int:
+        return int(self._with_bid()[2])

@@ -30,11 +30,14 @@ deterministic function of the assignment, the costs and the graph).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
 from fleet.methods._common import improves, pair_improvable, run_improvement, swap_costs
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 
 def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
@@ -117,3 +120,85 @@ class DCAPTMethod(Method):
         assignment, rounds_used, converged = run_improvement(
             inst.costs, inst.adjacency, rounds, rng, improve_round, stable)
         return Choice(assignment, rounds_used, converged)
+
+
+def robot_proposal(me: int, view: np.ndarray, goal: np.ndarray, rows: np.ndarray, graph: np.ndarray) -> int:
+    """`proposals` for one robot: its partner in the greedy matching of what it sees, -1 none.
+
+    view: the robots of its closed neighbourhood, increasing; goal [V] and rows [V, M] theirs;
+    graph: the topology (which of them are neighbours)."""
+    held = np.maximum(goal, 0)
+    own = np.where(goal >= 0, rows[np.arange(view.size), held], 0.0)
+    cross = np.where(goal[None, :] >= 0, rows[:, held], 0.0)  # cross[a, b]: a's cost of b's goal
+    pairs = []
+    for a in range(view.size):
+        for b in range(a + 1, view.size):
+            if not graph[view[a], view[b]]:
+                continue
+            before, after = own[a] + own[b], cross[a, b] + cross[b, a]
+            if improves(before, after):
+                pairs.append((-(before - after), int(view[a]), int(view[b])))
+    if not any(me in p[1:] for p in pairs):
+        return -1
+    taken: set[int] = set()
+    for _, x, y in sorted(pairs):
+        if x in taken or y in taken:
+            continue
+        if me in (x, y):
+            return y if x == me else x
+        taken.update((x, y))
+    return -1
+
+
+class DCAPTRobot(RobotMethod):
+    """One robot's D-CAPT: per round a state (goal and cost row) and a proposal (its partner in the
+    greedy matching it sees, or -1); two robots that propose to each other swap goals.
+
+    Both exchanges send `goal`, `row` (the cost row in the state, empty in the proposal) and
+    `proposal` (-1 in the state). Which neighbours are neighbours of each other: `ctx.graph`.
+    """
+
+    name = "dcapt"
+    fields = {"goal": Field("int"), "row": Field("<f8", ("M",)), "proposal": Field("int")}
+    exchanges_per_round = 2
+    needs_start = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray):
+        super().__init__(ctx, costs)
+        if ctx.start is None or ctx.graph is None:
+            raise ValueError("dcapt needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        self.goal = int(ctx.start[ctx.robot])
+        self.proposal = -1
+        self.goals_heard: dict[int, int] = {}
+
+    def message(self) -> Message:
+        if self.exchange % 2 == 0:
+            return {"goal": self.goal, "row": self.costs.astype("<f8"), "proposal": -1}
+        return {"goal": self.goal, "row": np.zeros(0), "proposal": self.proposal}
+
+    def check(self, msg: Message) -> None:
+        n, m = self.ctx.robots, self.ctx.goals
+        if not -1 <= int(msg["goal"]) < m or not -1 <= int(msg["proposal"]) < n:
+            raise MessageError("range", "goal and proposal must be a goal and a robot of this mission, or -1")
+        row = msg["row"]
+        if row.size not in (0, m) or not np.isfinite(row).all() or (row < 0).any():
+            raise MessageError("range", f"row has 0 or {m} finite costs >= 0")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        me = self.ctx.robot
+        if self.exchange % 2 == 0:  # the state: decide whom to propose to
+            heard = {k: msg for k, msg in received.items() if msg["row"].size == self.ctx.goals}
+            view = np.array(sorted([me, *heard]), dtype=np.int64)
+            goal = np.array([self.goal if k == me else int(heard[k]["goal"]) for k in view], dtype=np.int64)
+            rows = np.stack([self.costs if k == me else heard[k]["row"] for k in view])
+            self.goals_heard = {int(k): int(g) for k, g in zip(view, goal, strict=True)}
+            self.proposal = robot_proposal(me, view, goal, rows, self.ctx.graph)
+            return False
+        p, self.proposal = self.proposal, -1
+        if p >= 0 and p in received and int(received[p]["proposal"]) == me:
+            self.goal = self.goals_heard[p]
+            return True
+        return False
+
+    def decision(self) -> int:
+        return self.goal

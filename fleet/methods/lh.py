@@ -26,12 +26,15 @@ one of them solves and answers) reaches two hops, l calls 2l hops, and the tests
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
 from fleet.methods._common import cross_costs, improves, pair_improvable, robot_priority, run_improvement
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 NO_PRIORITY = np.iinfo(np.uint64).max
 
@@ -118,3 +121,95 @@ class LocalHungarianMethod(Method):
         assignment, rounds_used, converged = run_improvement(
             inst.costs, inst.adjacency, rounds, rng, improve_round, stable)
         return Choice(assignment, rounds_used, converged)
+
+
+def robot_leader(graph: np.ndarray, robot: int, round_index: int) -> int:
+    """`leaders` for one robot, from the topology (its neighbours' neighbour lists): its group's leader, -1 none."""
+    n = graph.shape[0]
+    closed = graph | np.eye(n, dtype=bool)
+    priority = robot_priority(round_index, n)
+    near = np.flatnonzero(closed[robot])
+    leading = [k for k in near if priority[closed[k]].min() == priority[k]]
+    return int(min(leading, key=lambda k: priority[k])) if leading else -1
+
+
+class LHRobot(RobotMethod):
+    """One robot's Local Hungarian: per round a request (goal, cost row, the leader it joins) and a
+    reply (a leader's new goals for its group, when the group's optimum is cheaper).
+
+    Both exchanges send the same fields: `goal`, `join`, `row` (the cost row in the request, empty in
+    the reply), `members` and `moves` (a leader's reply: member ids and their new goals, else empty).
+    The groups follow from the topology (`ctx.graph`) and the round's priority hashes.
+    """
+
+    name = "lh"
+    fields = {"goal": Field("int"), "join": Field("int"), "row": Field("<f8", ("M",)),
+              "members": Field("<i4", ("N",)), "moves": Field("<i4", ("N",))}
+    exchanges_per_round = 2
+    needs_start = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray):
+        super().__init__(ctx, costs)
+        if ctx.start is None or ctx.graph is None:
+            raise ValueError("lh needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        self.goal = int(ctx.start[ctx.robot])
+        self.plan: tuple[np.ndarray, np.ndarray] | None = None  # a leader's (members, new goals)
+
+    def _leader(self) -> int:
+        return robot_leader(self.ctx.graph, self.ctx.robot, self.exchange // 2)
+
+    def message(self) -> Message:
+        none = np.zeros(0, dtype="<i4")
+        if self.exchange % 2 == 0:
+            return {"goal": self.goal, "join": self._leader(), "row": self.costs.astype("<f8"),
+                    "members": none, "moves": none}
+        members, moves = self.plan if self.plan is not None else (none, none)
+        return {"goal": self.goal, "join": self._leader(), "row": np.zeros(0), "members": members.astype("<i4"),
+                "moves": moves.astype("<i4")}
+
+    def check(self, msg: Message) -> None:
+        n, m = self.ctx.robots, self.ctx.goals
+        if not -1 <= int(msg["goal"]) < m or not -1 <= int(msg["join"]) < n:
+            raise MessageError("range", "goal and join must be a goal and a robot of this mission, or -1")
+        if msg["row"].size not in (0, m) or msg["members"].shape != msg["moves"].shape:
+            raise MessageError("shape", f"row has 0 or {m} costs, members and moves one entry each")
+        row = msg["row"]
+        if not np.isfinite(row).all() or (row < 0).any():
+            raise MessageError("range", "costs must be finite and >= 0")
+        members, moves = msg["members"], msg["moves"]
+        if members.size and (members.min() < 0 or members.max() >= n or moves.min() < -1 or moves.max() >= m):
+            raise MessageError("range", "members are robots, moves goals (or -1) of this mission")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        me = self.ctx.robot
+        if self.exchange % 2 == 0:  # the request: a leader solves its group
+            self.plan = None
+            if self._leader() != me:
+                return False
+            heard = {k: m for k, m in received.items() if int(m["join"]) == me and m["row"].size == self.ctx.goals}
+            group = np.array(sorted([me, *heard]), dtype=np.int64)
+            if group.size < 2:
+                return False
+            goal = np.array([self.goal if k == me else int(heard[k]["goal"]) for k in group])
+            rows = np.stack([self.costs if k == me else heard[k]["row"] for k in group])
+            # The batched cross_costs: i's cost of k's goal, 0 when k holds none.
+            sub = np.where(goal[None, :] >= 0, rows[:, np.maximum(goal, 0)], 0.0)
+            r, c = linear_sum_assignment(sub)
+            if improves(np.trace(sub), sub[r, c].sum()):
+                self.plan = (group[r], goal[c])
+            return False
+        old = self.goal
+        plans = [(self.plan if self._leader() == me else None)]
+        leader = self._leader()
+        if leader != me and leader in received:
+            members, moves = received[leader]["members"], received[leader]["moves"]
+            plans.append((members, moves))
+        for plan in plans:
+            if plan is not None:
+                hit = np.flatnonzero(plan[0] == me)
+                if hit.size:
+                    self.goal = int(plan[1][hit[0]])
+        return self.goal != old
+
+    def decision(self) -> int:
+        return self.goal
