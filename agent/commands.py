@@ -35,6 +35,8 @@ def start(
     config: Path = typer.Option(..., "--config", "-c", help="the fleet config (YAML or JSON)"),
     robot_id: str | None = typer.Option(None, "--id", help="this robot's id in the fleet config"),
     log_level: str = typer.Option("info", help="debug, info, warning or error"),
+    exit_after: str | None = typer.Option(None, hidden=True,
+                                          help="fault drill: leave right after publishing PHASE:EXCHANGE"),
 ) -> None:
     """Run this robot's agent: join every mission the ground station starts, until SIGTERM."""
     from agent import config as fleet_config
@@ -52,7 +54,16 @@ def start(
     plan = plan_from_config(cfg)
     zc = zenoh_config(cfg, rid)
     autopilot = make_autopilot(cfg.robot(rid).autopilot, rid)
-    serve(cfg, rid, zc, autopilot, plan)
+    serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after))
+
+
+def _exit_after(text: str | None) -> tuple[str, int] | None:
+    if text is None:
+        return None
+    phase, _, exchange = text.partition(":")
+    if phase not in ("round", "resolve") or not exchange.isdigit():
+        raise FleetError(f"--exit-after must be round:K or resolve:K, got {text!r}")
+    return phase, int(exchange)
 
 
 @certs_app.command("init")

@@ -77,8 +77,12 @@ class Counters:
 
 
 class Agent:
-    def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, plan: Plan):
+    def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, plan: Plan,
+                 exit_after: tuple[str, int] | None = None):
+        """`exit_after` (phase, exchange): a fault drill, the agent leaves the fleet right after
+        publishing that exchange of its next mission, as a drone lost mid-mission would."""
         self.cfg = cfg
+        self.exit_after = exit_after
         self.id = robot_id
         self.index = cfg.index(robot_id)
         self.fleet_ids = set(cfg.robot_ids)
@@ -553,6 +557,11 @@ class Agent:
                 self._decided(m, item.done)
             else:
                 self._publish(wire.message_key(item), item)
+                if isinstance(item, wire.Exchange) and (item.phase, item.round) == self.exit_after:
+                    log.warning("fault drill: leaving the fleet after %s %d", item.phase, item.round)
+                    time.sleep(0.3)  # what it sent gets out before its liveliness tokens go
+                    self._stop.set()
+                    raise Stopped()
 
     def _absorb(self, m: MissionProtocol) -> None:
         """The protocol's counters become the agent's (under the lock)."""
@@ -662,9 +671,10 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
                 cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes)
 
 
-def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan) -> None:
+def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,
+          exit_after: tuple[str, int] | None = None) -> None:
     """Run an agent until SIGTERM or SIGINT; the session is always closed on the way out."""
-    agent = Agent(cfg, robot_id, autopilot, plan)
+    agent = Agent(cfg, robot_id, autopilot, plan, exit_after)
     previous = {s: signal.signal(s, agent.stop) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def start_vehicle() -> None:

@@ -53,6 +53,7 @@ def assign(
     seconds = time.perf_counter() - t0
     arrays = {"assignment": result.assignment.astype(np.int64),
               "conflicts": result.conflicts.astype(np.int64),
+              "choice": result.choice.assignment.astype(np.int64),  # each robot's own before the resolution
               "rounds_used": result.choice.rounds_used.astype(np.int64),
               "resolution_rounds": result.resolution_rounds.astype(np.int64),
               "exchanges": result.exchanges.astype(np.int64)}

@@ -162,6 +162,7 @@ class Fleet:
     procs: dict[str, subprocess.Popen] = dataclasses.field(default_factory=dict)
     started: dict[str, float] = dataclasses.field(default_factory=dict)
     log_level: str = "info"
+    agent_args: dict[str, list[str]] = dataclasses.field(default_factory=dict)  # extra options per robot
 
     def start(self, robot_id: str) -> subprocess.Popen:
         old = self.procs.get(robot_id)
@@ -170,7 +171,8 @@ class Fleet:
         logs = self.workdir / "logs"
         logs.mkdir(exist_ok=True)
         with open(logs / f"{robot_id}.log", "ab") as log:
-            proc = subprocess.Popen(agent_command(self.config_path, robot_id, self.log_level), stdout=log,
+            command = agent_command(self.config_path, robot_id, self.log_level) + self.agent_args.get(robot_id, [])
+            proc = subprocess.Popen(command, stdout=log,
                                     stderr=subprocess.STDOUT, env=agent_env(), start_new_session=True)
         self.procs[robot_id] = proc
         self.started[robot_id] = time.monotonic()
@@ -227,7 +229,8 @@ class Fleet:
 
 @contextlib.contextmanager
 def launch(workdir: str | Path, positions=None, *, config: str | Path | None = None, start: list[str] | None = None,
-           wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info", **config_options):
+           wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info",
+           agent_args: dict[str, list[str]] | None = None, **config_options):
     """Write a fleet config (or use `config`), start the agents (`start`: which ids, default all) and
     wait until they are ready. Yields a Fleet; every agent is stopped on the way out."""
     workdir = Path(workdir)
@@ -237,7 +240,7 @@ def launch(workdir: str | Path, positions=None, *, config: str | Path | None = N
             raise FleetError("launch needs robot positions or a fleet config")
         config = write_fleet_config(workdir, positions, **config_options)
     config = Path(config)
-    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level)
+    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, agent_args=agent_args or {})
     try:
         for rid in (start if start is not None else fl.cfg.robot_ids):
             fl.start(rid)

@@ -21,7 +21,11 @@ import pytest
 import zenoh
 
 from fleet import wire
-from fleet.instances import Instances, generate
+from fleet.instances import Instances, disk_graph, generate
+from fleet.methods import ROBOT_REGISTRY, robot_method
+from fleet.methods.per_robot import options_for, run_robots, shared_start
+from fleet.mission import mission_seed
+from fleet.robot import Weights
 from groundstation.launch import launch, random_model
 
 L = 5
@@ -63,31 +67,86 @@ def states(fl, seconds=0.8):
         return dict(gs.states)
 
 
-@pytest.mark.parametrize("n,seed", [(5, 11), (10, 12)])
-def test_distributed_assignment_equals_batched_dgnn(tmp_path, model, n, seed):
+# Round budgets of methods that need more exchanges than DGNN-GA's L (the fleet config's `rounds`).
+ROUNDS = {"auction": 60, "dgnn-auction": 40}
+
+
+def flown_instance(tmp_path, n, seed):
     inst, comm_range = generate(1, n, density=0.5, seed=seed)
     path = tmp_path / "instance.npz"
     Instances(inst.costs, inst.adjacency, inst.robot_pos, inst.goal_pos).save(path)
-    out = tmp_path / "batched.npz"
-    subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--rounds", str(L),
-                    "--in", str(path), "--out", str(out), "--checkpoint", str(model)], check=True,
-                   capture_output=True)
+    return inst, float(comm_range[0]), path
+
+
+def fleet_assign(tmp_path, path, method, rounds, seed):
+    out = tmp_path / f"batched-{method}.npz"
+    subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", method, "--rounds", str(rounds),
+                    "--seed", str(seed), "--in", str(path), "--out", str(out)], check=True, capture_output=True)
     with np.load(out) as batched:
-        want, want_scores = batched["assignment"][0], batched["scores"][0]
-    with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), model=model, round_timeout=2.0,
-                neighbours={"mode": "range", "range": float(comm_range[0])}) as fl:
+        return {k: batched[k][0] for k in batched.files}
+
+
+@pytest.mark.parametrize("method", list(ROBOT_REGISTRY))
+@pytest.mark.parametrize("n,seed", [(5, 11), (10, 12)])
+def test_agents_equal_fleet_assign_for_every_method(tmp_path, method, n, seed):
+    """Every method the fleet runs, on the shipped model: agents as processes over Zenoh decide
+    what `fleet assign` computes on the instance flown (LH and D-CAPT: with the mission's seed)."""
+    rounds = ROUNDS.get(method, L)
+    inst, comm_range, path = flown_instance(tmp_path, n, seed)
+    with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), round_timeout=2.0, method=method,
+                rounds=rounds, neighbours={"mode": "range", "range": comm_range}) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
             g, rep = run_mission(gs, positions3(inst.goal_pos[0]), fl.cfg.robot_ids)
             done = gs.done[g.mission]
     assert rep["decided"] == n, rep
-    got = [done[f"r{i}"].goal for i in range(n)]
-    assert got == want.tolist()
+    want = fleet_assign(tmp_path, path, method, rounds, mission_seed(g.mission))
+    assert [done[f"r{i}"].goal for i in range(n)] == want["assignment"].tolist()
+    assert [done[f"r{i}"].choice for i in range(n)] == want["choice"].tolist()
+    assert max(d.exchanges for d in done.values()) == want["exchanges"]
     for i in range(n):
         d = done[f"r{i}"]
-        assert d.timings["timeouts"] == 0
-        np.testing.assert_allclose(d.scores, want_scores[i], atol=1e-5)
+        assert d.method == method and d.timings["timeouts"] == 0
         assert d.participants == tuple(f"r{k}" for k in range(n))
+        if "scores" in want:
+            np.testing.assert_allclose(d.scores, want["scores"][i], atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["dgnn", "dhba", "auction"])
+@pytest.mark.parametrize("phase,exchange", [("round", 1), ("resolve", 0)])
+def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
+    """A robot leaves the fleet right after its exchange `exchange` of `phase` (a fault drill of the
+    agent): the others decide what the robots run apart decide with its later messages lost, and
+    the ground station reports it lost."""
+    n, victim = 6, 2
+    rounds = ROUNDS.get(method, L)
+    inst, comm_range, _ = flown_instance(tmp_path, n, 31)
+    comm_range *= 1.5  # a well-connected victim
+    adjacency = disk_graph(inst.robot_pos, np.array([comm_range]))
+    with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), round_timeout=2.0, method=method,
+                rounds=rounds, neighbours={"mode": "range", "range": comm_range},
+                agent_args={f"r{victim}": ["--exit-after", f"{phase}:{exchange}"]}) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(inst.goal_pos[0]), fl.cfg.robot_ids)
+            done = gs.done[g.mission]
+            fl.procs[f"r{victim}"].wait(10)
+    assert rep["missing"] == {f"r{victim}": "lost"}, rep
+    assert fl.procs[f"r{victim}"].returncode == 0  # it left cleanly, as drilled
+    assert "fault drill" in fl.log(f"r{victim}")
+
+    def drop(ph, e, k, i):
+        return k == victim and ((ph == "resolve" and (phase == "round" or e > exchange))
+                                or (ph == "round" and phase == "round" and e > exchange))
+
+    cls = robot_method(method)
+    ref = run_robots(cls, inst.costs, adjacency, rounds, drop=drop,
+                     start=shared_start(cls, 1, n, n, mission_seed(g.mission)),
+                     **options_for(cls, {"weights": Weights.load()}))
+    for i in range(n):
+        if i != victim:
+            assert done[f"r{i}"].goal == ref.assignment[0, i], i
+            assert done[f"r{i}"].timings["timeouts"] == 0  # nobody waited for the dead robot
 
 
 def test_killed_agent_others_finish_and_the_ground_station_reports_it(tmp_path, model):
