@@ -273,3 +273,15 @@ def test_a_robot_without_position_sits_out():
     out = p.start(None, 0.0)
     assert p.phase == "sat_out" and isinstance(out[0], wire.Join) and out[0].sit_out
     assert p.deadline() is None and p.poll(5.0) == []
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_message_is_documented(method):
+    """docs/protocol.md has a row for each method the fleet runs, naming every field it sends."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    row = next((line for line in doc.splitlines() if line.startswith(f"| `{method}` |")), None)
+    assert row is not None, f"docs/protocol.md has no row for {method}"
+    for field in robot_method(method).fields:
+        assert f"`{field}`" in row, (method, field)
