@@ -119,6 +119,9 @@ def train(
     beta: float = typer.Option(0.8, help="weight of the edge loss against the matching loss (eq. 15)"),
     matching: str = typer.Option("rms", help="matching loss: paper (eq. 14 as printed), rms or none"),
     row_ce: float = typer.Option(0.0, help="weight of a row-wise softmax cross-entropy (0: the paper)"),
+    labels: str = typer.Option("hungarian", help="hungarian (the paper) or local: imitate the L-hop optimum, "
+                                                 "what a robot can know after L rounds"),
+    val_graphs: int = typer.Option(500, help="validation graphs per team size (another seed)"),
     features: int | None = typer.Option(None, help="feature size F (default: the variant's)"),
     edges: int | None = typer.Option(None, help="goals kept per robot K (default: the variant's)"),
     threads: int = typer.Option(2, help="CPU threads for torch"),
@@ -156,7 +159,7 @@ def train(
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
     cfg = TrainConfig(robots=parse_sizes(robots), graphs=graphs, epochs=epochs, batch=batch, seed=seed, lr=lr,
                       density=(density_min, density_max), cost=cost, alpha=alpha, beta=beta, matching=matching,
-                      row_ce=row_ce, threads=threads)
+                      row_ce=row_ce, labels=labels, val_graphs=val_graphs, threads=threads)
     with Progress(TextColumn("[bold]training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
                   TextColumn("epoch {task.fields[epoch]}"), TimeRemainingColumn(), transient=as_json) as bar:
         task = bar.add_task("train", total=None, epoch=0)

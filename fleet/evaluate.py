@@ -59,16 +59,22 @@ def make_test_sets(sizes: Sequence[int], bins: Sequence[tuple[float, float]], gr
 
 
 def information_limit(inst: Instances, rounds: int) -> np.ndarray:
-    """Each robot's goal when it solves the exact assignment over the robots within `rounds` hops."""
+    """Each robot's goal when it solves the exact assignment over the robots within `rounds` hops.
+
+    Robots with the same set of robots within reach solve the same problem: it is solved once.
+    """
     b, n, m = inst.costs.shape
     h = hops(inst.adjacency)
     near = (h <= rounds) & (h < n)  # hops() marks unreachable robots with N
     out = np.empty((b, n), dtype=np.int64)
     for bi in range(b):
-        for i in range(n):
-            members = np.flatnonzero(near[bi, i])
+        sets, first = np.unique(near[bi], axis=0, return_inverse=True)
+        for si in range(sets.shape[0]):
+            members = np.flatnonzero(sets[si])
             rows, cols = linear_sum_assignment(inst.costs[bi, members])
-            out[bi, i] = cols[np.searchsorted(members[rows], i)]
+            goal_of = dict(zip(members[rows].tolist(), cols.tolist(), strict=True))
+            for i in np.flatnonzero(first.reshape(-1) == si):
+                out[bi, i] = goal_of[int(i)]
     return out
 
 

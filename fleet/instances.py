@@ -35,6 +35,7 @@ class Instances:
     adjacency: np.ndarray  # bool [B, N, N]
     robot_pos: np.ndarray | None = None  # float [B, N, d]
     goal_pos: np.ndarray | None = None  # float [B, M, d]
+    cost_family: str | None = None  # how the costs were made (COST_FAMILIES), when known
 
     def __post_init__(self) -> None:
         validate(self)
@@ -60,7 +61,8 @@ class Instances:
         def pick(a):
             return None if a is None else a[index]
 
-        return Instances(pick(self.costs), pick(self.adjacency), pick(self.robot_pos), pick(self.goal_pos))
+        return Instances(pick(self.costs), pick(self.adjacency), pick(self.robot_pos), pick(self.goal_pos),
+                         self.cost_family)
 
     def save(self, path: str | Path, **extra: np.ndarray) -> None:
         arrays = {"costs": self.costs, "adjacency": self.adjacency}
@@ -68,6 +70,8 @@ class Instances:
             arrays["robot_pos"] = self.robot_pos
         if self.goal_pos is not None:
             arrays["goal_pos"] = self.goal_pos
+        if self.cost_family is not None:
+            arrays["cost_family"] = np.array(self.cost_family)
         arrays.update(extra)
         np.savez_compressed(Path(path), **arrays)
 
@@ -120,6 +124,8 @@ def validate(inst: Instances) -> None:
         if not np.isfinite(pos).all():
             raise InstanceError(f"{name} must be finite")
         setattr(inst, name, pos)
+    if inst.cost_family is not None and not isinstance(inst.cost_family, str):
+        raise InstanceError(f"cost_family must be a string such as 'sqdist' or 'uniform', got {inst.cost_family!r}")
     inst.costs = costs
     inst.adjacency = adj
 
@@ -137,6 +143,11 @@ def load(path: str | Path) -> Instances:
             if missing:
                 raise InstanceError(f"{path}: missing array(s) {sorted(missing)}; found {sorted(files)}")
             arrays = {k: data[k] for k in ("costs", "adjacency", "robot_pos", "goal_pos") if k in files}
+            if "cost_family" in files:
+                family = data["cost_family"]
+                if family.ndim != 0 or family.dtype.kind not in "US":
+                    raise InstanceError(f"{path}: cost_family must be a string such as 'sqdist' or 'uniform'")
+                arrays["cost_family"] = str(family)
     except InstanceError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -226,7 +237,7 @@ def generate(batch: int, robots: int, goals: int | None = None, cost: str = "sqd
         costs = ((robot_pos[:, :, None] - goal_pos[:, None, :]) ** 2).sum(-1)
     else:
         costs = rng.uniform(0.0, 1.0, size=(batch, robots, goals))
-    return Instances(costs, adjacency, robot_pos, goal_pos), comm_range
+    return Instances(costs, adjacency, robot_pos, goal_pos, cost), comm_range
 
 
 def hops(adjacency: np.ndarray) -> np.ndarray:

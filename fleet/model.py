@@ -83,6 +83,20 @@ def neighbour_max(dense: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
     return top
 
 
+def layer_norm(x: torch.Tensor) -> torch.Tensor:
+    """Parameter-free layer norm of each vector (one robot's own h, over its F features): no
+    statistic is shared between robots, edges or instances."""
+    mu = x.mean(-1, keepdim=True)
+    var = (x - mu).pow(2).mean(-1, keepdim=True)
+    return (x - mu) / torch.sqrt(var + 1e-5)
+
+
+def update(cfg: ModelConfig, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """h <- phi(...), or h + phi(...) with `residual`; then the layer norm with `norm`."""
+    out = old + new if cfg.residual else new
+    return layer_norm(out) if cfg.norm else out
+
+
 def phi(module: nn.Module, *inputs: torch.Tensor) -> torch.Tensor:
     """module(cat(inputs, -1)) without building the concatenation: the first linear layer is applied
     to each input with its slice of the weights, so a robot-level input [B, N, 1, F] is multiplied
@@ -132,6 +146,8 @@ class DGNNGA(nn.Module):
         dev = costs.device
         kept_costs = torch.gather(costs, 2, kept)  # [B, N, K]
         he = self.enc(edge_features(kept_costs, cfg))  # [B, N, K, F]
+        if cfg.norm:
+            he = layer_norm(he)
         hg = torch.zeros_like(he)
         hr = torch.zeros(b, n, cfg.features, dtype=he.dtype, device=dev)
 
@@ -140,7 +156,8 @@ class DGNNGA(nn.Module):
         present = torch.zeros(b, n, m, dtype=he.dtype, device=dev).scatter_(2, kept, 1.0)
         link = adjacency.to(he.dtype)
         count = torch.gather(link @ present, 2, kept)[..., None]  # [B, N, K, 1], >= 1
-        slot_index = kept[..., None].expand(b, n, k, cfg.features)
+        w = cfg.features
+        slot_index = kept[..., None].expand(b, n, k, w)
         if cfg.aggregate == "meanmax":
             # -inf where robot k is not heard or does not keep goal j: [B, N(i), N(k), M, 1].
             absent = (adjacency[:, :, :, None] & (present[:, None] > 0)).logical_not()[..., None]
@@ -149,12 +166,12 @@ class DGNNGA(nn.Module):
         for layer in self.layers:
             # Step 1, AAC: robot node update (eqs. 4-6) and the edge messages H_edges (eq. 7).
             msg = phi(layer.ac1, hg, he)
-            hr_new = phi(layer.ac2, hr, msg.mean(2))
+            hr_new = update(cfg, hr, phi(layer.ac2, hr, msg.mean(2)))
             h_edges = phi(layer.ac3, hr[:, :, None], he)
             # Step 2, ACC: f_map puts each robot's H_edges at its goals; robot i averages, over its
             # links, what was published for the goals it keeps.
-            dense = h_edges.new_zeros(b, n, m, cfg.features).scatter(2, slot_index, h_edges)
-            summed = (link @ dense.reshape(b, n, m * cfg.features)).reshape(b, n, m, cfg.features)
+            dense = h_edges.new_zeros(b, n, m, w).scatter(2, slot_index, h_edges)
+            summed = (link @ dense.reshape(b, n, m * w)).reshape(b, n, m, w)
             parts = [torch.gather(summed, 2, slot_index) / count]
             if cfg.aggregate == "meanmax":
                 top = neighbour_max(dense, absent)  # [B, N, M, F]
@@ -162,10 +179,10 @@ class DGNNGA(nn.Module):
             if cfg.compare_costs:
                 parts.append(compare)
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).
-            hg = phi(layer.gc, hg, *parts)
+            hg = update(cfg, hg, phi(layer.gc, hg, *parts))
             # Step 4, AEU: edge embeddings (eq. 11).
             hr = hr_new
-            he = phi(layer.eu, he, hr[:, :, None], hg)
+            he = update(cfg, he, phi(layer.eu, he, hr[:, :, None], hg))
         return self.dec(he)[..., 0]
 
     @staticmethod

@@ -25,6 +25,8 @@ class ModelConfig:
     aggregate: str = "mean"  # ACC aggregation: "mean" (paper) or "meanmax"
     compare_costs: bool = False  # ACC messages also carry log-costs; receivers compare with their own
     cost_scale: float = 1.0  # fleet-wide constant dividing costs for edge_features="cost"
+    residual: bool = False  # h <- h + phi(...) for h^r, h^g, h^e in every layer (deeper stacks train)
+    norm: bool = False  # parameter-free layer norm of each robot's own vectors after every update
 
     def __post_init__(self) -> None:
         if self.edge_features not in ("cost", "local"):
@@ -45,6 +47,11 @@ class ModelConfig:
     @property
     def acc_width(self) -> int:
         return self.features * (2 if self.aggregate == "meanmax" else 1) + self.compare_inputs
+
+    def message_bytes(self) -> int:
+        """Upper bound of one round message on the wire: per kept goal its id, log-cost and embedding
+        (4 bytes each), plus ~100 bytes of envelope (keys, schema, shapes)."""
+        return self.edges_per_robot * (self.features + 2) * 4 + 100
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -69,6 +76,10 @@ VARIANTS: dict[str, ModelConfig] = {
     "paper-uflinear": ModelConfig(update_linear=True),
     "paper-mfulinear": ModelConfig(message_linear=True, update_linear=True),
     "fleet": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True),
+    # The scalable fleet model (issue 8): residual updates and per-vector layer norm, 12 kept goals
+    # of F = 24 (12 x 26 x 4 + 100 = 1348 B per round message, one frame).
+    "fleet-res": ModelConfig(features=24, edges_per_robot=12, edge_features="local", aggregate="mean",
+                             compare_costs=True, residual=True, norm=True),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

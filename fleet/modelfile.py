@@ -70,13 +70,38 @@ def read_model_file(path: str | Path | None = None) -> ModelFile:
     return ModelFile(config, weights, meta)
 
 
-def model_for_rounds(rounds: int) -> Path:
-    """The shipped model trained for this many rounds ("default" first)."""
-    found = {}
+def model_family(model: ModelFile) -> str:
+    """The cost family a model was trained on (its training configuration's `cost`)."""
+    return str(model.meta.get("train_config", {}).get("cost", "sqdist"))
+
+
+_NOTICED: set = set()
+
+
+def model_for_rounds(rounds: int, family: str | None = "sqdist") -> Path:
+    """The shipped model trained for this many rounds on this cost family ("default" first).
+
+    `family` is an instance file's `cost_family`; a missing (None) or unknown one falls back to the
+    squared-distance models with a notice on stderr.
+    """
+    from fleet.instances import COST_FAMILIES
+
+    if family not in COST_FAMILIES:
+        if family not in _NOTICED:  # once per process and family, not once per batch
+            import sys
+
+            _NOTICED.add(family)
+            what = "no cost_family" if family is None else f"an unknown cost_family {family!r}"
+            print(f"fleet: the instances have {what}; using the squared-distance (sqdist) model", file=sys.stderr)
+        family = "sqdist"
+    found: dict[int, list] = {}
     for name, path in shipped_models().items():
-        found.setdefault(read_model_file(path).config.rounds, []).append((name != "default", name, path))
+        model = read_model_file(path)
+        if model_family(model) == family:
+            found.setdefault(model.config.rounds, []).append((name != "default", name, path))
     if rounds not in found:
         have = ", ".join(str(r) for r in sorted(found)) or "none"
-        raise ModelFileError(f"no shipped DGNN-GA model for L = {rounds} rounds (shipped: L = {have}); "
-                             f"train one with `fleet train --rounds {rounds}` and pass --checkpoint")
+        raise ModelFileError(f"no shipped DGNN-GA model for L = {rounds} rounds and {family} costs (shipped: "
+                             f"L = {have}); train one with `fleet train --rounds {rounds} --cost {family}` and "
+                             f"pass --checkpoint")
     return sorted(found[rounds])[0][2]

@@ -54,23 +54,35 @@ def edge_features(kept_costs: np.ndarray, cfg: ModelConfig) -> np.ndarray:
 
 
 class Weights:
-    """A model file's weights arranged for fast numpy evaluation of each phi."""
+    """A model file's weights arranged for fast numpy evaluation of each phi: the first layer's
+    matrix is split once, per input, in the order the model feeds them (see `apply`)."""
+
 
     def __init__(self, model: ModelFile):
-        self.config = model.config
+        cfg = self.config = model.config
         self.meta = model.meta
         self._w = model.weights
-        self.enc = self._mlp("enc")
-        self.dec = self._mlp("dec")
-        self.layers = [{name: self._mlp(f"layers.{i}.{name}") for name in ("ac1", "ac2", "ac3", "gc", "eu")}
-                       for i in range(model.config.rounds)]
+        self.enc = self._mlp("enc", (cfg.edge_inputs,))
+        self.dec = self._mlp("dec", (cfg.features,))
+        f = cfg.features
+        # The inputs of each phi, in fleet.model's order: gc reads h^g, then each ACC part.
+        acc = (f,) * (2 if cfg.aggregate == "meanmax" else 1) + ((cfg.compare_inputs,) if cfg.compare_costs else ())
+        inputs = {"ac1": (f, f), "ac2": (f, f), "ac3": (f, f), "gc": (f, *acc), "eu": (f, f, f)}
+        self.layers = [{name: self._mlp(f"layers.{i}.{name}", widths) for name, widths in inputs.items()}
+                       for i in range(cfg.rounds)]
 
-    def _mlp(self, prefix: str):
+    def _mlp(self, prefix: str, widths: tuple[int, ...]):
         w = self._w
         if f"{prefix}.weight" in w:  # one linear layer (ablations)
-            return ((w[f"{prefix}.weight"].T.copy(), w[f"{prefix}.bias"]),)
-        return ((w[f"{prefix}.0.weight"].T.copy(), w[f"{prefix}.0.bias"]),
-                (w[f"{prefix}.2.weight"].T.copy(), w[f"{prefix}.2.bias"]))
+            layers = [(w[f"{prefix}.weight"].T.copy(), w[f"{prefix}.bias"])]
+        else:
+            layers = [(w[f"{prefix}.0.weight"].T.copy(), w[f"{prefix}.0.bias"]),
+                      (w[f"{prefix}.2.weight"].T.copy(), w[f"{prefix}.2.bias"])]
+        w1, b1 = layers[0]
+        if w1.shape[0] != sum(widths):
+            raise ValueError(f"{prefix}: the model file's input width {w1.shape[0]} is not {sum(widths)}")
+        cuts = np.cumsum((0,) + widths)
+        return ([w1[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)], b1, layers[1:])
 
     @classmethod
     def load(cls, path=None) -> Weights:
@@ -80,16 +92,21 @@ class Weights:
 def apply(phi, *inputs: np.ndarray) -> np.ndarray:
     """phi(cat(inputs)) without the concatenation (as fleet.model.phi): each input meets its slice of
     the first weight matrix, so a per-robot vector [F] is multiplied once, not once per goal."""
-    (w1, b1), *rest = phi
-    y, start = b1, 0
-    for x in inputs:
-        width = x.shape[-1]
-        y = y + x @ w1[start:start + width]
-        start += width
+    w1s, b1, rest = phi
+    y = b1
+    for x, w1 in zip(inputs, w1s, strict=True):
+        y = y + x @ w1
     if rest:
         (w2, b2), = rest
         y = np.maximum(y, 0.0) @ w2 + b2
     return y
+
+
+def layer_norm(x: np.ndarray) -> np.ndarray:
+    """numpy twin of fleet.model.layer_norm (one vector at a time, no shared statistics)."""
+    mu = x.mean(-1, keepdims=True)
+    c = x - mu
+    return c / np.sqrt((c * c).mean(-1, keepdims=True) + 1e-5)
 
 
 class RobotDGNN:
@@ -105,11 +122,16 @@ class RobotDGNN:
         self.kept = keep_edges(costs, cfg.edges_per_robot)
         kept_costs = costs[self.kept]
         self.lc = log_costs(kept_costs)
-        self.he = apply(weights.enc, edge_features(kept_costs, cfg))  # [K, F]
+        self.he = self._update(0.0, apply(weights.enc, edge_features(kept_costs, cfg)), residual=False)  # [K, F]
         self.hg = np.zeros_like(self.he)
         self.hr = np.zeros(cfg.features)
         self.round = 0
         self._h_edges: np.ndarray | None = None
+
+    def _update(self, old, new: np.ndarray, residual: bool | None = None) -> np.ndarray:
+        """fleet.model.update: phi's output, plus the old value with `residual`, then the layer norm."""
+        out = old + new if (self.cfg.residual if residual is None else residual) else new
+        return layer_norm(out) if self.cfg.norm else out
 
     @property
     def rounds(self) -> int:
@@ -128,47 +150,81 @@ class RobotDGNN:
         return RoundMessage(self.kept.astype(np.int32), self._h_edges.astype(np.float32),
                             self.lc.astype(np.float32))
 
+    def _heard(self, received: Sequence[RoundMessage]):
+        """What the neighbours said about our kept goals: hears bool [D, K] (neighbour d keeps our
+        goal a), the sum of their H for each goal [K, F], their log-costs [D, K] (0 where d does not
+        keep the goal). Vectorized over neighbours: a round at N = 200 hears 100+ of them."""
+        k, f = self.he.shape
+        d = len(received)
+        hears = np.zeros((d, k), dtype=bool)
+        nbr_lc = np.zeros((d, k))
+        if not d:
+            return hears, np.zeros((k, f)), nbr_lc
+        try:
+            sizes = [m.goals.shape[0] for m in received]
+            rows = [m.embedding.shape[0] for m in received]
+            lc_rows = [m.log_costs.shape[0] for m in received]
+        except (AttributeError, IndexError):  # not arrays (or 0-d): convert, then check the same way
+            received = [RoundMessage(np.atleast_1d(np.asarray(m.goals)), np.asarray(m.embedding),
+                                     np.atleast_1d(np.asarray(m.log_costs))) for m in received]
+            return self._heard(received)
+        goals = np.concatenate([m.goals for m in received]).astype(np.int64, copy=False)
+        try:
+            emb = np.concatenate([m.embedding for m in received])
+            lcs = np.concatenate([m.log_costs for m in received])
+        except ValueError:
+            raise ValueError("a neighbour's message does not fit this model (shapes)") from None
+        if (sizes != rows or sizes != lc_rows or goals.ndim != 1 or lcs.ndim != 1 or emb.ndim != 2
+                or emb.shape[1] != f):
+            raise ValueError("a neighbour's message does not fit this model (shapes)")
+        if goals.size and (goals.min() < 0 or goals.max() >= self.goal_count):
+            raise ValueError("a neighbour's message names a goal outside this goal set")
+        owner = np.repeat(np.arange(d), sizes)
+        # Where each of our kept goals sits in our slots (-1: not kept), then for every entry heard.
+        slot_of = np.full(self.goal_count, -1, dtype=np.int64)
+        slot_of[self.kept] = np.arange(k)
+        slot = slot_of[goals]
+        ours = np.flatnonzero(slot >= 0)
+        who, where = owner[ours], slot[ours]
+        hears[who, where] = True
+        if np.count_nonzero(hears) != ours.size:
+            raise ValueError("a neighbour's message names a goal twice")
+        nbr_lc[who, where] = lcs[ours]
+        pick = np.zeros((k, goals.size))
+        pick[where, ours] = 1.0
+        h_sum = pick @ emb  # [K, F]
+        return hears, h_sum, nbr_lc
+
+    def _neighbour_max(self, received: Sequence[RoundMessage], own_h: np.ndarray) -> np.ndarray:
+        """meanmax: per kept goal, the max of our H and of the neighbours that keep it."""
+        top = own_h.copy()
+        slot_of = {int(g): a for a, g in enumerate(self.kept)}
+        for m in received:
+            for c, g in enumerate(np.asarray(m.goals).tolist()):
+                a = slot_of.get(g)
+                if a is not None:
+                    top[a] = np.maximum(top[a], m.embedding[c])
+        return top
+
     def step(self, received: Sequence[RoundMessage]) -> None:
         """Finish the round with the neighbours' messages of this round (own message excluded)."""
         if self._h_edges is None:
             self.message()
         cfg = self.cfg
         layer = self.w.layers[self.round]
-        k, f = self.he.shape
         own_h = self._h_edges
-        # f_map: for each of our goals, where a neighbour published it (-1: it does not keep it).
-        d = len(received)
-        if d:
-            goals = [np.asarray(m.goals, dtype=np.int64) for m in received]
-            sizes = [g.shape[0] for g in goals]
-            for g, m in zip(goals, received, strict=True):
-                if g.ndim != 1 or m.embedding.shape != (g.shape[0], f) or m.log_costs.shape != g.shape:
-                    raise ValueError("a neighbour's message does not fit this model (shapes)")
-            flat_goals = np.concatenate(goals)
-            if ((flat_goals < 0) | (flat_goals >= self.goal_count)).any():
-                raise ValueError("a neighbour's message names a goal outside this goal set")
-            owner = np.repeat(np.arange(d), sizes)
-            lookup = np.full((d, self.goal_count), -1, dtype=np.int64)
-            lookup[owner, flat_goals] = np.arange(flat_goals.shape[0])
-            at = lookup[:, self.kept]  # [D, K]
-            hears = at >= 0
-            nbr_h = np.concatenate([m.embedding for m in received])[at]  # [D, K, F]; -1 rows masked below
-            nbr_h[~hears] = 0.0
-            nbr_lc = np.concatenate([m.log_costs for m in received])[at]
-        else:
-            hears = np.zeros((0, k), dtype=bool)
-            nbr_h = np.zeros((0, k, f))
-            nbr_lc = np.zeros((0, k))
-        parts = [(own_h + nbr_h.sum(0)) / (1.0 + hears.sum(0))[:, None]]
+        hears, h_sum, nbr_lc = self._heard(received)
+        d = hears.shape[0]
+        parts = [(own_h + h_sum) / (1.0 + hears.sum(0))[:, None]]
         if cfg.aggregate == "meanmax":
-            parts.append(np.maximum(own_h, np.where(hears[..., None], nbr_h, -np.inf).max(0)) if d else own_h)
+            parts.append(self._neighbour_max(received, own_h))
         if cfg.compare_costs:
             parts.append(comparison_features(self.lc, nbr_lc.T, hears.T, d))
         msg = apply(layer["ac1"], self.hg, self.he)
-        hr_new = apply(layer["ac2"], self.hr, msg.mean(0))
-        self.hg = apply(layer["gc"], self.hg, *parts)
+        hr_new = self._update(self.hr, apply(layer["ac2"], self.hr, msg.mean(0)))
+        self.hg = self._update(self.hg, apply(layer["gc"], self.hg, *parts))
         self.hr = hr_new
-        self.he = apply(layer["eu"], self.he, self.hr, self.hg)
+        self.he = self._update(self.he, apply(layer["eu"], self.he, self.hr, self.hg))
         self.round += 1
         self._h_edges = None
 

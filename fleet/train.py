@@ -43,12 +43,15 @@ class TrainConfig:
     beta: float = 0.8  # eq. 15
     matching: str = "rms"  # "paper" (eq. 14 as printed), "rms" or "none"
     row_ce: float = 0.0  # weight of a row-wise softmax cross-entropy on the logits (0: paper)
+    labels: str = "hungarian"  # "hungarian" (paper) or "local": the L-hop optimum (what a robot can know)
     val_graphs: int = 500  # per training size, drawn with another seed
     threads: int = 2
 
     def __post_init__(self) -> None:
         if self.matching not in ("paper", "rms", "none"):
             raise FleetError(f"matching must be paper, rms or none, got {self.matching!r}")
+        if self.labels not in ("hungarian", "local"):
+            raise FleetError(f"labels must be hungarian or local, got {self.labels!r}")
         if min(self.robots) < 2 or self.graphs < 1 or self.epochs < 0 or self.batch < 1:
             raise FleetError(f"invalid training configuration {self}")
         if not 0 <= self.alpha <= 1 or not 0 <= self.beta <= 1:
@@ -72,11 +75,18 @@ class Dataset:
     costs: torch.Tensor  # [G, N, N]
     adjacency: torch.Tensor  # [G, N, N] bool
     kept: torch.Tensor  # [G, N, K]
-    label: torch.Tensor  # [G, N, M] bool, the Hungarian assignment
+    label: torch.Tensor  # [G, N, M] bool, the Hungarian assignment (or the L-hop optimum)
 
     @classmethod
-    def build(cls, inst: Instances, k: int) -> Dataset:
-        label = one_hot(hungarian(inst.costs), inst.goals)
+    def build(cls, inst: Instances, k: int, local_rounds: int | None = None) -> Dataset:
+        """Labels: the Hungarian assignment, or with `local_rounds` = L the information limit (each
+        robot's goal in the exact assignment over the robots within L hops; fleet.evaluate)."""
+        if local_rounds is None:
+            label = one_hot(hungarian(inst.costs), inst.goals)
+        else:
+            from fleet.evaluate import information_limit
+
+            label = one_hot(information_limit(inst, local_rounds), inst.goals)
         return cls(torch.from_numpy(inst.costs.astype(np.float32)), torch.from_numpy(inst.adjacency),
                    torch.from_numpy(keep_edges(inst.costs, k)), torch.from_numpy(label))
 
@@ -87,10 +97,10 @@ class Dataset:
         return Dataset(self.costs[index], self.adjacency[index], self.kept[index], self.label[index])
 
 
-def make_datasets(cfg: TrainConfig, k: int, count: int, seed: int) -> list[Dataset]:
+def make_datasets(cfg: TrainConfig, k: int, count: int, seed: int, local_rounds: int | None = None) -> list[Dataset]:
     per_size = max(1, count // len(cfg.robots))
-    return [Dataset.build(generate(per_size, n, cost=cfg.cost, density=cfg.density, seed=seed + 7919 * n)[0], k)
-            for n in cfg.robots]
+    return [Dataset.build(generate(per_size, n, cost=cfg.cost, density=cfg.density, seed=seed + 7919 * n)[0], k,
+                          local_rounds) for n in cfg.robots]
 
 
 def dense_scores(scores: torch.Tensor, kept: torch.Tensor, goals: int) -> torch.Tensor:
@@ -166,7 +176,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
     metrics_path = out.with_suffix(".metrics.jsonl")
     torch.manual_seed(cfg.seed)
     t_data = time.perf_counter()
-    train_sets = make_datasets(cfg, model_cfg.edges_per_robot, cfg.graphs, cfg.seed)
+    train_sets = make_datasets(cfg, model_cfg.edges_per_robot, cfg.graphs, cfg.seed,
+                               model_cfg.rounds if cfg.labels == "local" else None)
     val_sets = make_datasets(cfg, model_cfg.edges_per_robot, cfg.val_graphs * len(cfg.robots), cfg.seed + 1)
     if model_cfg.edge_features == "cost" and model_cfg.cost_scale == 1.0 and cfg.cost != "uniform":
         # A fleet-wide constant that every robot knows (it ships in the model file), not per instance.
@@ -214,6 +225,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
         train_seconds += time.perf_counter() - t0
         record = {"epoch": epoch + 1, "seconds": round(train_seconds, 2),
                   **{k: round(v / len(perm), 5) for k, v in sums.items()}}
+        # Validation against the Hungarian assignment (the paper's F1), whatever the training labels.
         for n, vd in zip(cfg.robots, val_sets, strict=True):
             logits = predict(model, vd)
             record[f"val_f1_n{n}"] = round(edge_f1(logits, vd), 4)

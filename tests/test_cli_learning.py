@@ -75,6 +75,32 @@ def test_information_limit_is_exact_with_full_communication_and_local_without():
         np.testing.assert_array_equal(information_limit(alone, rounds), costs.argmin(-1))
 
 
+def test_information_limit_knows_exactly_the_robots_within_l_hops():
+    """On a path 0 - 1 - 2, robot 0 alone with robot 1 takes goal 0; once it knows robot 2 (2 hops),
+    which needs goal 0 more, the joint optimum sends robot 0 to goal 1."""
+    costs = np.array([[[0.0, 1.0, 9.0], [9.0, 9.0, 0.0], [0.0, 9.0, 9.0]]])
+    path = np.array([[[1, 1, 0], [1, 1, 1], [0, 1, 1]]], dtype=bool)
+    inst = Instances(costs, path)
+    assert information_limit(inst, 1)[0, 0] == 0
+    assert information_limit(inst, 2)[0, 0] == 1
+    # And on random sparse graphs, against each robot's own breadth-first neighbourhood.
+    from scipy.optimize import linear_sum_assignment
+
+    from fleet.instances import generate
+
+    inst, _ = generate(8, 9, density=(0.15, 0.4), seed=21)
+    for rounds in (1, 2, 3):
+        got = information_limit(inst, rounds)
+        for b in range(inst.batch):
+            for i in range(inst.robots):
+                known = {i}
+                for _ in range(rounds):
+                    known |= {k for j in known for k in np.flatnonzero(inst.adjacency[b, j])}
+                members = np.array(sorted(known))
+                rows, cols = linear_sum_assignment(inst.costs[b, members])
+                assert got[b, i] == cols[list(members[rows]).index(i)], (rounds, b, i)
+
+
 def test_the_core_never_imports_agent_or_groundstation():
     import ast
     from pathlib import Path

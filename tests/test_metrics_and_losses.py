@@ -11,7 +11,7 @@ import torch
 
 from fleet.metrics import assignment_cost, complete_on_the_way, f1_score, gap_percent
 from fleet.modelconfig import VARIANTS, ModelConfig
-from fleet.train import Dataset, TrainConfig, loss_terms, matching_loss, train
+from fleet.train import Dataset, TrainConfig, loss_terms, make_datasets, matching_loss, train
 
 
 def test_f1_hand_case():
@@ -59,18 +59,32 @@ def test_balanced_bce_hand_case():
     assert float(loss_terms(logits, data, cfg)["loss"]) == pytest.approx(expected, rel=1e-6)
 
 
-def test_tiny_training_run_lowers_the_loss_and_writes_its_files(tmp_path):
-    cfg = TrainConfig(robots=(5,), graphs=400, epochs=4, batch=50, val_graphs=100)
-    model_cfg = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "features": 16, "rounds": 2})
+def test_tiny_training_run_beats_the_cheapest_goal_and_writes_its_files(tmp_path):
+    cfg = TrainConfig(robots=(5,), graphs=1000, epochs=8, batch=50, val_graphs=200, cost="sqdist", row_ce=0.5,
+                      threads=1)
+    model_cfg = ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "features": 16, "rounds": 2})
     meta = train(model_cfg, cfg, tmp_path / "m.npz")
     lines = [json.loads(x) for x in (tmp_path / "m.metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in lines] == [1, 2, 3, 4]
+    assert [r["epoch"] for r in lines] == list(range(1, 9))
     assert lines[-1]["loss"] < lines[0]["loss"]
-    # Better than a robot that just takes its cheapest goal would not be guaranteed this early,
-    # but better than chance (1/5) is.
-    assert lines[-1]["val_acc_n5"] > 0.3
+    # The bar is a robot that just takes its cheapest goal, on the same validation set (0.55 here;
+    # a few seconds of training reach 0.68): training on wrong labels, or not at all, stays below it.
+    val, = make_datasets(cfg, model_cfg.edges_per_robot, cfg.val_graphs, cfg.seed + 1)
+    cheapest = float((val.label.float().argmax(-1) == val.costs.argmin(-1)).float().mean())
+    assert 0.5 < cheapest < 0.6
+    assert lines[-1]["val_acc_n5"] > cheapest + 0.06, (lines[-1]["val_acc_n5"], cheapest)
     assert (tmp_path / "m.npz").exists() and (tmp_path / "m.ckpt").exists()
-    assert meta["epochs_done"] == 4
+    assert meta["epochs_done"] == 8
+
+
+def test_local_labels_are_the_information_limit():
+    from fleet.evaluate import information_limit
+    from fleet.instances import generate
+
+    inst, _ = generate(6, 8, density=0.3, seed=4)
+    data = Dataset.build(inst, 8, local_rounds=2)
+    np.testing.assert_array_equal(data.label.numpy().argmax(-1), information_limit(inst, 2))
+    assert (data.label.numpy().sum(-1) == 1).all()
 
 
 def test_training_resumes_from_its_checkpoint(tmp_path):

@@ -17,8 +17,9 @@ METHODS = list(sim.ALL_METHODS)
 
 
 def require(method: str) -> int | None:
-    """Skip a case while its method is not in the tree yet (they are written in parallel).
-    Returns an L the method can run with (DGNN-GA needs a model file per L)."""
+    """Skip a case while its method's module is not in the tree yet (they are written in parallel);
+    a method that is there but crashes, or runs for no L at all, fails. Returns an L the method can
+    run with (DGNN-GA needs a model file per L)."""
     if method in sim.MOVING_METHODS:
         pytest.importorskip(sim.MOVING_METHODS[method], reason=f"{method}: its module is not there yet")
         pytest.importorskip(sim.INITIAL_ASSIGNMENT, reason=f"{method}: initial_assignment is not there yet")
@@ -28,8 +29,12 @@ def require(method: str) -> int | None:
         reason = sim.method_unavailable(method, rounds)
         if reason is None:
             return rounds
+        if "not there yet" in reason:
+            pytest.skip(f"{method}: {reason}")
+        if reason.startswith("it fails"):
+            pytest.fail(f"{method} crashes with L = {rounds}: {reason}")
         reasons.append(reason)
-    pytest.skip(f"{method}: {reasons[0]}")
+    pytest.fail(f"{method} runs with no L in (2, 5, 3, 1): {reasons[0]}")
 
 
 def one(*points) -> np.ndarray:

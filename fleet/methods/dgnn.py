@@ -32,8 +32,9 @@ class DGNNMethod(Method):
 
         return read_model_file(self.checkpoint or default_model_path()).config.rounds
 
-    def model(self, rounds: int):
-        path = self.checkpoint if self.checkpoint is not None else model_for_rounds(rounds)
+    def model(self, rounds: int, family: str | None = "sqdist"):
+        """The checkpoint, or the shipped model for L = rounds and the instances' cost family."""
+        path = self.checkpoint if self.checkpoint is not None else model_for_rounds(rounds, family)
         if path not in self._models:
             self._models[path] = from_model_file(read_model_file(path)).eval()
         model = self._models[path]
@@ -42,7 +43,7 @@ class DGNNMethod(Method):
         return model
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
-        model = self.model(rounds)
+        model = self.model(rounds, inst.cost_family)
         if self.threads:
             torch.set_num_threads(self.threads)
         cfg = model.cfg
