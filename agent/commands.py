@@ -54,7 +54,12 @@ def start(
     plan = plan_from_config(cfg)
     zc = zenoh_config(cfg, rid)
     autopilot = make_autopilot(cfg.robot(rid).autopilot, rid)
-    serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after))
+    import zenoh
+
+    try:
+        serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after))
+    except zenoh.ZError as exc:  # the session did not open: a port in use, an address of another machine
+        raise listen_error(cfg, rid, exc) from None
 
 
 def _exit_after(text: str | None) -> tuple[str, int] | None:
@@ -64,6 +69,22 @@ def _exit_after(text: str | None) -> tuple[str, int] | None:
     if phase not in ("round", "resolve") or not exchange.isdigit():
         raise FleetError(f"--exit-after must be round:K or resolve:K, got {text!r}")
     return phase, int(exchange)
+
+
+def listen_error(cfg, rid: str, exc: BaseException) -> FleetError:
+    """One line for a session that did not open. Checked after Zenoh tried rather than by binding a
+    socket first: Zenoh's own rules decide (a pre-check refused ports Zenoh would have taken)."""
+    from agent.transport import zenoh_error
+
+    text = zenoh_error(exc)
+    listen = ", ".join(cfg.robot(rid).listen) or "its listen endpoint"
+    if "os error 98" in text or "address already in use" in text.lower():
+        return FleetError(f"robot {rid}: {listen} is in use: is agent {rid} already running? "
+                          "(or another program holds that port)")
+    if "os error 99" in text or "cannot assign requested address" in text.lower():
+        return FleetError(f"robot {rid}: this machine has none of the addresses of {listen}: "
+                          "is --id right for this drone?")
+    return FleetError(f"robot {rid}: Zenoh: {text}")
 
 
 @certs_app.command("init")

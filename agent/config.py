@@ -20,6 +20,14 @@ from fleet.errors import FleetError
 from fleet.wire import ID_PATTERN
 
 NEIGHBOUR_MODES = ("all", "range", "list")
+# Two multicopters hovering at goals closer than this would touch, given a position error of a
+# few decimetres each; a fleet of small drones may lower it in its config.
+DEFAULT_GOAL_SEPARATION = 2.0
+# Endpoint protocols written host:port, whose port is checked here rather than by Zenoh at open.
+HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+# Where a Zenoh file named without a folder is found when it is not next to the fleet config:
+# the project's own configs/ (a copied configs/fleet.yaml keeps working anywhere).
+SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
 class ConfigError(FleetError):
@@ -80,6 +88,8 @@ class FleetConfig:
     certs: Path | None = None  # mTLS certificate folder (agent.certs layout); None = no TLS
     geofence_min: tuple[float, float, float] | None = None
     geofence_max: tuple[float, float, float] | None = None
+    goal_separation: float = DEFAULT_GOAL_SEPARATION  # m: closer goals in one set are refused
+    default_altitude: float | None = None  # m (fleet-frame z) for goals without z; None = z is required
     path: Path | None = None
 
     @property
@@ -117,14 +127,31 @@ def _endpoints(value: Any, where: str) -> tuple[str, ...]:
         value = [value]
     if not isinstance(value, list) or not all(isinstance(v, str) and "/" in v for v in value):
         raise ConfigError(f"{where}: listen must be an endpoint such as tcp/127.0.0.1:7447 or a list of them")
+    for v in value:
+        endpoint_port(v, where)
     return tuple(value)
+
+
+def endpoint_port(endpoint: str, where: str = "endpoint") -> tuple[str, int] | None:
+    """(host, port) of a host:port endpoint such as tcp/127.0.0.1:7447, checked; None for other forms.
+    Zenoh would only refuse a bad port when the session opens (ZError "invalid port value")."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in HOST_PORT_PROTOCOLS:
+        return None
+    addr = rest.split("#", 1)[0].split("?", 1)[0]
+    host, sep, port = addr.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"{where}: endpoint {endpoint!r} needs host:port, such as {proto}/127.0.0.1:7447")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"{where}: endpoint {endpoint!r} has port {port!r}; a port is a number in 0..65535")
+    return host.strip("[]"), int(port)
 
 
 def _number(data: dict, key: str, default: float, where: str, positive: bool = True) -> float:
     value = data.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or (
             positive and value <= 0):
-        raise ConfigError(f"{where}: {key} must be a positive number, got {value!r}")
+        raise ConfigError(f"{where}: {key} must be a {'positive ' if positive else ''}number, got {value!r}")
     return float(value)
 
 
@@ -137,9 +164,23 @@ def _path(base: Path, value: Any, key: str) -> Path | None:
     return p if p.is_absolute() else base / p
 
 
+def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
+    """Relative to the fleet config, as every path in it; a bare file name that is not there is the
+    project's own configs/ file of that name (configs/fleet.yaml copied elsewhere names
+    zenoh-loopback.json5). `fleet goals send --dry-run` says which file is used."""
+    p = _path(base, value, key)
+    if p is None or p.exists():
+        return p
+    shipped = SHIPPED_CONFIGS / str(value)
+    if Path(str(value)).name == str(value) and shipped.is_file():
+        return shipped
+    return p  # missing: zenoh_config (and --dry-run) say so
+
+
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
-              "round_timeout", "barrier_timeout",
-              "state_period", "model", "zenoh", "certs", "geofence", "schema"}
+              "round_timeout", "barrier_timeout", "state_period", "model", "zenoh", "certs", "geofence",
+              "goal_separation", "default_altitude",
+              "schema"}
 
 
 def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> FleetConfig:
@@ -166,11 +207,24 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         autopilot = item.get("autopilot") or {}
         if not isinstance(autopilot, dict):
             raise ConfigError(f"{where}: robots[{i}].autopilot must be a mapping")
-        robots.append(RobotEntry(rid, i, _endpoints(item.get("listen"), f"{where}: robots[{i}]"), dict(autopilot),
-                                 _path(base, item.get("zenoh"), f"robots[{i}].zenoh")))
+        listen = _endpoints(item.get("listen"), f"{where}: robots[{i}] ({rid})")
+        for v in listen:
+            hp = endpoint_port(v)
+            if hp is not None and hp[1] == 0:
+                raise ConfigError(f"{where}: robots[{i}] ({rid}) listens on {v}: port 0 is a random port, "
+                                  "which the others cannot connect to")
+        robots.append(RobotEntry(rid, i, listen, dict(autopilot),
+                                 _zenoh_path(base, item.get("zenoh"), f"robots[{i}].zenoh")))
     ids = [r.id for r in robots]
-    if len(set(ids)) != len(ids):
-        raise ConfigError(f"{where}: duplicate robot ids")
+    dup = sorted({r for r in ids if ids.count(r) > 1})
+    if dup:
+        raise ConfigError(f"{where}: duplicate robot ids {dup}")
+    seen: dict[str, str] = {}
+    for r in robots:
+        for v in r.listen:
+            if v in seen:
+                raise ConfigError(f"{where}: robots {seen[v]} and {r.id} both listen on {v}")
+            seen[v] = r.id
     gs = data.get("ground_station") or {}
     if isinstance(gs, str):
         gs = {"id": gs}
@@ -225,6 +279,12 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
             raise ConfigError(f"{where}: geofence must be {{min: [x, y, z], max: [x, y, z]}}") from None
         if len(fmin) != 3 or len(fmax) != 3 or any(a > b for a, b in zip(fmin, fmax, strict=True)):
             raise ConfigError(f"{where}: geofence min and max must be 3 values each, min <= max")
+    default_altitude = data.get("default_altitude")
+    if default_altitude is not None:
+        default_altitude = _number(data, "default_altitude", 0.0, where, positive=False)
+    separation = data.get("goal_separation", DEFAULT_GOAL_SEPARATION)
+    if isinstance(separation, bool) or not isinstance(separation, int | float) or not 0 <= separation < math.inf:
+        raise ConfigError(f"{where}: goal_separation must be a number of metres >= 0, got {separation!r}")
     return FleetConfig(
         fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
         ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
@@ -232,16 +292,20 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         round_timeout=_number(data, "round_timeout", 0.5, where),
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
         state_period=_number(data, "state_period", 0.25, where),
-        model=_path(base, data.get("model"), "model"), zenoh=_path(base, data.get("zenoh"), "zenoh"),
-        certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax, path=path)
+        model=_path(base, data.get("model"), "model"), zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),
+        certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax,
+        goal_separation=float(separation), default_altitude=default_altitude, path=path)
 
 
 def load(path: str | Path) -> FleetConfig:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8-sig")  # a BOM from a Windows editor is harmless
     except OSError as exc:
         raise ConfigError(f"cannot read the fleet config {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}): "
+                          "a fleet config is a YAML or JSON text file") from None
     try:
         if path.suffix == ".json":
             data = json.loads(text)

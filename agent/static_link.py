@@ -49,13 +49,38 @@ class StaticAutopilot:
         pass
 
 
+KINDS = ("static", "kinematic", "mavlink")
+
+
+def _kind(spec: dict, robot_id: str) -> tuple[str, dict]:
+    spec = dict(spec)
+    kind = spec.pop("type", None) or spec.get("kind", "static")
+    if kind not in KINDS:  # checked first: a typo must not be reported as the options it does not take
+        raise FleetError(f"robot {robot_id}: unknown autopilot kind {kind!r} (kinds: {', '.join(KINDS)})")
+    return kind, spec
+
+
+def check_autopilot(spec: dict, robot_id: str) -> None:
+    """Validate an `autopilot:` entry without opening any link (`fleet goals send --dry-run`)."""
+    kind, spec = _kind(spec, robot_id)
+    if kind == "static":
+        make_autopilot(spec, robot_id)
+        return
+    from agent import autopilot as ap
+
+    spec["kind"] = kind
+    try:
+        ap.AutopilotConfig.from_dict(spec)
+    except FleetError as exc:
+        raise FleetError(f"robot {robot_id}: {exc}") from None
+
+
 def make_autopilot(spec: dict, robot_id: str):
     """The autopilot link of a robot from its `autopilot:` entry of the fleet config.
 
     `kind: static` (or `type: static`, or no entry) is the fixed vehicle above; anything else goes to
     agent.autopilot (`kind: kinematic` or `kind: mavlink` with their options)."""
-    spec = dict(spec)
-    kind = spec.pop("type", None) or spec.get("kind", "static")
+    kind, spec = _kind(spec, robot_id)
     if kind == "static":
         extra = set(spec) - {"position", "kind"}
         if extra:

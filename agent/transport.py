@@ -10,6 +10,7 @@ and the wire tests stay light.
 from __future__ import annotations
 
 import json
+import re
 
 from agent.certs import CA_CERT, cert_paths
 from agent.config import ConfigError, FleetConfig
@@ -53,8 +54,9 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
     path = own or cfg.zenoh
     try:
         if path is not None:
-            if not path.exists():
-                raise ConfigError(f"no such Zenoh config file: {path}")
+            if not path.is_file():
+                where = f" (named in {cfg.path}; relative paths are relative to that file)" if cfg.path else ""
+                raise ConfigError(f"no such Zenoh config file: {path}{where}")
             zc = zenoh.Config.from_file(str(path))
         else:
             zc = zenoh.Config.from_json5(json.dumps(DEFAULT_ZENOH))
@@ -83,6 +85,12 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
     except Exception as exc:  # zenoh raises ZError for a bad file or key
         raise ConfigError(f"bad Zenoh configuration ({path or 'built-in'}): {exc}") from None
     return zc
+
+
+def zenoh_error(exc: BaseException) -> str:
+    """A ZError's message without the Rust source locations it carries."""
+    text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc))
+    return " ".join(text.split()).strip(" .[]") or type(exc).__name__
 
 
 def _get(zc, key: str):

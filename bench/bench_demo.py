@@ -33,6 +33,10 @@ from groundstation.launch import random_model  # noqa: E402
 TARGET_OVERHEAD_S = 30.0
 
 
+def _num(v):
+    return float("nan") if v is None else v  # E % flown is None unless every drone has a goal of its own
+
+
 def run_once(args, checkpoint: Path, seed: int) -> dict:
     cmd = [sys.executable, "-m", "fleet.cli", "demo", "--json", "--robots", str(args.robots), "--rounds",
            str(args.rounds), "--seed", str(seed), "--autopilot", args.autopilot, "--speed", str(args.speed),
@@ -82,7 +86,7 @@ def main() -> None:
             print(f"{k:>3} {s['start']:>6.2f} {s['ready']:>6.2f} {s['assign']:>7.3f} {s['fly']:>6.2f} "
                   f"{s['total']:>6.2f} {r['to_goals_s']:>9.2f} {r['flight_ideal_s']:>7.2f} {r['overhead']:>9.2f} "
                   f"{1000 * s['assign']:>7.0f} {r['assignment_ms'] or float('nan'):>10.0f} "
-                  f"{max(r['round_ms']):>13.1f} {sum(r['arrived']):>4}/{r['robots']:<3} {r['gap_percent']:>7.1f}")
+                  f"{max(r['round_ms']):>13.1f} {sum(r['arrived']):>4}/{r['robots']:<3} {_num(r['gap_percent']):>7.1f}")
         worst = max(r["overhead"] for r in runs)
         all_arrived = all(all(r["arrived"]) for r in runs)
         print()

@@ -1,4 +1,6 @@
-# A fleet of five agents on this machine (loopback): start each with
+# A fleet of five agents on this machine (loopback). Their autopilots are `kind: static`: vehicles
+# that never move (the assignment runs, nothing flies); `fleet demo` flies simulated PX4/ArduPilot
+# vehicles, and a real drone has `kind: mavlink`. Start each agent with
 #   fleet agent start --config configs/fleet.yaml --id r0      (r1 ... r4 likewise)
 # then from another shell
 #   fleet goals send configs/goals/square.yaml --config configs/fleet.yaml
@@ -32,7 +34,10 @@ round_timeout: 0.5     # s a round waits for a neighbour before going on without
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
 state_period: 0.25     # s between state messages
 model: null            # model file; null = the one shipped with the package
+# Relative to this file; a bare name not found here is the project's configs/ file of that name.
 zenoh: zenoh-loopback.json5
 # certs: certs         # mTLS + access control: `fleet certs init --config configs/fleet.yaml`
 #                      # (and use tls/ endpoints in listen)
 geofence: {min: [-50, -50, 0], max: [50, 50, 30]}
+goal_separation: 2.0   # m: a goal set with two goals closer than this is refused
+default_altitude: 5.0  # m (z) for goals that give none; left out, every goal must give z

@@ -3,7 +3,8 @@
 Each part of the project registers its own commands from its own module (`register(app)`), so this
 file stays an index; `agent` and `groundstation` come in through entry points. Heavy imports (torch,
 zenoh, pymavlink) happen inside the commands, which keeps `fleet --help` quick. A `FleetError`
-anywhere becomes one clear line and exit code 2, never a traceback.
+anywhere becomes one clear line and exit code 2, never a traceback; so does a command that needs
+torch on an install without the `learn` extra (the runtime needs none).
 """
 
 from __future__ import annotations
@@ -44,6 +45,13 @@ def main() -> None:
         app()
     except FleetError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
+        sys.exit(2)
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] != "torch":
+            raise
+        command = " ".join(a for a in sys.argv[1:3] if not a.startswith("-"))
+        typer.secho(f"error: `fleet {command}` needs torch, which this install leaves out: "
+                    "pip install 'fleet[learn]'", err=True, fg=typer.colors.RED)
         sys.exit(2)
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)

@@ -29,29 +29,59 @@ def _load(config: Path):
     return fleet_config.load(config)
 
 
+def check_config(cfg) -> list[str]:
+    """Everything about the fleet config that would otherwise fail only when a session opens or an
+    agent starts: each node's Zenoh configuration (its file, certificates, endpoints) and each
+    robot's autopilot entry. -> notes worth showing (which Zenoh files are used)."""
+    from agent.static_link import check_autopilot
+    from agent.transport import zenoh_config
+
+    used = set()
+    for node in [cfg.ground_station, *cfg.robot_ids]:
+        zenoh_config(cfg, node)
+        own = cfg.robot(node).zenoh if node in cfg.robot_ids else None
+        used.add(str(own or cfg.zenoh or "built-in loopback settings"))
+    for r in cfg.robots:
+        check_autopilot(r.autopilot, r.id)
+    return [f"Zenoh: {', '.join(sorted(used))}"]
+
+
 @goals_app.command("send")
 def send(
     file: Path = typer.Argument(..., help="goals: YAML, JSON or CSV with id, x, y[, z] in the fleet frame"),
     config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
     timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
     ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="validate the file and stop"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="check the goal file and the fleet config, send nothing"),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
     follow: float = typer.Option(0.0, "--follow", help="s to watch conflicts left at decision time being settled "
                                                       "in flight (the robots settle them when they meet)"),
 ) -> None:
-    """Send a goal set under a new mission id and print the fleet's assignment."""
-    from groundstation.goals import load_goals
+    """Send a goal set under a new mission id and print the fleet's assignment.
+
+    Exit code 0: every live robot of the fleet decided and none refused its goal; 1: some robot did
+    not decide (or none did), or a goal was refused; 2: a mistake in the command, the goal file or
+    the fleet config (nothing was sent).
+    """
+    from groundstation.goals import read_goals
     from groundstation.station import GroundStation, check_enough_goals
 
+    for name, value in (("--timeout", timeout), ("--ready-timeout", ready_timeout), ("--follow", follow)):
+        if value is not None and (not math.isfinite(value) or value < 0):
+            raise FleetError(f"{name} must be a number of seconds >= 0, got {value}")
     cfg = _load(config)
-    ids, pos = load_goals(file, (cfg.geofence_min, cfg.geofence_max))
+    goals_in = read_goals(file, cfg)
+    ids, pos = goals_in.ids, goals_in.positions
+    if goals_in.defaulted:
+        typer.echo(f"note: z = {cfg.default_altitude:g} m (the fleet config's default_altitude) for "
+                   f"{len(goals_in.defaulted)} goal(s) without z: {', '.join(goals_in.defaulted[:10])}"
+                   + (" ..." if len(goals_in.defaulted) > 10 else ""), err=True)
     if dry_run:
+        notes = check_config(cfg)
         check_enough_goals(len(ids), len(cfg.robots))
-        typer.echo(f"{file}: {len(ids)} valid goals")
+        typer.echo(f"{file}: {len(ids)} valid goals for fleet {cfg.fleet!r} ({len(cfg.robots)} robots); "
+                   + "; ".join(notes))
         return
-    if not math.isfinite(follow) or follow < 0:
-        raise FleetError(f"--follow must be a number of seconds >= 0, got {follow}")
     with GroundStation(cfg, watch_state=True) as gs:
         ready = gs.wait_ready(timeout=ready_timeout) & set(cfg.robot_ids)
         if not ready:
@@ -61,37 +91,54 @@ def send(
         if timeout is None:
             timeout = cfg.barrier_timeout + (10 + 2 * len(ready)) * cfg.round_timeout + 2.0
         result = gs.collect(goals, ready, timeout)
+        result = gs.outcomes(result, goals, max(1.0, 4 * cfg.state_period))
         result = gs.follow_conflicts(result, goals, follow)
     for rid in cfg.robot_ids:
         if rid not in ready:
             result["missing"].setdefault(rid, "not running")
+    result["default_altitude_for"] = goals_in.defaulted
+    live_undecided = sorted(set(result["missing"]) & ready)
+    result["ok"] = not live_undecided and not result["refused"] and result["decided"] > 0
     if as_json:
         typer.echo(json.dumps(result))
-        return
-    _print_result(result)
+    else:
+        _print_result(result)
+    if result["decided"] == 0:
+        typer.secho(f"error: no robot decided mission {result['mission']} within {timeout:.1f} s "
+                    f"({len(ready)} ready: " + ", ".join(f"{r} {result['missing'].get(r, '?')}" for r in sorted(ready))
+                    + ")", err=True, fg=typer.colors.RED)
+    elif not result["ok"]:
+        parts = [f"{r} did not decide ({result['missing'][r]})" for r in live_undecided]
+        parts += [f"{r} refused its goal: {why}" for r, why in result["refused"].items()]
+        typer.secho("error: " + "; ".join(parts), err=True, fg=typer.colors.RED)
+    if not result["ok"]:
+        raise typer.Exit(1)
 
 
 def _print_result(result: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from groundstation.station import gap_line
+
     table = Table(title=f"mission {result['mission']}: {result['decided']}/{result['robots']} robots decided")
-    for col in ("robot", "goal", "cost", "DGNN choice", "position", "ms", "timeouts"):
+    for col in ("robot", "goal", "cost", "DGNN choice", "position", "ms", "timeouts", "state"):
         table.add_column(col)
     for r in result["assignment"]:
         if "missing" in r:
-            table.add_row(r["robot"], f"[red]{r['missing']}[/red]", "", "", "", "", "")
+            table.add_row(r["robot"], f"[red]{r['missing']}[/red]", "", "", "", "", "", "")
             continue
         pos = "" if r.get("position") is None else ", ".join(f"{v:.1f}" for v in r["position"])
+        state = r.get("status") or ""
+        if r.get("error"):
+            state = f"[red]{state}: {r['error']}[/red]"
         table.add_row(r["robot"], str(r["goal"]), "" if r["cost"] is None else f"{r['cost']:.2f}",
                       str(r.get("dgnn_choice") or ""), pos, "" if r.get("ms") is None else f"{r['ms']:.1f}",
-                      str(r.get("timeouts") or 0))
+                      str(r.get("timeouts") or 0), state)
     console = Console()
     console.print(table)
-    gap = result.get("gap_percent")
-    console.print(f"total cost {result['total_cost']:.2f}; optimum {result.get('optimal_cost', float('nan')):.2f}; "
-                  f"gap {'n/a' if gap is None else f'{gap:.2f} %'}; "
-                  f"assignment {result.get('assignment_ms', float('nan')):.1f} ms")
+    ms = result.get("assignment_ms")
+    console.print(gap_line(result) + (f"; assignment {ms:.1f} ms" if ms is not None else ""))
     if result["conflicts"]:
         console.print("[yellow]conflicts left at decision time:[/yellow] " + "; ".join(
             f"{g}: {', '.join(rs)}" for g, rs in result["conflicts"].items()))
@@ -108,6 +155,8 @@ def _print_result(result: dict) -> None:
 
 
 def _status_rows(cfg, gs) -> list[dict]:
+    from groundstation.station import REFUSED, refusal_reason
+
     now = time.time()
     rows = []
     for rid in cfg.robot_ids:
@@ -120,7 +169,8 @@ def _status_rows(cfg, gs) -> list[dict]:
                         "age_s": round(now - gs.state_seen.get(rid, now), 2),
                         "last_assignment_ms": t.get("total_ms"), "rounds_ms": t.get("rounds_ms"),
                         "invalid": counters.get("invalid"), "timeouts": counters.get("timeouts"),
-                        "error": st.info.get("error") if isinstance(st.info, dict) else None})
+                        "error": refusal_reason(st) if st.status in REFUSED else (
+                            st.info.get("error") if isinstance(st.info, dict) else None)})
         rows.append(row)
     return rows
 
@@ -182,23 +232,36 @@ def _command(name: str):
         robot: list[str] = typer.Option([], "--robot", "-r", help="robot id (repeatable)"),
         all_robots: bool = typer.Option(False, "--all", help="every robot of the fleet"),
         config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
-        ready_timeout: float = typer.Option(3.0, help="s to wait for the targeted agents"),
+        timeout: float = typer.Option(3.0, "--timeout", help="s in all to reach the robots and see each carry it out"),
+        as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
     ) -> None:
         from groundstation.station import GroundStation
 
         if bool(robot) == all_robots:
             raise FleetError("give --robot ID (one or more) or --all")
+        if not math.isfinite(timeout) or timeout <= 0:
+            raise FleetError(f"--timeout must be a positive number of seconds, got {timeout}")
         cfg = _load(config)
         for r in robot:
             cfg.robot(r)
-        targets = list(robot) if robot else None
-        with GroundStation(cfg) as gs:
-            ready = gs.wait_ready(targets, timeout=ready_timeout)
-            gs.send_command(name, targets)
-            time.sleep(0.1)  # let the put leave before the session closes
-        reached = sorted((set(targets) if targets else set(cfg.robot_ids)) & ready)
-        typer.echo(f"{name} sent to {', '.join(reached) if reached else 'no running agent'}")
+        targets = list(dict.fromkeys(robot)) if robot else None
+        with GroundStation(cfg, watch_state=True) as gs:
+            result = gs.deliver_command(name, targets, timeout)
+        if as_json:
+            typer.echo(json.dumps(result))
+        delivered = result["delivered"]
+        line = (f"{name} carried out by {', '.join(delivered)} (slowest {max(delivered.values()):.2f} s)"
+                if delivered else f"{name} reached no robot")
+        if result["missing"]:
+            line += f"; not confirmed within {timeout:g} s by " + ", ".join(
+                f"{r} ({why})" for r, why in result["missing"].items())
+            typer.secho("error: " + line, err=True, fg=typer.colors.RED)
+            raise typer.Exit(1)
+        if not as_json:
+            typer.echo(line)
 
     command.__name__ = name
-    command.__doc__ = f"Tell robots to {name}: the agents pass it to their autopilots."
+    command.__doc__ = (f"Tell robots to {name}: the agents pass it to their autopilots.\n\n"
+                       "Exit code 0 when every robot targeted carried it out (its state says so) within --timeout, "
+                       "1 otherwise (the line says who did not and why), 2 for a mistake in the command.")
     return command

@@ -12,8 +12,11 @@ positions they joined the mission with, and the communication graph they used, s
 
 With --json it prints one object: `assignment` (goal index per robot at decision time, the saved
 instance's order), `flown_assignment` and `settled_in_flight` (conflicts left at decision time are
-settled when the drones meet on the way),
-`gap_percent`, `round_ms` (each round's duration for the fleet: its slowest robot's), `arrived` and
+settled when the drones meet on the way), `optimal_cost` (the Hungarian optimum on the same costs),
+`gap_percent` (E % of the goals flown, after that settling: None unless every drone flies to a goal
+of its own) beside `decision_gap_percent` (E % at decision time, conflicts left settled greedily as
+`fleet assign` computes it) and `flown_cost`: the same fields as `fleet goals send --json`;
+`round_ms` (each round's duration for the fleet: its slowest robot's), `arrived` and
 `arrival_s` per robot (s after the goal set was sent), `seconds` per phase (start, ready, assign,
 fly, total, stop), `flight_ideal_s` (the slowest drone's own flight time) and the settings used.
 
@@ -323,7 +326,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
     from agent.frames import FleetFrame, GeodeticPoint, VehicleFrame
     from agent.vehicle_sim import DEFAULT_HOME
     from groundstation.launch import launch
-    from groundstation.station import GroundStation
+    from groundstation.station import GroundStation, flown_gap
 
     opts.check()
     # The model's L is the mission's only for dgnn; dgnn-auction runs the model's own L first.
@@ -474,7 +477,11 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             out["settled_in_flight"] = {ids[i]: {"from": goal_ids[int(assignment[i])],
                                                  "to": goal_ids[g] if g >= 0 else None}
                                         for i, g in enumerate(flown.tolist()) if g != assignment[i]}
-            out["flown_cost"] = round(float(sum(costs[i, g] for i, g in enumerate(flown) if g >= 0)), 4)
+            gap = flown_gap(costs, flown, np.array(out["optimal_assignment"]))
+            out["gap_percent"] = None if gap is None else round(gap, 4)
+            out["flown_cost"] = None if gap is None else round(float(costs[np.arange(n), flown].sum()), 4)
+            if gap is None:
+                out["gap_note"] = "not every drone flies to a goal of its own"
             out["arrived"] = [i in arrival for i in range(n)]
             out["arrival_s"] = [None if i not in arrival else round(arrival[i], 3) for i in range(n)]
             out["distance_left_m"] = [None if i not in distance else round(distance[i], 3) for i in range(n)]
@@ -517,8 +524,9 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
         "optimal_assignment": optimal[0].tolist(),
         "total_cost": round(float(sum(costs[i, g] for i, g in enumerate(assignment) if g >= 0)), 4),
         "optimal_cost": round(float(assignment_cost(costs[None], optimal)[0]), 4),
-        # E % as `fleet assign` computes it: conflicts left over are settled on the way.
-        "gap_percent": round(float(gap_percent(costs[None], assignment[None], optimal)[0]), 4),
+        # E % as `fleet assign` computes it: conflicts left over are settled greedily. The headline
+        # `gap_percent` is what was flown (set after the flight).
+        "decision_gap_percent": round(float(gap_percent(costs[None], assignment[None], optimal)[0]), 4),
         "cost_model": "horizontal",
         "costs_match": costs_match(costs, reported),
         "conflicts": {goal_ids[g]: rs for g, rs in by_goal.items() if len(rs) > 1},
@@ -595,23 +603,21 @@ def demo(
 def _print_summary(result: dict) -> None:
     from rich.console import Console
 
+    from groundstation.station import gap_line
+
     console = Console()
     console.print()  # the live table may end without a newline when stdout is not a terminal
     s = result["seconds"]
-    gap = result["gap_percent"]
     arrived = sum(result["arrived"])
     goals = result["goal_ids"]
     console.print("assignment: " + ", ".join(
         f"{r} -> {goals[g] if g >= 0 else 'none'}" for r, g in zip(result["robot_ids"], result["assignment"],
                                                                     strict=True)))
-    # E % counts each conflict settled (as `fleet assign` does), never a shared goal twice, so the
-    # decision-time sum (total_cost) is not what it compares: print the optimum it is measured against.
-    console.print(f"E = {gap:.2f} % against the optimum (Hungarian on the same costs, total cost "
-                  f"{result['optimal_cost']:.2f}); {len(result['conflicts'])} conflict(s) left at decision time")
+    # The same line as `fleet goals send`: E % of what was flown, beside E % at decision time.
+    console.print(gap_line(result) + f"; {len(result['conflicts'])} conflict(s) left at decision time")
     if result.get("settled_in_flight"):
         console.print("settled in flight: " + ", ".join(f"{r} {m['from']} -> {m['to'] or 'none'}"
-                                                        for r, m in result["settled_in_flight"].items())
-                      + f" (cost of the goals flown {result['flown_cost']:.2f})")
+                                                        for r, m in result["settled_in_flight"].items()))
     console.print(f"{result['rounds']} rounds over a radio range of {result['comm_range']:.2f} m "
                   f"(density {100 * result['density']:.0f} %): "
                   + ", ".join(f"{ms:.0f}" for ms in result["round_ms"]) + " ms per round; whole assignment "

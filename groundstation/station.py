@@ -2,6 +2,15 @@
 
 It is a Zenoh peer like the agents (its own certificate when the fleet uses mTLS). It decides
 nothing: it publishes a goal set and reports what the agents decided.
+
+Any number of ground-station processes run at once (`fleet status --watch` in one window,
+`fleet land` in another): the first takes the config's `listen` endpoint, the others a free port
+on the same address (they connect to the robots' endpoints, so they need none of their own).
+
+E % (the optimality gap of the paper's eq. 16) is reported twice, the same way by `fleet goals
+send` and `fleet demo`: at decision time (conflicts left over settled greedily, as `fleet assign`
+computes it) and for the goals actually flown after the robots settled their conflicts in flight.
+Both are measured against the optimum: the Hungarian assignment on the same costs.
 """
 
 from __future__ import annotations
@@ -13,11 +22,17 @@ import time
 
 import numpy as np
 
-from agent.config import FleetConfig
-from agent.transport import zenoh_config
+from agent.config import FleetConfig, endpoint_port
+from agent.transport import zenoh_config, zenoh_error
 from fleet import wire
 from fleet.errors import FleetError
 from fleet.mission import sq_distances
+
+# What a robot does once it has decided (its state then names the mission): flying, or why not.
+AFTER_DECISION = ("flying", "goal_refused", "autopilot_error", "no_goal", "holding", "landing", "returning")
+REFUSED = ("goal_refused", "autopilot_error")
+COMMAND_STATUS = {"land": "landing", "hold": "holding", "rtl": "returning"}  # the agent's status once done
+RESEND_S = 0.25  # a command not yet confirmed is sent again (a put can be lost; agents treat it as idempotent)
 
 
 def new_mission_id() -> str:
@@ -43,9 +58,7 @@ class GroundStation:
         self._decls: list = []
 
     def __enter__(self) -> GroundStation:
-        import zenoh
-
-        self.session = zenoh.open(zenoh_config(self.cfg, self.cfg.ground_station, self._listen))
+        self.session = self._open()
         try:
             p = wire.prefix(self.cfg.fleet)
             self._decls.append(self.session.declare_subscriber(p + "/mission/*/done/*", self._on_sample))
@@ -58,6 +71,24 @@ class GroundStation:
             self.session.close()
             raise
         return self
+
+    def _open(self):
+        """The session; when another ground station holds the config's listen port (or this machine
+        does not have its address), a free port on the same address, else no listen endpoint."""
+        import zenoh
+
+        listen = self.cfg.ground_station_listen if self._listen is None else self._listen
+        tries = [tuple(listen)]
+        if listen:
+            tries += [tuple(_any_port(e) for e in listen), ()]
+        for i, attempt in enumerate(tries):
+            try:
+                return zenoh.open(zenoh_config(self.cfg, self.cfg.ground_station, attempt))
+            except zenoh.ZError as exc:
+                if "listener" in str(exc).lower() and i + 1 < len(tries):
+                    continue
+                raise FleetError(f"cannot open the ground station's Zenoh session: {zenoh_error(exc)}") from None
+        raise AssertionError("unreachable")
 
     def __exit__(self, *exc) -> None:
         for d in self._decls:
@@ -123,6 +154,9 @@ class GroundStation:
     def publish_goals(self, ids: list[str], positions: np.ndarray, mission: str | None = None) -> wire.GoalSet:
         positions = np.asarray(positions, dtype=np.float64)
         check_geofence(self.cfg, ids, positions)
+        from groundstation.goals import check_message_size
+
+        check_message_size(self.cfg.fleet, list(ids), positions)
         goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids), positions)
         self._put(wire.goals_key(self.cfg.fleet), wire.encode(goals))
         return goals
@@ -136,15 +170,45 @@ class GroundStation:
             return all(r in done or r not in self.ready or (r in joins and joins[r].sit_out) for r in robots)
 
         self.wait(settled, timeout)
+        members = set(self.cfg.robot_ids)  # a robot of another config on the same key is not ours
         with self._cond:
-            done = dict(self.done[mid])
-            joins = dict(self.joins[mid])
-            ready = set(self.ready)
+            done = {r: d for r, d in self.done[mid].items() if r in members}
+            joins = {r: j for r, j in self.joins[mid].items() if r in members}
+            ready = self.ready & members
         if len(done) < len(robots):  # our subscription may have missed some: ask the agents
             for robot, entry in self.query_assignment(mid).items():
                 if robot not in done and robot in robots:
                     done[robot] = entry
-        return report(self.cfg, goals, robots, done, joins, ready, goals.issued_at)
+        return report(self.cfg, goals, robots & members, done, joins, ready, goals.issued_at)
+
+    def outcomes(self, result: dict, goals: wire.GoalSet, timeout: float) -> dict:
+        """What each robot that decided did with its goal, from its first state after deciding
+        (needs watch_state): adds each row's `status` (and `error`), and `refused` {robot: reason}
+        for goals its agent or autopilot refused."""
+        mid = goals.mission
+        decided = {r["robot"]: r.get("decided_at") for r in result["assignment"] if r.get("goal_index") is not None}
+
+        def after(robot: str):
+            st = self.states.get(robot)
+            t = decided[robot]
+            if st is None or st.mission != mid or st.status not in AFTER_DECISION or (t is not None and st.time < t):
+                return None
+            return st
+
+        self.wait(lambda: all(after(r) is not None or r not in self.ready for r in decided), timeout)
+        refused = {}
+        with self._cond:
+            for row in result["assignment"]:
+                st = after(row["robot"]) if row["robot"] in decided else None
+                if st is None:
+                    continue
+                row["status"] = st.status
+                if st.status in REFUSED:
+                    row["error"] = refusal_reason(st)
+                    refused[row["robot"]] = row["error"]
+        result["refused"] = refused
+        _flown_gap(result, goals)
+        return result
 
     def follow_conflicts(self, result: dict, goals: wire.GoalSet, timeout: float) -> dict:
         """Conflicts left at decision time are settled in flight when the robots meet (agent
@@ -179,6 +243,7 @@ class GroundStation:
         for row in result["assignment"]:
             if row["robot"] in result["settled_in_flight"]:
                 row["goal_now"] = cur[row["robot"]]
+        _flown_gap(result, goals)
         return result
 
     def query_assignment(self, mission: str | None = None, timeout: float = 1.0) -> dict:
@@ -205,12 +270,62 @@ class GroundStation:
         self._put(wire.command_key(self.cfg.fleet), wire.encode(cmd))
         return cmd
 
+    def deliver_command(self, command: str, robots: list[str] | None, timeout: float) -> dict:
+        """Send `command` to `robots` (None: the whole fleet) and see it carried out: an agent has it
+        when its state shows the command's status (landing, holding, returning). Sent as soon as a
+        target is ready, again every RESEND_S to those that have not confirmed, for at most
+        `timeout` s in all (needs watch_state). -> {delivered: {robot: s after the first send},
+        missing: {robot: why}, seconds}."""
+        want = list(robots) if robots is not None else list(self.cfg.robot_ids)
+        status = COMMAND_STATUS[command]
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        sent: dict[str, float] = {}  # robot -> first send (monotonic)
+        last_send = -float("inf")
+        delivered: dict[str, float] = {}
+        seen_at: dict[str, float] = {}  # the state arrival time that counts must be after our send
+
+        def confirmed(robot: str) -> bool:
+            st = self.states.get(robot)
+            return (st is not None and st.status == status and robot in sent
+                    and self.state_seen.get(robot, 0.0) >= seen_at[robot])
+
+        while True:
+            now = time.monotonic()
+            with self._cond:
+                ready = set(self.ready)
+                for r in want:
+                    if r not in delivered and confirmed(r):
+                        delivered[r] = round(now - sent[r], 3)
+            pending = [r for r in want if r not in delivered and r in ready]
+            if len(delivered) == len(want) or now >= deadline:
+                break
+            new = [r for r in pending if r not in sent]
+            if pending and (new or now - last_send >= RESEND_S):
+                for r in new:
+                    sent[r] = now
+                    seen_at[r] = time.time()
+                self.send_command(command, pending if robots is not None or len(pending) < len(want) else None)
+                last_send = now
+            self.wait(lambda: any(r not in delivered and r in sent and confirmed(r) for r in want)
+                      or bool((self.ready & set(want)) - set(sent)), min(RESEND_S, max(0.0, deadline - now)))
+        missing = {}
+        for r in want:
+            if r in delivered:
+                continue
+            if r not in ready and r not in sent:
+                missing[r] = "not running" if r not in self.left else "its agent left"
+            else:
+                st = self.states.get(r)
+                missing[r] = (f"no confirmation (its state says {st.status!r}; its autopilot may have refused: "
+                              "see the agent's log)" if st is not None else "no state seen")
+        return {"command": command, "robots": want, "delivered": delivered, "missing": missing,
+                "seconds": round(time.monotonic() - t0, 3)}
+
 
 def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, joins: dict, ready: set[str],
            sent: float) -> dict:
-    """The assignment table, conflicts, total cost and the gap to the Hungarian optimum."""
-    from scipy.optimize import linear_sum_assignment
-
+    """The assignment table, conflicts, total cost, the optimum and E % (see the module docstring)."""
     rows = []
     decided = {}
     for robot in sorted(robots | set(done), key=lambda r: cfg.index(r) if r in cfg.robot_ids else 1 << 30):
@@ -220,10 +335,12 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
             rows.append({"robot": robot, "goal": d.goal_id, "goal_index": d.goal,
                          "cost": None if d.goal < 0 else round(d.cost, 4),
                          "dgnn_choice": goals.ids[d.choice], "position": list(d.position),
-                         "ms": d.timings.get("total_ms"), "timeouts": d.timings.get("timeouts", 0)})
+                         "ms": d.timings.get("total_ms"), "timeouts": d.timings.get("timeouts", 0),
+                         "decided_at": d.timings.get("decided")})
         elif isinstance(d, dict):  # from the queryable: no position or timings
             rows.append({"robot": robot, "goal": d.get("goal_id"), "goal_index": d.get("goal"),
-                         "cost": d.get("cost"), "dgnn_choice": None, "position": None, "ms": None, "timeouts": None})
+                         "cost": d.get("cost"), "dgnn_choice": None, "position": None, "ms": None, "timeouts": None,
+                         "decided_at": None})
         else:
             j = joins.get(robot)
             why = "sat out" if j is not None and j.sit_out else ("lost" if robot not in ready else "no answer")
@@ -236,28 +353,95 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
     conflicts = {g: rs for g, rs in by_goal.items() if len(rs) > 1}
     total = float(sum(r["cost"] for r in rows if r.get("cost") is not None))
     out = {"mission": goals.mission, "goals": len(goals.ids), "robots": len(robots), "decided": len(done),
-           "assignment": rows, "conflicts": conflicts, "missing": missing, "total_cost": round(total, 4)}
+           "assignment": rows, "conflicts": conflicts, "missing": missing, "total_cost": round(total, 4),
+           "optimal_cost": None, "decision_gap_percent": None, "gap_percent": None}
     # The optimum over the robots that decided, from the positions they reported.
     if decided:
+        from fleet.metrics import gap_percent
+
         ids = list(decided)
-        pos = np.array([decided[r].position for r in ids])
-        costs = np.stack([sq_distances(p, goals.positions) for p in pos])  # what the agents priced
-        r_idx, c_idx = linear_sum_assignment(costs)
-        best = float(costs[r_idx, c_idx].sum())
-        got = [decided[r].goal for r in ids]
-        complete = all(g >= 0 for g in got) and not conflicts
-        out["optimal_cost"] = round(best, 4)
-        if complete:
-            got_cost = float(sum(costs[i, g] for i, g in enumerate(got)))
-            out["gap_percent"] = round(100.0 * (got_cost - best) / max(best, 1e-12), 3)
-        else:
-            out["gap_percent"] = None  # conflicts or unassigned robots: the gap is not a fair number
+        costs, optimal = _costs_and_optimum(np.array([decided[r].position for r in ids]), goals.positions)
+        got = np.array([[decided[r].goal for r in ids]])
+        out["optimal_cost"] = round(float(costs[np.arange(len(ids)), optimal].sum()), 4)
+        out["decision_gap_percent"] = round(float(gap_percent(costs[None], got, optimal[None])[0]), 3)
         arrived = [d.timings.get("arrived") for d in decided.values() if d.timings.get("arrived")]
         dec = [d.timings.get("decided") for d in decided.values() if d.timings.get("decided")]
         if arrived and dec:
             out["assignment_ms"] = round(1000 * (max(dec) - min(arrived)), 3)
         out["round_trip_ms"] = round(1000 * (time.time() - sent), 1)
+        _flown_gap(out, goals)
     return out
+
+
+def _costs_and_optimum(positions: np.ndarray, goal_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the agents priced (fleet.mission.sq_distances) and the Hungarian optimum, goal per robot."""
+    from scipy.optimize import linear_sum_assignment
+
+    costs = np.stack([sq_distances(p, goal_pos) for p in positions])
+    r_idx, c_idx = linear_sum_assignment(costs)
+    optimal = np.full(len(positions), -1, dtype=np.int64)
+    optimal[r_idx] = c_idx
+    return costs, optimal
+
+
+def flown_gap(costs: np.ndarray, flown, optimal) -> float | None:
+    """E % of the goals flown (one per robot, -1 none) against the optimum; None unless every robot
+    flies to a goal of its own (a shared goal is a sum that counts one goal twice)."""
+    flown = [int(g) for g in flown]
+    if any(g < 0 for g in flown) or len(set(flown)) != len(flown):
+        return None
+    rows = np.arange(len(flown))
+    best = float(costs[rows, np.asarray(optimal)].sum())
+    return 100.0 * (float(costs[rows, flown].sum()) - best) / max(best, 1e-12)
+
+
+def _flown_gap(result: dict, goals: wire.GoalSet) -> None:
+    """`gap_percent` of `result`: E % of the goals flown now (after in-flight settling, `goal_now`),
+    by the robots that decided; None with `gap_note` saying why when it is not a fair number."""
+    rows = [r for r in result["assignment"] if r.get("goal_index") is not None and r.get("position") is not None]
+    result["gap_percent"], result["flown_cost"] = None, None
+    if not rows:
+        result["gap_note"] = "no robot decided"
+        return
+    index = {g: j for j, g in enumerate(goals.ids)}
+    flown = [index.get(r.get("goal_now", r["goal"]), -1) if r.get("goal_now", r["goal"]) is not None else -1
+             for r in rows]
+    refused = [r["robot"] for r in rows if r.get("status") in REFUSED]
+    costs, optimal = _costs_and_optimum(np.array([r["position"] for r in rows]), goals.positions)
+    gap = None if refused else flown_gap(costs, flown, optimal)
+    if gap is not None:
+        result["gap_percent"] = round(gap, 3)
+        result["flown_cost"] = round(float(costs[np.arange(len(rows)), flown].sum()), 4)
+        result.pop("gap_note", None)
+    elif refused:
+        result["gap_note"] = f"not flown: {', '.join(refused)} refused its goal"
+    elif any(g < 0 for g in flown):
+        result["gap_note"] = "a robot has no goal"
+    else:
+        result["gap_note"] = "goals still shared (they are settled in flight when the robots meet; --follow S)"
+
+
+def refusal_reason(st: wire.State) -> str:
+    """Why a robot does not fly its goal, from its state (the agent's own words when it gives them)."""
+    info = st.info if isinstance(st.info, dict) else {}
+    ap = info.get("autopilot") if isinstance(info.get("autopilot"), dict) else {}
+    why = info.get("error") or ap.get("error")
+    if why:
+        return str(why)
+    if st.status == "autopilot_error":
+        return "its autopilot refused the goal (the agent gives no reason: see its log)"
+    return "the agent refused the goal (see its log)"
+
+
+def _any_port(endpoint: str) -> str:
+    """The same endpoint on a port the OS picks (port 0)."""
+    hp = endpoint_port(endpoint)
+    if hp is None:
+        return endpoint
+    head, _, tail = endpoint.partition("/")
+    addr, sep, meta = tail.partition("#") if "#" in tail else tail.partition("?")
+    host = addr.rpartition(":")[0]
+    return f"{head}/{host}:0{sep}{meta}"
 
 
 def check_enough_goals(goal_count: int, robot_count: int) -> None:
@@ -272,3 +456,16 @@ def check_geofence(cfg: FleetConfig, ids, positions: np.ndarray) -> None:
     if outside:
         raise FleetError(f"{len(outside)} goal(s) outside the fleet geofence {list(cfg.geofence_min)} .. "
                          f"{list(cfg.geofence_max)}: {', '.join(outside[:5])}")
+
+
+def gap_line(result: dict) -> str:
+    """The one line `fleet goals send` and `fleet demo` both print about cost: E % of the goals
+    flown, E % at decision time, the optimum they are measured against."""
+    opt = result.get("optimal_cost")
+    if opt is None:
+        return "E % n/a: no robot decided"
+    gap, dec = result.get("gap_percent"), result.get("decision_gap_percent")
+    flown = (f"E = {gap:.2f} % for the goals flown (cost {result['flown_cost']:.2f})" if gap is not None
+             else f"E n/a for the goals flown ({result.get('gap_note', 'not known')})")
+    return (f"{flown}; E = {dec:.2f} % at decision time (conflicts left settled greedily, as `fleet assign`); "
+            f"optimum {opt:.2f} (Hungarian on the same costs)")

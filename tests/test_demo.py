@@ -86,7 +86,14 @@ def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
     assert sorted(result["flown_assignment"]) == list(range(n)), result
     assert all(t is not None and t > 0 for t in result["arrival_s"])
     want_gap = gap_percent(inst.costs, np.array([result["assignment"]]), hungarian(inst.costs))[0]
-    assert result["gap_percent"] == pytest.approx(want_gap, abs=1e-3)
+    assert result["decision_gap_percent"] == pytest.approx(want_gap, abs=1e-3)
+    # The headline E % is what was flown, after the conflicts were settled in flight.
+    costs, rows = inst.costs[0], np.arange(n)
+    flown_cost = costs[rows, result["flown_assignment"]].sum()
+    best = costs[rows, hungarian(inst.costs)[0]].sum()
+    assert result["optimal_cost"] == pytest.approx(best, abs=1e-3)
+    assert result["flown_cost"] == pytest.approx(flown_cost, abs=1e-3)
+    assert result["gap_percent"] == pytest.approx(100 * (flown_cost - best) / best, abs=1e-3)
     assert result["gap_percent"] >= 0
     assert result["optimal_assignment"] == hungarian(inst.costs)[0].tolist()
     assert len(result["round_ms"]) == L and all(ms > 0 for ms in result["round_ms"])

@@ -37,7 +37,7 @@ def test_example_goal_files_load(name):
     ("g.yaml", "goals:\n  - {id: a, x: 1, y: .inf}\n", "finite"),
     ("g.yaml", "goals: [", "not valid YAML"),
     ("g.json", '{"goals": [{"id": "a", "pos": [1]}]}', "pos must be"),
-    ("g.json", '[{"id": "a", "x": 500, "y": 0}]', "outside the geofence"),
+    ("g.json", '[{"id": "a", "x": 500, "y": 0, "z": 5}]', "outside the fleet geofence"),
     ("g.txt", "a,1,2", "unknown goal file type"),
 ])
 def test_goal_file_errors_are_clear(tmp_path, name, text, message):
@@ -82,9 +82,9 @@ def test_goals_send_status_and_commands_against_running_agents(tmp_path):
         if not result["conflicts"]:
             assert result["gap_percent"] >= -1e-9
         table = fleet_cli("goals", "send", CONFIGS / "goals" / "line.csv", "--config", fl.config_path)
-        assert table.returncode == 0 and "total cost" in table.stdout and "gap" in table.stdout
+        assert table.returncode == 0 and "optimum" in table.stdout and "at decision time" in table.stdout
         out = fleet_cli("hold", "--robot", "r1", "--config", fl.config_path)
-        assert out.returncode == 0 and "hold sent to r1" in out.stdout
+        assert out.returncode == 0 and "hold carried out by r1" in out.stdout, out.stderr
         status = fleet_cli("status", "--config", fl.config_path, "--json")
         assert status.returncode == 0, status.stderr
         rows = {r["robot"]: r for r in json.loads(status.stdout)}
@@ -117,6 +117,20 @@ def test_conflict_left_by_a_split_graph_is_settled_in_flight(tmp_path):
         other = {"near", "far"} - {decided["r0"]}
         assert result["settled_in_flight"] == {"r1": {"from": decided["r0"], "to": other.pop()}}, result
         assert result["conflicts_now"] == {}
+        # E % of the goals flown (after settling), beside E % at decision time, against the optimum.
+        goals_pos = {"near": (0.0, 0.0), "far": (0.0, 40.0)}
+        flown = {r["robot"]: r.get("goal_now", r["goal"]) for r in result["assignment"]}
+        pos = {r["robot"]: r["position"][:2] for r in result["assignment"]}
+
+        def cost(robot, goal):
+            return float(np.sum((np.array(pos[robot]) - goals_pos[goal]) ** 2))
+
+        best = min(cost("r0", "near") + cost("r1", "far"), cost("r0", "far") + cost("r1", "near"))
+        got = cost("r0", flown["r0"]) + cost("r1", flown["r1"])
+        assert result["optimal_cost"] == pytest.approx(best, abs=1e-2)
+        assert result["flown_cost"] == pytest.approx(got, abs=1e-2)
+        assert result["gap_percent"] == pytest.approx(100 * (got - best) / best, abs=1e-2)
+        assert result["decision_gap_percent"] is not None
         status = fleet_cli("status", "--config", fl.config_path, "--json")
         rows = {r["robot"]: r for r in json.loads(status.stdout)}
         assert {rows["r0"]["goal"], rows["r1"]["goal"]} == {"near", "far"}, rows
