@@ -173,8 +173,8 @@ def test_bad_input_is_a_clear_error():
         AuctionRobot(ctx, np.ones(3), epsilon=-1.0)
     with pytest.raises(ValueError, match="phases"):
         AuctionRobot(ctx, np.ones(3), phases=0)
-    with pytest.raises(ValueError, match="prices"):
-        AuctionRobot(ctx, np.ones(3), prices=np.array([0.0, -1.0, 0.0]))
+    with pytest.raises(ValueError, match="anchor"):
+        AuctionRobot(ctx, np.ones(3), anchor=3)
     robot = AuctionRobot(ctx, np.ones(3))
     good = robot.outgoing()
     for bad, reason in (({"bidders": np.array([0, 4, 1], dtype=np.int32)}, "range"),
@@ -183,3 +183,83 @@ def test_bad_input_is_a_clear_error():
         with pytest.raises(MessageError) as err:
             robot.check({**good, **bad})
         assert err.value.reason == reason
+
+
+# ---------------------------------------------------------------------------- dgnn-auction
+
+@pytest.fixture(scope="module")
+def shipped():
+    from fleet.modelfile import default_model_path
+    from fleet.robot import Weights
+
+    return default_model_path(), Weights.load()
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("budget", [dict(rounds=2000), dict(rounds=12), dict(rounds=2000, exchanges_max=20),
+                                    dict(rounds=3)])  # 3 < L = 5: the cold auction in both forms
+def test_dgnn_auction_batched_equals_per_robot(seed, budget, shipped):
+    from fleet.methods.auction import DGNNAuctionMethod, DGNNAuctionRobot
+
+    path, weights = shipped
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 9))
+    inst, _ = generate(3, n, density=(0.2, 1.0), seed=seed)
+    adj = inst.adjacency.copy()
+    adj[0] = two_parts(n // 2, n - n // 2)
+    inst = Instances(inst.costs, adj)
+    res = DGNNAuctionMethod(checkpoint=path).assign(inst, budget["rounds"], exchanges_max=budget.get("exchanges_max"))
+    rr = run_robots(DGNNAuctionRobot, inst.costs, inst.adjacency, budget["rounds"],
+                    exchanges_max=budget.get("exchanges_max"), weights=weights)
+    # The warm start reads the learned scores only through each robot's argmax: decisions are compared.
+    np.testing.assert_array_equal(res.choice.assignment, rr.choice)
+    np.testing.assert_array_equal(res.assignment, rr.assignment)
+    np.testing.assert_array_equal(res.exchanges, rr.exchanges)
+    if budget["rounds"] >= 5:
+        assert (res.method_exchanges >= 5).all()  # DGNN-GA's L rounds count
+
+
+def test_dgnn_auction_messages_validate_in_both_stages(shipped):
+    from fleet.methods.auction import DGNNAuctionRobot
+
+    _, weights = shipped
+    inst, _ = generate(1, 6, density=1.0, seed=1)
+    ctxs = contexts(inst.adjacency[0], 6, 100)
+    robots = [DGNNAuctionRobot(c, inst.costs[0, i], weights=weights) for i, c in enumerate(ctxs)]
+    first = robots[1].outgoing()
+    check_message(DGNNAuctionRobot, first, 6, 6)
+    robots[0].check(first)
+    run_exchanges(robots, max_exchanges=6)  # past L = 5: the auction stage
+    later = robots[1].outgoing()
+    check_message(DGNNAuctionRobot, later, 6, 6)
+    robots[0].check(later)
+    assert later["prices"].size == 6 and later["goals"].size == 0
+    with pytest.raises(MessageError):
+        robots[0].check(first)  # a DGNN-GA message in the auction stage
+
+
+def test_warm_start_keeps_the_guarantees(shipped):
+    from fleet.methods.auction import DGNNAuctionMethod
+
+    path, _ = shipped
+    inst, _ = generate(30, 10, density=(0.4, 1.0), seed=7)
+    inst = inst.subset(np.flatnonzero(connected(inst)))
+    warm = DGNNAuctionMethod(checkpoint=path).assign(inst, 5000, resolve_conflicts=False)
+    assert warm.choice.converged.all() and warm.conflict_free.all()
+    gap = cost_of(inst.costs, warm.assignment) - cost_of(inst.costs, hungarian(inst.costs))
+    assert (gap <= epsilons(inst.costs)[..., -1].sum(axis=1) * (1 + 1e-4)).all()
+    assert (warm.method_exchanges > 5).all()
+
+
+@pytest.mark.xfail(strict=True, reason="MISSED target (issue 9): prices set from DGNN-GA's decisions (77 % right "
+                   "at N = 20) are no closer to the auction's equilibrium than cold ones; see bench/bench_auction.py")
+def test_warm_start_halves_the_exchanges_to_converge(shipped):
+    from fleet.methods.auction import DGNNAuctionMethod
+
+    path, _ = shipped
+    inst, _ = generate(40, 20, density=0.9, seed=9)
+    inst = inst.subset(np.flatnonzero(connected(inst)))
+    cold = AuctionMethod().assign(inst, 5000)
+    warm = DGNNAuctionMethod(checkpoint=path).assign(inst, 5000)
+    assert warm.choice.converged.all() and cold.choice.converged.all()
+    assert np.median(warm.exchanges) <= 0.5 * np.median(cold.exchanges)

@@ -33,6 +33,7 @@ REGISTRY: dict[str, str] = {
     "lh": "fleet.methods.lh:LocalHungarianMethod",
     "dcapt": "fleet.methods.dcapt:DCAPTMethod",
     "auction": "fleet.methods.auction:AuctionMethod",
+    "dgnn-auction": "fleet.methods.auction:DGNNAuctionMethod",
 }
 
 # name -> "module:Class" of the per-robot form (fleet.methods.per_robot.RobotMethod); none imports torch.
@@ -43,6 +44,7 @@ ROBOT_REGISTRY: dict[str, str] = {
     "lh": "fleet.methods.lh:LHRobot",
     "dcapt": "fleet.methods.dcapt:DCAPTRobot",
     "auction": "fleet.methods.auction:AuctionRobot",
+    "dgnn-auction": "fleet.methods.auction:DGNNAuctionRobot",
 }
 
 

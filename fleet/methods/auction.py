@@ -123,13 +123,14 @@ def keeps_goal(costs: np.ndarray, prices: np.ndarray, goal: np.ndarray, eps: np.
     return total[np.arange(total.shape[0]), goal] <= total.min(axis=1) + eps
 
 
-def warm_prices(costs: np.ndarray, goal: np.ndarray, eps: np.ndarray) -> np.ndarray:
-    """First prices from a proposed goal per robot: costs [K, M], goal [K], eps [K] -> float32 [K, M].
-
-    p_j = c_ig - c_ij + ε_i on the goals j cheaper than g for robot i (0 elsewhere)."""
-    own = costs[np.arange(costs.shape[0]), goal]
-    lift = own[:, None] - costs
-    return np.where(lift > 0, round_up32(lift + eps[:, None]), np.float32(0.0))
+def lifted(costs: np.ndarray, prices: np.ndarray, goal: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """Prices raised so that each robot prefers its goal (warm start): costs [K, M], prices [K, M]
+    float32, goal [K], eps [K] -> float32 [K, M]: p_j >= p_goal + c_goal - c_j + ε on every other goal."""
+    rows = np.arange(costs.shape[0])
+    base = prices[rows, goal].astype(np.float64) + costs[rows, goal]
+    lift = round_up32(base[:, None] - costs + eps[:, None])
+    lift[rows, goal] = 0.0
+    return np.maximum(prices, lift)
 
 
 def gap_bound(costs: np.ndarray, prices: np.ndarray, bidders: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -166,19 +167,20 @@ class AuctionRobot(RobotMethod):
     fixed_point = True
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, delta: float = DELTA, phases: int = PHASES,
-                 scaling: float = SCALING, epsilon: float | None = None, prices: np.ndarray | None = None):
+                 scaling: float = SCALING, epsilon: float | None = None, anchor: int | None = None):
         super().__init__(ctx, costs)
         _check_options(delta, phases, scaling, epsilon)
+        if anchor is not None and not 0 <= anchor < ctx.goals:
+            raise ValueError(f"anchor must be a goal index in [0, {ctx.goals}), got {anchor}")
         self.eps = epsilons(self.costs, delta, int(phases), scaling, epsilon, ctx.robots)
         self.phase = 0
         m = ctx.goals
-        self.prices = np.zeros(m, dtype=np.float32) if prices is None else np.asarray(prices, dtype=np.float32).copy()
-        if self.prices.shape != (m,) or not np.isfinite(self.prices).all() or (self.prices < 0).any():
-            raise ValueError(f"initial prices must be {m} finite numbers >= 0")
+        self.prices = np.zeros(m, dtype=np.float32)
         self.bidders = np.full(m, ctx.robots, dtype=np.int32)  # N: no bidder
         self.goal = -1
+        if anchor is not None:  # the warm start: prices at which the anchor is this robot's best
+            self.prices = lifted(self.costs[None], self.prices[None], np.array([anchor]), self.eps[None, 0])[0]
         self._bid()  # before the first exchange: that exchange already carries the bids
-
     def _bid(self) -> None:
         goal, price = best_bids(self.costs[None], self.prices[None], self.eps[None, self.phase])
         self.goal = int(goal[0])
@@ -289,10 +291,10 @@ class AuctionMethod(Method):
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> AuctionChoice:
         return self.run(inst.costs, inst.adjacency, rounds)
 
-    def run(self, costs: np.ndarray, adjacency: np.ndarray, rounds: int, prices: np.ndarray | None = None,
+    def run(self, costs: np.ndarray, adjacency: np.ndarray, rounds: int, anchor: np.ndarray | None = None,
             offset: int = 0) -> AuctionChoice:
-        """The auction for `rounds` exchanges; `prices` [B, N, M]: each robot's first prices (warm start);
-        `offset`: exchanges already used before (added to rounds_used; the settle rule counts from 0)."""
+        """The auction for `rounds` exchanges; `anchor` [B, N]: each robot's warm-start goal (its first
+        prices are `lifted` for it); `offset`: exchanges used before (added to rounds_used only)."""
         b, n, m = costs.shape
         eps = epsilons(costs, self.delta, self.phases, self.scaling, self.epsilon, n)  # [B, N, P]
         phases = eps.shape[2]
@@ -306,14 +308,19 @@ class AuctionMethod(Method):
         table_p = np.zeros((b, n, m), dtype=np.float32)
         table_w = np.full((b, n, m), n, dtype=np.int64)
         log = _Bids()
-        if prices is not None:
-            table_p[:] = np.asarray(prices, dtype=np.float32)
-            wb, wo, wj = np.nonzero(table_p > 0)
-            log.add(wb, wo, wj, table_p[wb, wo, wj], np.full(wb.shape[0], n, dtype=np.int64), -1)
         goal = np.full((b, n), -1, dtype=np.int64)
         phase = np.zeros((b, n), dtype=np.int64)
         last_change = np.full((b, n), -1, dtype=np.int64)
+        stamp = np.full((b, n), -1, dtype=np.int64)
         active = np.ones((b, n), dtype=bool)
+
+        if anchor is not None:
+            rows_b, rows_i = np.nonzero(np.ones((b, n), dtype=bool))
+            new = lifted(costs[rows_b, rows_i], table_p[rows_b, rows_i], anchor[rows_b, rows_i],
+                         eps[rows_b, rows_i, 0]).reshape(b, n, m)
+            wb, wo, wj = np.nonzero(new > table_p)
+            table_p = new
+            log.add(wb, wo, wj, table_p[wb, wo, wj], table_w[wb, wo, wj], -1)
 
         def bid(mask: np.ndarray, t: int) -> None:
             kb, ki = np.nonzero(mask)
@@ -353,10 +360,12 @@ class AuctionMethod(Method):
             bid(outbid, r)
             changed |= outbid
             last_change[changed] = r
-            # What each robot knows of its part's latest change when it checks `settled` (see the
-            # module docstring: the same exchange for every robot of the part).
-            part_last = np.where(reach, last_change[:, None, :], -1).max(axis=2)
-            done = active & (r - part_hops >= 0) & (part_last < r - part_hops)
+            # The `changed` stamp as each robot holds it (the latest change it knows of), and its
+            # `settled` test: the same as the robots run apart.
+            heard = np.where(adjacency, stamp[:, None, :], -1).max(axis=2)
+            stamp = np.where(active, np.maximum(stamp, heard), stamp)
+            stamp[changed] = r
+            done = active & (r - part_hops >= 0) & (stamp < r - part_hops)
             switch = done & (phase + 1 < phases)
             if switch.any():
                 phase[switch] += 1
@@ -366,6 +375,7 @@ class AuctionMethod(Method):
                 release[kb[~keep], ki[~keep]] = True
                 bid(release, r)
                 last_change[switch] = r
+                stamp[switch] = r
             active &= ~(done & ~switch)
 
         rounds_used = last_change.max(axis=1) + 1 + offset
@@ -374,4 +384,120 @@ class AuctionMethod(Method):
         complete = seen[:, :, :n].all(axis=(1, 2))
         converged = ~active.any(axis=1) & complete
         bound = np.where(converged, gap_bound(costs, table_p, table_w, goal), np.nan)
-        return AuctionChoice(goal.copy(), rounds_used, converged, None, bound, complete, phase.min(axis=1))
+        out = AuctionChoice(goal.copy(), rounds_used, converged, bound=bound, complete=complete,
+                            phase=phase.min(axis=1))
+        out.robot_exchanges = stamp + 1 + offset  # what each robot knows it used (Choice.robot_exchanges)
+        return out
+
+
+# ---------------------------------------------------------------------------- warm start from DGNN-GA
+
+def _empty_dgnn(features: int) -> Message:
+    return {"goals": np.zeros(0, dtype=np.int32), "emb": np.zeros((0, features), dtype=np.float32),
+            "lc": np.zeros(0, dtype=np.float32)}
+
+
+_EMPTY_AUCTION = {"prices": np.zeros(0, dtype=np.float32), "bidders": np.zeros(0, dtype=np.int32)}
+
+
+class DGNNAuctionRobot(RobotMethod):
+    """DGNN-GA's L exchanges, then the auction from the prices its decision sets (`anchor`).
+
+    Every message has the fields of both stages; the stage not running sends them empty. With a
+    round budget below the model's L, or more goals than robots, it is the cold auction."""
+
+    name = "dgnn-auction"
+    fields = {"goals": Field("<i4", ("K",)), "emb": Field("<f4", ("K", "F")), "lc": Field("<f4", ("K",)),
+              **AuctionRobot.fields}
+    fixed_point = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, weights=None, **options):
+        super().__init__(ctx, costs)
+        from fleet.methods.dgnn_robot import DGNNRobot
+        from fleet.robot import Weights
+
+        self.options = options
+        weights = Weights.load() if weights is None else weights
+        self.features = weights.config.features
+        self.model_rounds = weights.config.rounds
+        self.dgnn = None
+        self.auction = None
+        if self.model_rounds <= ctx.rounds and ctx.goals == ctx.robots:
+            self.dgnn = DGNNRobot(dataclasses.replace(ctx, rounds=self.model_rounds), self.costs, weights)
+            self.offset = self.model_rounds
+        else:
+            self.offset = 0
+            self._start(None)
+
+    def _start(self, anchor: int | None) -> None:
+        ctx = dataclasses.replace(self.ctx, rounds=self.ctx.rounds - self.offset)
+        self.auction = AuctionRobot(ctx, self.costs, anchor=anchor, **self.options)
+
+    def message(self) -> Message:
+        if self.auction is None:
+            return {**self.dgnn.message(), **_EMPTY_AUCTION}
+        return {**_empty_dgnn(self.features), **self.auction.message()}
+
+    def check(self, msg: Message) -> None:
+        if (msg["prices"].size == 0) != (self.auction is None):
+            raise MessageError("schema", "a message of the other stage (DGNN-GA rounds or auction)")
+        if self.auction is None:
+            self.dgnn.check(msg)
+        else:
+            if msg["goals"].size or msg["emb"].size or msg["lc"].size:
+                raise MessageError("schema", "an auction message carries no DGNN-GA fields")
+            self.auction.check(msg)
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        raise NotImplementedError("DGNNAuctionRobot steps its stages in step()")
+
+    def step(self, received: Mapping[int, Message]) -> None:
+        if self.auction is None:  # a DGNN-GA round: it always changes the state
+            self.dgnn.update(received)
+            self.changed = self.exchange
+            self.exchange += 1
+            if self.exchange == self.offset:
+                self._start(self.dgnn.decision())
+            return
+        # The auction counts its exchanges and changes from its own start, as when it runs alone.
+        self.auction.step({k: {"prices": m["prices"], "bidders": m["bidders"],
+                               "changed": int(m.get("changed", -1)) - self.offset} for k, m in received.items()})
+        self.changed = self.offset + self.auction.changed
+        self._stopped = self.auction.settled_final()
+        self.exchange += 1
+
+    def done(self) -> bool:
+        return self.auction is not None and (self.auction.done() or self.exchange >= self.budget)
+
+    def decision(self) -> int:
+        return self.auction.decision() if self.auction is not None else self.dgnn.decision()
+
+    def complete(self) -> bool:
+        return self.auction is not None and self.auction.complete()
+
+    def settled_final(self) -> bool:
+        return self.auction is not None and self.auction.settled_final()
+
+
+class DGNNAuctionMethod(Method):
+    """The auction warm-started by DGNN-GA (batched DGNN-GA in torch, then AuctionMethod)."""
+
+    name = "dgnn-auction"
+    fixed_point = True
+
+    def __init__(self, checkpoint=None, threads: int | None = None, **options):
+        self.checkpoint, self.threads = checkpoint, threads
+        self.auction = AuctionMethod(**options)
+
+    def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> AuctionChoice:
+        from fleet.methods.dgnn import DGNNMethod  # torch: only when the warm start runs
+
+        dgnn = DGNNMethod(self.checkpoint, self.threads)
+        model_rounds = dgnn.model_rounds()
+        if model_rounds > rounds or inst.goals > inst.robots:
+            return self.auction.run(inst.costs, inst.adjacency, rounds)
+        warm = dgnn.choose(inst, model_rounds, rng)
+        out = self.auction.run(inst.costs, inst.adjacency, rounds - model_rounds, anchor=warm.assignment,
+                               offset=model_rounds)
+        out.scores = warm.scores
+        return out
