@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 from pathlib import Path
@@ -97,6 +98,7 @@ def certs_init(
     host: list[str] = typer.Option([], "--host", help="extra DNS name or IP address in every certificate"),
     days: int = typer.Option(825, help="validity in days"),
     force: bool = typer.Option(False, help="replace an existing CA (every certificate must then be re-issued)"),
+    as_json: bool = typer.Option(False, "--json", help="print the CA and certificate paths as JSON"),
 ) -> None:
     """Create the fleet CA and one certificate per robot and for the ground station."""
     from agent import certs
@@ -116,4 +118,7 @@ def certs_init(
     if days < 1:
         raise FleetError("--days must be at least 1")
     written = certs.init(out, name, ids, gs, hosts=host, days=days, force=force)
+    if as_json:
+        typer.echo(json.dumps({"ca": str(out / certs.CA_CERT), "certificates": {p.stem: str(p) for p in written}}))
+        return
     typer.echo(f"CA {out / certs.CA_CERT}; {len(written)} certificates: " + ", ".join(p.stem for p in written))

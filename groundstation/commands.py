@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(goals_app, name="goals")
     app.command("status")(status)
     for name in ("land", "hold", "rtl"):
-        app.command(name, help=f"Tell robots to {name} (passed to their autopilots).")(_command(name))
+        app.command(name)(_command(name))
 
 
 def _load(config: Path):
@@ -201,7 +201,8 @@ def status(
     watch: bool = typer.Option(False, "--watch", "-w", help="keep the table live until Ctrl-C"),
     as_json: bool = typer.Option(False, "--json", help="print the states as JSON"),
 ) -> None:
-    """A table of the fleet's agents: alive, position, state, goal, last round timings."""
+    """A table of the fleet's agents: alive, position, state, goal, last round timings, and why a
+    robot refused its goal. One snapshot after --for s; --watch keeps it live until Ctrl-C."""
     from groundstation.station import GroundStation
 
     cfg = _load(config)
@@ -261,7 +262,8 @@ def _command(name: str):
             typer.echo(line)
 
     command.__name__ = name
-    command.__doc__ = (f"Tell robots to {name}: the agents pass it to their autopilots.\n\n"
+    command.__doc__ = (f"Tell robots to {name} (--robot ID, repeatable, or --all): the agents pass it to their "
+                       "autopilots.\n\n"
                        "Exit code 0 when every robot targeted carried it out (its state says so) within --timeout, "
                        "1 otherwise (the line says who did not and why), 2 for a mistake in the command.")
     return command

@@ -323,3 +323,46 @@ def test_runtime_needs_no_torch(tmp_path, monkeypatch):
     demo = fleet_cli("demo", "--robots", "3", "--speed", "10", "--json", timeout=240, env=env)
     assert demo.returncode == 0, demo.stderr[-2000:]
     assert all(json.loads(demo.stdout)["arrived"])
+
+
+def test_readme_matches_the_commands_and_the_install():
+    import re
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from fleet.cli import app
+
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    runner = CliRunner()
+
+    def help_of(*cmd) -> str:
+        out = runner.invoke(app, [*cmd, "--help"], terminal_width=200)
+        assert out.exit_code == 0, (cmd, out.output)
+        return out.output
+
+    sentence = re.search(r"`--json` \(one JSON object on stdout\) is on (.+?);", readme, re.S).group(1)
+    with_json = re.findall(r"`([a-z][a-z -]*)`", sentence.replace("`/`", "` `"))
+    assert {"demo", "goals send", "status", "land", "hold", "rtl", "certs init"} <= set(with_json)
+    for name in with_json:
+        assert "--json" in help_of(*name.split()), name
+    for name in ("land", "hold", "rtl"):
+        h = help_of(name)
+        assert "--robot" in h and "--all" in h
+    assert "--watch" in help_of("status") and "fleet status --watch" in readme
+    assert "python -m pip install -e . && fleet demo" in readme
+    assert "python -m pip install torch==2.13.0 && python -m pip install -e '.[test]' && python -m pytest" in readme
+    for heading in ("### Exit codes", "### Which autopilots move", "### E % and density", "### `fleet train` against"):
+        assert heading in readme
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    assert not any(d.split(">")[0].split("=")[0].strip() == "torch" for d in project["dependencies"])
+    assert project["optional-dependencies"]["learn"] == ["torch"]  # unpinned: the CPU build installed first wins
+    assert "fleet[learn]" in project["optional-dependencies"]["test"]
+
+
+def test_certs_init_prints_json(tmp_path):
+    out = fleet_cli("certs", "init", "--robots", "a,b", "--out", tmp_path / "certs", "--json")
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert Path(got["ca"]).is_file() and set(got["certificates"]) == {"a", "b", "ground-station"}
