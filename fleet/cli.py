@@ -49,7 +49,13 @@ def main() -> None:
     except ModuleNotFoundError as exc:
         if (exc.name or "").split(".")[0] != "torch":
             raise
-        command = " ".join(a for a in sys.argv[1:3] if not a.startswith("-"))
+        args = sys.argv[1:]
+        words = [a for a in args[:2] if not a.startswith("-")]
+        for flag in ("--method", "-m"):  # `fleet assign --method dgnn`: the method is what needs it
+            if flag in args[:-1]:
+                words += ["--method", args[args.index(flag) + 1]]
+                break
+        command = " ".join(words)
         typer.secho(f"error: `fleet {command}` needs torch, which this install leaves out: "
                     "pip install 'fleet[learn]'", err=True, fg=typer.colors.RED)
         sys.exit(2)

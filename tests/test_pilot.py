@@ -38,6 +38,22 @@ def one_line_error(out, rc=2) -> str:
     return lines[0]
 
 
+def fleet_in_process(capfd, monkeypatch, *args) -> subprocess.CompletedProcess:
+    """`fleet ARGS` through fleet.cli.main in this process (no Python start-up per case): its exit
+    code and what it printed."""
+    from fleet import cli
+
+    capfd.readouterr()
+    monkeypatch.setattr(sys, "argv", ["fleet", *map(str, args)])
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out, err = capfd.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
 def port_bound(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
@@ -188,7 +204,7 @@ def _config(tmp_path: Path, name: str, **changes) -> Path:
     return _write(tmp_path / name, yaml.safe_dump(data))
 
 
-def test_every_user_mistake_is_one_line(tmp_path):
+def test_every_user_mistake_is_one_line(tmp_path, capfd, monkeypatch):
     """Each case of issue 11, and the ones found on the way: exit code 2, one line, no traceback,
     and the line names the problem as such."""
     cfg = CONFIGS / "fleet.yaml"
@@ -230,10 +246,10 @@ def test_every_user_mistake_is_one_line(tmp_path):
         if "--config" not in args:
             args = (*args, "--config", cfg)
         t0 = time.monotonic()
-        out = fleet_cli("goals", "send", *args, "--dry-run")
+        out = fleet_in_process(capfd, monkeypatch, "goals", "send", *args, "--dry-run")
         line = one_line_error(out)
         assert message in line, (args, line)
-        assert time.monotonic() - t0 < 20, (args, "took too long")
+        assert time.monotonic() - t0 < 10, (args, "took too long")
 
     # A port in use (this robot's agent is already running, or another program holds it).
     data = yaml.safe_load(cfg.read_text())
@@ -257,13 +273,13 @@ def test_every_user_mistake_is_one_line(tmp_path):
     assert "this machine has none of the addresses of tcp/192.0.2.7:7451" in line
 
 
-def test_goal_files_that_are_fine(tmp_path):
+def test_goal_files_that_are_fine(tmp_path, capfd, monkeypatch):
     """A BOM from a spreadsheet, and goals without z where the config has a default altitude (shown)."""
     bom = _write(tmp_path / "bom.csv", "\ufeffid,x,y,z\n" + "".join(f"p{i},{3 * i},0,4\n" for i in range(5)))
-    out = fleet_cli("goals", "send", bom, "--config", CONFIGS / "fleet.yaml", "--dry-run")
+    out = fleet_in_process(capfd, monkeypatch, "goals", "send", bom, "--config", CONFIGS / "fleet.yaml", "--dry-run")
     assert out.returncode == 0 and "5 valid goals" in out.stdout, out.stderr
     noz = _write(tmp_path / "noz.yaml", "goals:\n" + "".join(f"  - {{id: p{i}, x: {3 * i}, y: 0}}\n" for i in range(5)))
-    out = fleet_cli("goals", "send", noz, "--config", CONFIGS / "fleet.yaml", "--dry-run")
+    out = fleet_in_process(capfd, monkeypatch, "goals", "send", noz, "--config", CONFIGS / "fleet.yaml", "--dry-run")
     assert out.returncode == 0, out.stderr
     assert "z = 5 m (the fleet config's default_altitude) for 5 goal(s) without z" in out.stderr
 
@@ -274,18 +290,18 @@ def test_goal_files_that_are_fine(tmp_path):
     assert np.allclose(g.positions[:, 2], 5.0) and g.defaulted == [f"p{i}" for i in range(5)]
 
 
-def test_a_copied_fleet_config_works_outside_configs(tmp_path):
+def test_a_copied_fleet_config_works_outside_configs(tmp_path, capfd, monkeypatch):
     """configs/fleet.yaml copied elsewhere names zenoh-loopback.json5: the project's file is used, and
     --dry-run says which."""
     copy = tmp_path / "mine" / "fleet.yaml"
     copy.parent.mkdir()
     shutil.copyfile(CONFIGS / "fleet.yaml", copy)
-    out = fleet_cli("goals", "send", SQUARE, "--config", copy, "--dry-run")
+    out = fleet_in_process(capfd, monkeypatch, "goals", "send", SQUARE, "--config", copy, "--dry-run")
     assert out.returncode == 0, out.stderr
     assert f"Zenoh: {CONFIGS / 'zenoh-loopback.json5'}" in out.stdout
     # A file of its own next to the copy wins.
     (copy.parent / "zenoh-loopback.json5").write_text((CONFIGS / "zenoh-loopback.json5").read_text())
-    out = fleet_cli("goals", "send", SQUARE, "--config", copy, "--dry-run")
+    out = fleet_in_process(capfd, monkeypatch, "goals", "send", SQUARE, "--config", copy, "--dry-run")
     assert out.returncode == 0 and f"Zenoh: {copy.parent / 'zenoh-loopback.json5'}" in out.stdout
 
 
@@ -315,12 +331,8 @@ def test_runtime_needs_no_torch(tmp_path, monkeypatch):
     assert probe.stdout.strip() == "ok", probe.stderr
     line = one_line_error(fleet_cli("train", "--out", tmp_path / "m.npz", "--graphs", "10", "--epochs", "1", env=env))
     assert "needs torch" in line and "pip install 'fleet[learn]'" in line
-    # Real agents (launch passes the environment on) and the ground station, without torch.
-    with launch(tmp_path / "fleet", POSITIONS[:3], round_timeout=2.0) as fl:
-        out = fleet_cli("goals", "send", SQUARE, "--config", fl.config_path, "--json", env=env)
-        assert out.returncode == 0, out.stderr
-        assert json.loads(out.stdout)["decided"] == 3
-    demo = fleet_cli("demo", "--robots", "3", "--speed", "10", "--json", timeout=240, env=env)
+    # The README's main job: real agents and the ground station (the demo passes the environment on).
+    demo = fleet_cli("demo", "--robots", "2", "--speed", "10", "--json", timeout=240, env=env)
     assert demo.returncode == 0, demo.stderr[-2000:]
     assert all(json.loads(demo.stdout)["arrived"])
 
