@@ -61,7 +61,7 @@ class GroundStation:
         self.session = self._open()
         try:
             p = wire.prefix(self.cfg.fleet)
-            self._decls.append(self.session.declare_subscriber(p + "/mission/*/done/*", self._on_sample))
+            self._decls.append(self.session.declare_subscriber(wire.done_keys(self.cfg.fleet), self._on_sample))
             self._decls.append(self.session.declare_subscriber(p + "/mission/*/join/*", self._on_sample))
             if self._watch_state:
                 self._decls.append(self.session.declare_subscriber(wire.state_key(self.cfg.fleet), self._on_sample))
@@ -284,11 +284,25 @@ class GroundStation:
         last_send = -float("inf")
         delivered: dict[str, float] = {}
         seen_at: dict[str, float] = {}  # the state arrival time that counts must be after our send
+        ids: set[str] = set()  # of the commands we sent
+        refused: dict[str, str] = {}
+
+        def ack(robot: str) -> dict | None:
+            """The agent's word on one of our commands, when its state carries one (info `command`:
+            {id, ok, error}); agents that do not publish it are judged by their status alone."""
+            st = self.states.get(robot)
+            a = st.info.get("command") if st is not None and isinstance(st.info, dict) else None
+            return a if isinstance(a, dict) and a.get("id") in ids else None
 
         def confirmed(robot: str) -> bool:
             st = self.states.get(robot)
-            return (st is not None and st.status == status and robot in sent
-                    and self.state_seen.get(robot, 0.0) >= seen_at[robot])
+            if st is None or robot not in sent or self.state_seen.get(robot, 0.0) < seen_at[robot]:
+                return False
+            a = ack(robot)
+            if a is not None and a.get("ok") is False:
+                refused[robot] = str(a.get("error") or "refused")
+                return False
+            return st.status == status or (a is not None and a.get("ok") is True)
 
         while True:
             now = time.monotonic()
@@ -297,15 +311,16 @@ class GroundStation:
                 for r in want:
                     if r not in delivered and confirmed(r):
                         delivered[r] = round(now - sent[r], 3)
-            pending = [r for r in want if r not in delivered and r in ready]
-            if len(delivered) == len(want) or now >= deadline:
+            pending = [r for r in want if r not in delivered and r not in refused and r in ready]
+            if len(delivered) + len(refused) == len(want) or now >= deadline:
                 break
             new = [r for r in pending if r not in sent]
             if pending and (new or now - last_send >= RESEND_S):
                 for r in new:
                     sent[r] = now
                     seen_at[r] = time.time()
-                self.send_command(command, pending if robots is not None or len(pending) < len(want) else None)
+                ids.add(self.send_command(command, pending if robots is not None or len(pending) < len(want)
+                                          else None).id)
                 last_send = now
             self.wait(lambda: any(r not in delivered and r in sent and confirmed(r) for r in want)
                       or bool((self.ready & set(want)) - set(sent)), min(RESEND_S, max(0.0, deadline - now)))
@@ -313,7 +328,9 @@ class GroundStation:
         for r in want:
             if r in delivered:
                 continue
-            if r not in ready and r not in sent:
+            if r in refused:
+                missing[r] = f"refused: {refused[r]}"
+            elif r not in ready and r not in sent:
                 missing[r] = "not running" if r not in self.left else "its agent left"
             else:
                 st = self.states.get(r)

@@ -378,3 +378,46 @@ def test_certs_init_prints_json(tmp_path):
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
     assert Path(got["ca"]).is_file() and set(got["certificates"]) == {"a", "b", "ground-station"}
+
+
+def test_a_command_the_agent_refuses_fails_at_once_with_its_reason(tmp_path):
+    """An agent that says it refused a command (state info `command`: {id, ok, error}) is reported
+    as such right away, not after the timeout. The robot is a bare Zenoh peer speaking the wire format."""
+    import threading
+
+    import zenoh
+
+    from agent import config as fleet_config
+    from agent.transport import zenoh_config
+    from fleet import wire
+
+    path = write_fleet_config(tmp_path, POSITIONS[:1])
+    cfg = fleet_config.load(path)
+    answer: dict = {}
+    stop = threading.Event()
+
+    def on_command(sample):
+        cmd = wire.decode(str(sample.key_expr), sample.payload.to_bytes())
+        answer["command"] = {"id": cmd.id, "ok": False, "error": "the vehicle is not armed"}
+
+    with zenoh.open(zenoh_config(cfg, "r0")) as session:
+        sub = session.declare_subscriber(wire.command_key(cfg.fleet), on_command)
+        token = session.liveliness().declare_token(wire.ready_key(cfg.fleet, "r0"))
+
+        def publish_states():
+            while not stop.wait(0.1):
+                st = wire.State(cfg.fleet, "r0", time.time(), (0.0, 0.0, 0.0), "idle", None, None, None, dict(answer))
+                session.put(wire.state_key(cfg.fleet, "r0"), wire.encode(st))
+
+        t = threading.Thread(target=publish_states, daemon=True)
+        t.start()
+        try:
+            out = fleet_cli("land", "--robot", "r0", "--config", path, "--timeout", "30", "--json")
+        finally:
+            stop.set()
+            t.join(5)
+            token.undeclare()
+            sub.undeclare()
+    line = one_line_error(out, rc=1)
+    assert "r0 (refused: the vehicle is not armed)" in line
+    assert json.loads(out.stdout)["seconds"] < 10  # at once, not the 30 s timeout
