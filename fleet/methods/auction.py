@@ -39,12 +39,18 @@ distinct robots appear as bidders in its table (`complete()`, `AuctionChoice.com
 `Choice.converged` is then False. The shared resolution cannot settle conflicts between parts.
 
 Warm start (`dgnn-auction`, `DGNNAuctionMethod` / `DGNNAuctionRobot`): the robots first run the L
-rounds of DGNN-GA; robot i's decision g_i then sets first prices on the goals it finds cheaper than
-g_i: p_j = c_ig_i - c_ij + ε_i, the least price at which i prefers g_i to j when g_i is free (a
-lower bound on the optimum's minimal prices when g_i is right). They are ordinary prices (bidder
-"none"), spread by the same max-consensus; then the auction runs from them. They depend on the
-learned scores only through g_i (an argmax), so the batched (torch) and per-robot (numpy) forms,
-whose scores agree to ~1e-6, start from the same prices.
+rounds of DGNN-GA; robot i's decision g_i (its anchor) then sets its first prices so that g_i is its
+best: p_j = c_ig_i - c_ij + ε_i on the goals j cheaper to it than g_i (`lifted`), and its first bid
+goes to g_i. These are ordinary table entries, spread by the same max-consensus; the auction then
+runs as above, so the guarantees hold unchanged (M = N; with M > N, or fewer rounds than L, it is
+the cold auction). The learned scores enter only through g_i (an argmax), so the batched (torch)
+and per-robot (numpy) forms, whose scores agree to ~1e-6, start from the same prices.
+What was measured (N = 20, D = 90 %, hidden-style instances; bench/bench_auction.py for all cells):
+the auction converges in long displacement chains (one robot outbid per exchange), so only prices
+close to the final ones help: the cold auction's own final prices as a start converge in 6
+exchanges (cold: 85), the optimal assignment's prices (8 Bellman-Ford relaxations of p_j >= p_g +
+c_ig - c_ij) in 2; DGNN-GA's decisions (77 % right) give prices no better than a cold start, by any
+of the variants tried (these one-shot prices, relaxations, lifts during the auction, first bids only).
 
 Round budget: `rounds` is the auction's exchange budget (dgnn-auction: L of DGNN-GA plus the
 auction's). The auction needs far more than DGNN-GA's L = 5: see bench/bench_auction.py for the
