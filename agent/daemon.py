@@ -47,6 +47,17 @@ MAX_EARLY = 4096  # messages kept for missions whose goal set has not arrived ye
 SIT_OUT_GRACE = 0.3  # s: a mission we hear of but never got the goal set of is sat out after this
 
 
+# A robot addresses its exchanges to each neighbour (one put each) when it has fewer than this share
+# of the other participants as neighbours, and broadcasts them otherwise (one put). A put reaches
+# every robot that subscribes, and a message costs its receiver ~100 µs of CPU even when dropped
+# unread, against ~40 µs for one more put: addressing pays below about 70 % (bench_runtime).
+ADDRESS_SHARE = 0.7
+
+
+def addressed(neighbours: int, participants: int) -> bool:
+    return neighbours < ADDRESS_SHARE * (participants - 1)
+
+
 class Superseded(Exception):
     """A newer goal set arrived: the running mission stops where it is."""
 
@@ -60,6 +71,7 @@ class Counters:
         self.invalid: collections.Counter = collections.Counter()
         self.dropped: collections.Counter = collections.Counter()  # valid but not for us now
         self.timeouts = 0  # neighbour messages that did not arrive before a round's deadline
+        self.received: collections.Counter = collections.Counter()  # mission messages delivered here, by kind
         self.missions = 0
         self.settled_in_flight = 0  # goals given up to a robot met on the way
         self._logged: collections.Counter = collections.Counter()
@@ -73,6 +85,7 @@ class Counters:
     def as_info(self) -> dict:
         return {"invalid": sum(self.invalid.values()), "invalid_by_reason": dict(self.invalid),
                 "dropped": dict(self.dropped), "timeouts": self.timeouts, "missions": self.missions,
+                "received": dict(self.received),
                 "settled_in_flight": self.settled_in_flight}
 
 
@@ -111,6 +124,7 @@ class Agent:
         self._assignment_table: dict[str, dict] = {}
         self._table_mission: str | None = None
         self._last_goals: wire.GoalSet | None = None  # goal set of the last mission we decided
+        self._hear_last: frozenset[str] = frozenset()  # its neighbours
         self._next_state = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
         # The goal being flown: (mission id, goal set, its RobotResolver with what it lost), so that
@@ -141,6 +155,9 @@ class Agent:
         key = str(sample.key_expr)
         try:
             k = wire.parse_key(key)
+            self.counters.received[k.kind] += 1  # an int add under the GIL: what the observer test counts
+            if k.to is not None and k.to != self.id:
+                raise wire.WireError("mismatch", f"addressed to {k.to}")
             m = self.mission
             hear = None if m is None else m.hear
             if (hear is not None and k.mission == m.goals.mission and k.kind in ("round", "claim")
@@ -217,12 +234,18 @@ class Agent:
     def _publish(self, key: str, msg, realtime: bool = True) -> None:
         import zenoh
 
-        if realtime:  # mission traffic: reliable, never dropped on congestion, sent at once
-            self.session.put(key, wire.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK,
-                             priority=zenoh.Priority.REAL_TIME, express=True)
+        if realtime:
+            self._put(key, wire.encode(msg))
         else:  # state: best effort
             self.session.put(key, wire.encode(msg), congestion_control=zenoh.CongestionControl.DROP,
                              priority=zenoh.Priority.DATA_LOW)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        """Mission traffic: reliable, never dropped on congestion, sent at once."""
+        import zenoh
+
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
+                         priority=zenoh.Priority.REAL_TIME, express=True)
 
     def _pump(self, deadline: float, until=None) -> bool:
         """Handle what arrives until `until()` holds (True) or the monotonic deadline passes (False).
@@ -308,12 +331,16 @@ class Agent:
             self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
             return
         m = self.mission
+        # A neighbour's final claim is its decision: kept for the assignment queryable.
+        decision = isinstance(msg, wire.Exchange) and msg.phase == "resolve" and msg.final
         if m is not None and msg.mission == m.goals.mission:
             m.receive(msg, time.monotonic())
-            if isinstance(msg, wire.Done) and msg.robot in m.done:
-                self._record_assignment(msg, m.goals)
-        elif isinstance(msg, wire.Done) and self._last_goals is not None and msg.mission == self._last_goals.mission:
-            self._record_assignment(msg, self._last_goals)  # a decision that came after ours
+            if decision and msg.robot in m.final["resolve"]:
+                self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"], m.goals)
+        elif decision and self._last_goals is not None and msg.mission == self._last_goals.mission:
+            if msg.robot in self._hear_last and self._valid_decision(msg, self._last_goals):
+                self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"],
+                                        self._last_goals)  # a decision that came after ours
         elif msg.mission in self._finished:
             self.counters.dropped["stale"] += 1
         else:
@@ -397,15 +424,31 @@ class Agent:
             self._publish(wire.flight_key(self.cfg.fleet, self.id), dataclasses.replace(state, info={}),
                           realtime=False)
 
-    def _record_assignment(self, done: wire.Done, goals: wire.GoalSet) -> None:
-        """Keep the decisions of the latest mission for the assignment queryable (under the lock)."""
-        if done.mission != self._table_mission:
-            self._table_mission, self._assignment_table = done.mission, {}
-        pos = [float(v) for v in goals.positions[done.goal]] if done.goal >= 0 else None
-        self._assignment_table[done.robot] = {"goal": done.goal, "goal_id": done.goal_id, "cost": done.cost,
-                                              "goal_pos": pos}
-        self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, done.mission,
-                                                      self._assignment_table)
+    def _valid_decision(self, msg: wire.Exchange, goals: wire.GoalSet) -> bool:
+        """A final claim that arrives after our decision, checked as the protocol checks claims."""
+        from fleet.methods.per_robot import MessageError, ResolutionRobot, check_message
+
+        try:
+            if msg.method != ResolutionRobot.name:
+                raise MessageError("method", msg.method)
+            check_message(ResolutionRobot, msg.fields, len(self.fleet_ids), len(goals.ids))
+            goal, cost = int(msg.fields["goal"]), float(msg.fields["cost"])
+            if not -1 <= goal < len(goals.ids) or (goal < 0) != math.isinf(cost) or cost < 0:
+                raise MessageError("range", "claim")
+        except MessageError as exc:
+            self.counters.reject(exc.reason, "claim", str(exc))
+            return False
+        return True
+
+    def _record_assignment(self, mission: str, robot: str, goal: int, cost: float, goals: wire.GoalSet) -> None:
+        """Keep the decisions of the latest mission (ours and our neighbours') for the assignment
+        queryable (under the lock)."""
+        if mission != self._table_mission:
+            self._table_mission, self._assignment_table = mission, {}
+        pos = [float(v) for v in goals.positions[goal]] if goal >= 0 else None
+        self._assignment_table[robot] = {"goal": goal, "goal_id": goals.ids[goal] if goal >= 0 else None,
+                                         "cost": cost, "goal_pos": pos}
+        self.last_assignment = wire.encode_assignment(self.cfg.fleet, self.id, mission, self._assignment_table)
 
     def _in_range(self, robot: str, pos: np.ndarray, other) -> bool:
         """The mission's neighbour rule, from current positions."""
@@ -499,19 +542,31 @@ class Agent:
     # ------------------------------------------------------------------ the mission
 
     def _start_mission(self) -> None:
+        try:
+            pos = self.autopilot.position_enu()
+        except Exception as exc:
+            log.error("no position from the autopilot: %s", exc)
+            pos = None
         with self._wake:
             goals, self._pending = self._pending, None
             now = time.monotonic()
             m = self.mission = MissionProtocol(self.id, goals, self.plan, self.ready_robots & self.fleet_ids, now,
                                                time.time() - now)
             self.counters.missions += 1
-            early = self._early.pop(goals.mission, [])
-            self._early_count -= len(early)
+            # The join goes out before anything of this mission is read. Every agent is subscribed
+            # since it declared ready, so one still finishing an older mission kept the messages of
+            # this one until now (`_early`).
+            out = m.start(pos, now)
+            for _key, msg in self._early.pop(goals.mission, []):
+                self._early_count -= 1
+                m.receive(msg, now)
             self._early_seen.pop(goals.mission, None)
         self.held_by = None  # a new goal set is an explicit instruction to fly again
         self._flight = None  # the old mission's claim ends with the new goal set
+        self.status = "joining"
         try:
-            self._run(m, early)
+            self._emit(m, out)
+            self._run(m)
         except Superseded:
             log.info("mission %s superseded by %s", goals.mission, self._pending.mission if self._pending else "?")
             raise
@@ -522,20 +577,7 @@ class Agent:
                 if self.mission is m:
                     self.mission = None
 
-    def _run(self, m: MissionProtocol, early: list) -> None:
-        self.status = "joining"
-        try:
-            pos = self.autopilot.position_enu()
-        except Exception as exc:
-            log.error("no position from the autopilot: %s", exc)
-            pos = None
-        # Every agent is subscribed since it declared ready, so an agent still finishing an older
-        # mission keeps the messages of this one until it starts here (`early`).
-        with self._wake:
-            out = m.start(pos, time.monotonic())
-            for _key, msg in early:
-                m.receive(msg, time.monotonic())
-        self._emit(m, out)
+    def _run(self, m: MissionProtocol) -> None:
         if m.phase == "sat_out":
             self.status = "sat_out"
             return
@@ -555,13 +597,17 @@ class Agent:
                 (log.warning if item.level == "warning" else log.info)("%s", item.text)
             elif isinstance(item, Decided):
                 self._decided(m, item.done)
+            elif isinstance(item, wire.Exchange) and addressed(len(m.neighbours), len(m.participants)):
+                payload = wire.encode(item)  # encoded once, one put per neighbour
+                for n in m.neighbours:
+                    self._put(wire.message_key(item, to=n), payload)
             else:
                 self._publish(wire.message_key(item), item)
-                if isinstance(item, wire.Exchange) and (item.phase, item.round) == self.exit_after:
-                    log.warning("fault drill: leaving the fleet after %s %d", item.phase, item.round)
-                    time.sleep(0.3)  # what it sent gets out before its liveliness tokens go
-                    self._stop.set()
-                    raise Stopped()
+            if isinstance(item, wire.Exchange) and (item.phase, item.round) == self.exit_after:
+                log.warning("fault drill: leaving the fleet after %s %d", item.phase, item.round)
+                time.sleep(0.3)  # what it sent gets out before its liveliness tokens go
+                self._stop.set()
+                raise Stopped()
 
     def _absorb(self, m: MissionProtocol) -> None:
         """The protocol's counters become the agent's (under the lock)."""
@@ -578,7 +624,10 @@ class Agent:
         t = self.last_timings = dict(done.timings)
         with self._wake:
             self._last_goals = m.goals
-            self._record_assignment(done, m.goals)
+            self._record_assignment(done.mission, self.id, done.goal, done.cost, m.goals)
+            for robot, claim in m.final["resolve"].items():  # neighbours that decided before us
+                self._record_assignment(done.mission, robot, claim.fields["goal"], claim.fields["cost"], m.goals)
+            self._hear_last = m.hear or frozenset()
             self._absorb(m)
         self.goal, self.goal_id = (done.goal, done.goal_id) if done.goal >= 0 else (None, None)
         self._flight = (m.goals.mission, m.goals, m.resolution.resolver)
@@ -612,6 +661,9 @@ class Agent:
             subs = [session.declare_subscriber(f"fleet/*/{fleet}/gs/*", self._on_control),
                     # Our own publications need no decoding: remote ones only.
                     session.declare_subscriber(f"fleet/*/{fleet}/mission/**", self._on_mission,
+                                               allowed_origin=zenoh.Locality.REMOTE),
+                    # Exchanges addressed to this robot by its neighbours (neighbour-scoped traffic).
+                    session.declare_subscriber(f"fleet/*/{fleet}/to/{self.id}/**", self._on_mission,
                                                allowed_origin=zenoh.Locality.REMOTE),
                     session.declare_subscriber(wire.flight_key(fleet), self._on_state,
                                                allowed_origin=zenoh.Locality.REMOTE)]
@@ -656,7 +708,9 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
     """How this fleet runs its missions: method, rounds, caps and timeouts from the config; the
     DGNN-GA weights when the method uses them (loaded once, before the agent joins the fleet)."""
     from fleet.errors import FleetError
+    from fleet.methods import robot_method
 
+    robot_method(cfg.method)  # imported now, not when the first goal set arrives (scipy takes ~1 s)
     options, rounds = {}, cfg.rounds
     if cfg.method in ("dgnn", "dgnn-auction"):
         from fleet.robot import Weights

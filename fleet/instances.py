@@ -13,7 +13,6 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fleet.errors import FleetError
 
@@ -157,6 +156,10 @@ def load(path: str | Path) -> Instances:
 
 def hungarian(costs: np.ndarray) -> np.ndarray:
     """Optimal assignment per instance: goal index per robot, int [B, N]."""
+    # Imported here: scipy.optimize costs an agent ~45 MB and a second at start, and most methods
+    # the fleet flies never need it.
+    from scipy.optimize import linear_sum_assignment
+
     costs = np.asarray(costs)
     out = np.empty(costs.shape[:2], dtype=np.int64)
     for b in range(costs.shape[0]):

@@ -47,6 +47,8 @@ from fleet.methods.per_robot import (
     shared_start,
 )
 
+MAX_CANDIDATES = 4  # messages kept per sender and exchange (duplicates, or forgeries before the real one)
+
 Link = Callable[[str, str, tuple, tuple], bool]  # (robot a, robot b, position a, position b) -> they hear each other
 
 
@@ -139,13 +141,17 @@ class MissionProtocol:
         self.arrived = now
         self.phase = "new"  # new, join, round, resolve, decided, sat_out
         self.joins: dict[str, wire.Join] = {}
-        self.inbox: dict[str, dict[int, dict[str, wire.Exchange]]] = {"round": {}, "resolve": {}}
+        # phase -> exchange -> sender -> candidate messages, in arrival order: the first that passes
+        # the method's checks when the exchange is processed is used (a forged or broken message
+        # that came first cannot shut the real one out).
+        self.inbox: dict[str, dict[int, dict[str, list[wire.Exchange]]]] = {"round": {}, "resolve": {}}
         self.final: dict[str, dict[str, wire.Exchange]] = {"round": {}, "resolve": {}}
         self.done: dict[str, wire.Done] = {}
         self.invalid: collections.Counter = collections.Counter()
         self.dropped: collections.Counter = collections.Counter()
         self.timeouts = 0
         self._missed: set[tuple[str, int, str]] = set()  # (phase, exchange, neighbour) gone on without
+        self._rejected = False
         self.participants: list[str] = []
         self.neighbours: list[str] = []
         self.hear: frozenset[str] | None = None  # neighbours, once the barrier is past
@@ -199,32 +205,30 @@ class MissionProtocol:
             if msg.robot in self.joins:
                 self.dropped["duplicate"] += 1
                 return
-            if msg.round0 is not None and not self._valid(msg.round0):
+            if msg.round0 is not None and not (self._valid(msg.round0) and self._checked(msg.round0)):
                 return  # an invalid part invalidates the whole join: its position is not used either
             if self.phase not in ("new", "join"):
                 self.dropped["late"] += 1
                 return
             self.joins[msg.robot] = msg
             if msg.round0 is not None:
-                self.inbox["round"].setdefault(0, {})[msg.robot] = msg.round0
+                self.inbox["round"].setdefault(0, {})[msg.robot] = [msg.round0]
         elif isinstance(msg, wire.Exchange):
             if self.hear is not None and msg.robot not in self.hear:
                 self.dropped["not_neighbour"] += 1
-                return
-            if not self._valid(msg):
                 return
             if (msg.phase, msg.round, msg.robot) in self._missed:  # we went on without it: too late
                 self.dropped["late"] += 1
                 return
             if self._past(msg.phase, msg.round):
                 return
-            box = self.inbox[msg.phase].setdefault(msg.round, {})
-            if msg.robot in box:
+            if not self._valid(msg):
+                return
+            candidates = self.inbox[msg.phase].setdefault(msg.round, {}).setdefault(msg.robot, [])
+            if len(candidates) >= MAX_CANDIDATES:
                 self.dropped["duplicate"] += 1
                 return
-            box[msg.robot] = msg
-            if msg.final:
-                self.final[msg.phase].setdefault(msg.robot, msg)
+            candidates.append(msg)
         elif isinstance(msg, wire.Done):
             if msg.goal >= len(self.goals.ids):
                 self.invalid["range"] += 1
@@ -246,7 +250,7 @@ class MissionProtocol:
         if self.phase == "join":
             return all(r in self.joins or r not in self.ready for r in self.expected)
         if self.phase in ("round", "resolve"):
-            return all(self._heard(self.phase, n) is not None or self._gone(n) for n in self.neighbours)
+            return all(self._heard(self.phase, n) or self._gone(n) for n in self.neighbours)
         return False
 
     def poll(self, now: float) -> list:
@@ -283,7 +287,6 @@ class MissionProtocol:
             self.robot.ctx = ctx  # the provisional context of exchange 0 becomes the mission's
         else:
             self.robot = self._make_robot(ctx)
-            self._recheck("round")
         self._start_phase("round", now, out, first_sent=sent)
 
     def _start_phase(self, phase: str, now: float, out: list, first_sent: bool = False) -> None:
@@ -302,10 +305,10 @@ class MissionProtocol:
         robot = self.robot if phase == "round" else self.resolution
         received, missing = {}, []
         for n in self.neighbours:
-            msg = self._heard(phase, n)
+            msg = self._take(phase, n)
             if msg is not None:
                 received[self.index[n]] = msg
-            elif not self._gone(n):
+            elif not self._gone(n) and not self._rejected:
                 missing.append(n)
         if missing:
             self.timeouts += len(missing)
@@ -316,7 +319,9 @@ class MissionProtocol:
         if phase == "round":
             self.rounds_ms.append(round(1000 * (now - self._exchange_started), 3))
         if robot.done():
-            if robot.exchange < robot.budget:  # stopped at its fixed point: it stands by its message
+            # It stands by its last message: after a fixed point (its neighbours may not have seen
+            # it yet), and after the resolution, where its final claim is its decision.
+            if phase == "resolve" or robot.exchange < robot.budget:
                 out.append(self._exchange(phase, e + 1, robot.outgoing(), final=True))
             self._end_phase(now, out)
             return
@@ -332,7 +337,6 @@ class MissionProtocol:
             budget = resolution_budget(len(self.participants), self.method_exchanges, self.plan.exchanges_max)
             self.resolution = ResolutionRobot(dataclasses.replace(self._context(), rounds=budget), self.costs,
                                               self.choice)
-            self._recheck("resolve")
             self._start_phase("resolve", now, out)
             return
         self._decide(now, out)
@@ -380,15 +384,26 @@ class MissionProtocol:
         return wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
 
     def _valid(self, msg: wire.Exchange) -> bool:
+        """On arrival: the fleet's method, and the method's field schema."""
         cls = self.cls if msg.phase == "round" else ResolutionRobot
         want = self.plan.method if msg.phase == "round" else ResolutionRobot.name
-        robot = self.robot if msg.phase == "round" else self.resolution
         try:
             if msg.method != want:
                 raise MessageError("method", f"{msg.robot} runs {msg.method!r}, this fleet {want!r}")
             check_message(cls, msg.fields, len(self.plan.fleet_ids), len(self.goals.ids))
-            if robot is not None:
-                robot.check(msg.fields)
+        except MessageError as exc:
+            self.invalid[exc.reason] += 1
+            return False
+        return True
+
+    def _checked(self, msg: wire.Exchange) -> bool:
+        """When its exchange is processed: the method's own checks, which may depend on the state
+        the robot is in at that exchange (a stage of dgnn-auction, the mission's model)."""
+        robot = self.robot if msg.phase == "round" else self.resolution
+        if robot is None:  # a join before our own start: its exchange 0 is checked when taken
+            return True
+        try:
+            robot.check(msg.fields)
         except MessageError as exc:
             self.invalid[exc.reason] += 1
             return False
@@ -401,26 +416,33 @@ class MissionProtocol:
             return True
         return self.phase == phase and rnd < self.exchange
 
-    def _heard(self, phase: str, robot: str) -> dict | None:
-        """The message of `robot` that stands for the current exchange, if any."""
-        msg = self.inbox[phase].get(self.exchange, {}).get(robot)
-        if msg is None:
-            fin = self.final[phase].get(robot)
-            if fin is not None and fin.round <= self.exchange:
-                msg = fin
-        if msg is None and phase == "resolve" and robot in self.done:
+    def _heard(self, phase: str, robot: str) -> bool:
+        """Whether something stands for `robot` at the current exchange (checked when taken)."""
+        if self.inbox[phase].get(self.exchange, {}).get(robot):
+            return True
+        fin = self.final[phase].get(robot)
+        return (fin is not None and fin.round <= self.exchange) or (phase == "resolve" and robot in self.done)
+
+    def _take(self, phase: str, robot: str) -> dict | None:
+        """The message of `robot` for the current exchange: its first candidate that passes the
+        method's checks, else its final message of an earlier exchange (or, resolving, its decision).
+        Sets `_rejected` when candidates came but none passed (not a timeout: it spoke)."""
+        self._rejected = False
+        candidates = self.inbox[phase].get(self.exchange, {}).pop(robot, [])
+        for i, msg in enumerate(candidates):
+            if self._checked(msg):
+                self.dropped["duplicate"] += len(candidates) - i - 1
+                if msg.final:
+                    self.final[phase][robot] = msg
+                return msg.fields
+        self._rejected = bool(candidates)
+        fin = self.final[phase].get(robot)
+        if fin is not None and fin.round <= self.exchange:
+            return fin.fields
+        if phase == "resolve" and robot in self.done:
             d = self.done[robot]  # finished before us: its decision is its claim from now on
             return {"goal": d.goal, "cost": d.cost}
-        if msg is None:
-            return None
-        return msg.fields
+        return None
 
     def _gone(self, robot: str) -> bool:
         return robot not in self.ready
-
-    def _recheck(self, phase: str) -> None:
-        """Messages filed before this phase's robot existed get its semantic checks now."""
-        for box in self.inbox[phase].values():
-            for robot in [r for r, msg in box.items() if not self._valid(msg)]:
-                del box[robot]
-                self.final[phase].pop(robot, None)

@@ -3,7 +3,7 @@
 Pure computation, no I/O (no zenoh here): the agent and the ground station hand bytes and keys in
 and get validated messages out. docs/protocol.md is the readable version of this file.
 
-Keys all start with `fleet/v1/<fleet>/`; the version segment changes with any incompatible
+Keys all start with `fleet/v2/<fleet>/`; the version segment changes with any incompatible
 change of a key or a message. Every message is a msgpack map with `v` (SCHEMA_VERSION), `kind`,
 `fleet` and the fields of its kind; tensors are maps {dtype, shape, data} with little-endian
 dtypes. `decode(key, payload)` parses the key, checks that the payload agrees with it (kind,
@@ -21,7 +21,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 2  # 2: method exchanges of any method (Exchange), decisions name their method
-KEY_VERSION = "v1"
+KEY_VERSION = "v2"  # v2: exchanges addressed to a neighbour (to/<robot>/...), decisions under done/
 ID_PATTERN = r"[A-Za-z0-9_-]{1,32}"
 MISSION_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 MAX_PAYLOAD = 1 << 20  # bytes: a goal set of a few thousand goals fits; anything larger is refused
@@ -90,32 +90,50 @@ def assignment_key(fleet: str, robot: str = "*") -> str:
 
 
 def mission_keys(fleet: str) -> str:
+    """What every agent hears of a mission: joins, and the exchanges of robots that broadcast."""
     return f"{prefix(fleet)}/mission/**"
+
+
+def addressed_keys(fleet: str, robot: str) -> str:
+    """The exchanges addressed to one robot by its neighbours (neighbour-scoped traffic)."""
+    return f"{prefix(fleet)}/to/{robot}/**"
+
+
+def done_keys(fleet: str) -> str:
+    """Every robot's decisions (the ground station listens; agents learn their neighbours'
+    decisions from their final claims, so their traffic does not grow with the fleet)."""
+    return f"{prefix(fleet)}/done/*/*"
 
 
 def join_key(fleet: str, mission: str, robot: str) -> str:
     return f"{prefix(fleet)}/mission/{mission}/join/{robot}"
 
 
-def round_key(fleet: str, mission: str, rnd: int, robot: str) -> str:
-    return f"{prefix(fleet)}/mission/{mission}/round/{rnd}/{robot}"
+def _to(fleet: str, to: str | None) -> str:
+    return prefix(fleet) if to is None else f"{prefix(fleet)}/to/{to}"
 
 
-def claim_key(fleet: str, mission: str, rnd: int, robot: str) -> str:
-    return f"{prefix(fleet)}/mission/{mission}/resolve/{rnd}/{robot}"
+def round_key(fleet: str, mission: str, rnd: int, robot: str, to: str | None = None) -> str:
+    """A method exchange, broadcast or (`to`) addressed to one neighbour."""
+    return f"{_to(fleet, to)}/mission/{mission}/round/{rnd}/{robot}"
+
+
+def claim_key(fleet: str, mission: str, rnd: int, robot: str, to: str | None = None) -> str:
+    return f"{_to(fleet, to)}/mission/{mission}/resolve/{rnd}/{robot}"
 
 
 def done_key(fleet: str, mission: str, robot: str) -> str:
-    return f"{prefix(fleet)}/mission/{mission}/done/{robot}"
+    return f"{prefix(fleet)}/done/{mission}/{robot}"
 
 
-def message_key(msg) -> str:
-    """The key a mission message (Join, Exchange, Done) is published on."""
+def message_key(msg, to: str | None = None) -> str:
+    """The key a mission message (Join, Exchange, Done) is published on; an Exchange may be
+    addressed `to` one robot."""
     if isinstance(msg, Join):
         return join_key(msg.fleet, msg.mission, msg.robot)
     if isinstance(msg, Exchange):
         make = round_key if msg.phase == "round" else claim_key
-        return make(msg.fleet, msg.mission, msg.round, msg.robot)
+        return make(msg.fleet, msg.mission, msg.round, msg.robot, to)
     if isinstance(msg, Done):
         return done_key(msg.fleet, msg.mission, msg.robot)
     raise TypeError(f"not a mission message: {type(msg).__name__}")
@@ -128,10 +146,11 @@ class Key:
     robot: str | None = None
     mission: str | None = None
     round: int | None = None
+    to: str | None = None  # the robot an exchange is addressed to (None: broadcast)
 
 
-_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight)/([^/]+)"
-                  r"|mission/([^/]+)/(?:(join|done)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
+_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight)/([^/]+)|done/([^/]+)/([^/]+)"
+                  r"|(?:to/([^/]+)/)?mission/([^/]+)/(?:(join)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
 _CLAIM_KIND = {"round": "round", "resolve": "claim"}
 
 
@@ -143,7 +162,8 @@ def parse_key(key: str) -> Key:
         if str(key).split("/")[1:2] != [KEY_VERSION]:
             raise WireError("version", f"key {key!r}: this agent speaks {KEY_VERSION}")
         raise WireError("bad_key", f"unknown key {key!r}")
-    version, fleet, gs, state, state_robot, mission, jd, jd_robot, rr, rnd, rr_robot = k.groups()
+    (version, fleet, gs, state, state_robot, done_mission, done_robot, to, mission, join, join_robot, rr, rnd,
+     rr_robot) = k.groups()
     if version != KEY_VERSION:
         raise WireError("version", f"key version {version!r}, this agent speaks {KEY_VERSION}")
     if not _ID.fullmatch(fleet):
@@ -152,11 +172,15 @@ def parse_key(key: str) -> Key:
         return Key(gs, fleet)
     if state is not None:
         return Key("state", fleet, _robot(state_robot))
+    if done_mission is not None:
+        mission, join, join_robot = done_mission, "done", done_robot
     if not _MISSION.fullmatch(mission):
         raise WireError("bad_key", f"mission segment {mission!r}")
-    if jd is not None:
-        return Key(jd, fleet, _robot(jd_robot), mission)
-    return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd))
+    if join is not None:
+        if to is not None:
+            raise WireError("bad_key", "joins are not addressed")
+        return Key(join, fleet, _robot(join_robot), mission)
+    return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd), None if to is None else _robot(to))
 
 
 def _robot(segment: str) -> str:

@@ -108,7 +108,7 @@ def test_agents_equal_fleet_assign_for_every_method(tmp_path, method, n, seed):
         d = done[f"r{i}"]
         assert d.method == method and d.timings["timeouts"] == 0
         assert d.participants == tuple(f"r{k}" for k in range(n))
-        if "scores" in want:
+        if hasattr(robot_method(method), "scores"):  # the decoder's s_ij travel with the decision
             np.testing.assert_allclose(d.scores, want["scores"][i], atol=1e-5)
 
 
@@ -149,6 +149,29 @@ def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
             assert done[f"r{i}"].timings["timeouts"] == 0  # nobody waited for the dead robot
 
 
+def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
+    """Neighbour-scoped traffic, seen from the agents' own receive counters: on a ring of 10 each
+    agent gets its 2 neighbours' exchanges (addressed to it), not the other 7 robots'."""
+    n = 10
+    ids = [f"r{i}" for i in range(n)]
+    links = {ids[i]: [ids[(i + 1) % n]] for i in range(n)}  # both ways: a ring, degree 2
+    rng = np.random.default_rng(5)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), round_timeout=2.0,
+                neighbours={"mode": "list", "links": links}) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids)
+        st = states(fl)
+    assert rep["decided"] == n
+    for rid in ids:
+        received = st[rid].info["counters"]["received"]
+        res_rounds = gs.done[g.mission][rid].timings["resolve_rounds"]
+        # Exchange 0 travels in the joins (one from every robot); exchanges 1 .. L-1 from 2 neighbours.
+        assert received["join"] == n - 1, (rid, received)
+        assert received["round"] == 2 * (L - 1), (rid, received)
+        assert received.get("claim", 0) <= 2 * (n + 1) and received.get("done", 0) == 0, (rid, received, res_rounds)
+
+
 def test_killed_agent_others_finish_and_the_ground_station_reports_it(tmp_path, model):
     n, round_timeout = 5, 1.0
     rng = np.random.default_rng(1)
@@ -177,7 +200,7 @@ def muting_zenoh(tmp_path):
     """A Zenoh file whose node drops its own DGNN round messages on the way out (a dead uplink)."""
     acl = {"enabled": True, "default_permission": "allow",
            "rules": [{"id": "mute", "permission": "deny", "flows": ["egress"], "messages": ["put"],
-                      "key_exprs": ["fleet/v1/*/mission/*/round/**"]}],
+                      "key_exprs": ["fleet/v2/*/mission/*/round/**", "fleet/v2/*/to/*/mission/*/round/**"]}],
            "subjects": [{"id": "anyone"}], "policies": [{"rules": ["mute"], "subjects": ["anyone"]}]}
     conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}, "delay": 100},
             "connect": {"retry": {"period_init_ms": 100, "period_max_ms": 400, "period_increase_factor": 2}},

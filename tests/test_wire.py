@@ -72,14 +72,32 @@ def test_every_message_round_trips(key, msg):
 
 
 def test_keys_are_versioned_and_scoped():
-    assert wire.round_key("demo", "m1", 3, "r1") == "fleet/v1/demo/mission/m1/round/3/r1"
-    k = wire.parse_key("fleet/v1/demo/mission/m1/resolve/2/r7")
-    assert (k.kind, k.fleet, k.mission, k.round, k.robot) == ("claim", "demo", "m1", 2, "r7")
+    assert wire.round_key("demo", "m1", 3, "r1") == "fleet/v2/demo/mission/m1/round/3/r1"
+    k = wire.parse_key("fleet/v2/demo/mission/m1/resolve/2/r7")
+    assert (k.kind, k.fleet, k.mission, k.round, k.robot, k.to) == ("claim", "demo", "m1", 2, "r7", None)
     k = wire.parse_key(wire.flight_key("demo", "r3"))  # a state message on the agents' own key
-    assert (k.kind, k.robot) == ("state", "r3") and wire.flight_key("demo", "r3") == "fleet/v1/demo/flight/r3"
+    assert (k.kind, k.robot) == ("state", "r3") and wire.flight_key("demo", "r3") == "fleet/v2/demo/flight/r3"
     with pytest.raises(wire.WireError) as e:
-        wire.parse_key("fleet/v2/demo/gs/goals")
+        wire.parse_key("fleet/v1/demo/gs/goals")
     assert e.value.reason == "version"
+
+
+def test_exchanges_can_be_addressed_to_one_neighbour():
+    """Neighbour-scoped traffic: an addressed exchange sits under to/<receiver>, which only that
+    robot subscribes to (wire.addressed_keys); decisions are under done/, which agents do not hear."""
+    key = wire.round_key("demo", "m1", 3, "r1", to="r4")
+    assert key == "fleet/v2/demo/to/r4/mission/m1/round/3/r1"
+    k = wire.parse_key(key)
+    assert (k.kind, k.robot, k.to, k.round) == ("round", "r1", "r4", 3)
+    assert wire.parse_key(wire.claim_key("demo", "m1", 0, "r1", to="r2")).to == "r2"
+    msg = round_msg(rnd=3)
+    assert wire.message_key(msg, to="r4") == key and wire.decode(key, wire.encode(msg)).round == 3
+    assert wire.addressed_keys("demo", "r4") == "fleet/v2/demo/to/r4/**"
+    assert wire.parse_key(wire.done_key("demo", "m1", "r2")).kind == "done"
+    assert not wire.done_key("demo", "m1", "r2").startswith(wire.mission_keys("demo")[:-2])
+    for bad in ("fleet/v2/demo/to/r4/mission/m1/join/r1", "fleet/v2/demo/to/r*/mission/m1/round/0/r1"):
+        with pytest.raises(wire.WireError):
+            wire.parse_key(bad)
 
 
 def tamper(key, msg, **changes):
@@ -110,8 +128,8 @@ def bad_messages():
     yield "range", *tamper(key, msg, fields={"x": 1 << 40})
     yield "not_finite", *tamper(key, msg, fields={"x": math.nan})
     yield "schema", *tamper(key, msg, final="yes")
-    yield "bad_key", "fleet/v1/demo/mission/m*1/round/0/r1", wire.encode(msg)
-    yield "foreign", "other/v1/demo/gs/goals", wire.encode(msg)
+    yield "bad_key", "fleet/v2/demo/mission/m*1/round/0/r1", wire.encode(msg)
+    yield "foreign", "other/v2/demo/gs/goals", wire.encode(msg)
     ck = wire.claim_key("demo", "m1", 0, "r1")
     claim = claim_msg()
     yield "not_finite", *tamper(ck, claim, fields={"goal": 2, "cost": math.nan, "changed": -1})
