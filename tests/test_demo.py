@@ -54,8 +54,8 @@ def agents_running(workdir: Path) -> list[int]:
 
 
 def decided(workdir: Path) -> bool:
-    """Some agent has decided its goal (the daemon logs "goal ... (DGNN choice ...)")."""
-    return any("DGNN choice" in log.read_text(errors="replace") for log in (workdir / "logs").glob("*.log"))
+    """Some agent has decided its goal (the daemon logs "mission ...: goal ... (dgnn choice ...)")."""
+    return any(" choice " in log.read_text(errors="replace") for log in (workdir / "logs").glob("*.log"))
 
 
 def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
