@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import typer
 
@@ -11,7 +12,10 @@ from fleet.errors import FleetError
 
 
 def register(app: typer.Typer) -> None:
+    from agent import mavlink_key_commands
+
     app.command("sim-vehicle")(sim_vehicle_command)
+    mavlink_key_commands.register(app)  # `fleet mavlink-key`: rides on this entry point, no line of its own
 
 
 def _parse_origin(text: str) -> tuple[float, float, float]:
@@ -38,6 +42,9 @@ def sim_vehicle_command(
     duration: float = typer.Option(0.0, help="stop after this many seconds (0: until Ctrl-C)"),
     status_every: float = typer.Option(5.0, "--status-every", help="print a status line every N s (0: never)"),
     as_json: bool = typer.Option(False, "--json", help="JSON lines: the vehicles at start, their status at exit"),
+    signing_key: Path | None = typer.Option(
+        None, "--signing-key", help="MAVLink 2 signing key file (fleet mavlink-key init): the vehicles sign and "
+                                    "refuse unsigned messages, as PX4 / ArduPilot with a key installed"),
 ) -> None:
     """Simulated multicopters speaking real MAVLink, on the usual per-instance SITL ports.
 
@@ -56,8 +63,14 @@ def sim_vehicle_command(
         raise FleetError("--speed and --rate must be > 0")
     if duration < 0 or ekf_delay < 0 or status_every < 0:
         raise FleetError("--duration, --ekf-delay and --status-every must be >= 0")
+    key = None
+    if signing_key is not None:
+        from agent.autopilot.signing import load_key
+
+        key = load_key(signing_key)
     vehicles = start_vehicles(instances, autopilot, base_port=base_port, host=host, origin=_parse_origin(origin),
-                              spacing=spacing, speed=speed, telemetry_hz=rate, ekf_ready_after=ekf_delay)
+                              spacing=spacing, speed=speed, telemetry_hz=rate, ekf_ready_after=ekf_delay,
+                              signing_key=key)
     try:
         started = [{"instance": v.config.instance, "system_id": v.system_id, "autopilot": autopilot,
                     "sim_url": v.config.url, "agent_url": v.agent_url, "home": list(v.config.home)}

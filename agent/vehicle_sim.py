@@ -13,6 +13,8 @@ real autopilots make and a companion computer must survive (see ``shared/notes/a
 - ArduPilot only streams telemetry that was asked for, refuses NAV_TAKEOFF unless armed, in GUIDED,
   landed and with a ready EKF (result 4), refuses arming before the EKF is ready (optional), ignores
   position targets while landed, and disarms itself when armed on the ground without taking off.
+- With a signing key (``signing_key``, or one installed by SETUP_SIGNING) it signs what it sends and
+  drops, counted in ``refusals``, every message that is unsigned or signed with another key.
 
 The vehicle is a point: it moves toward its target at ``speed`` horizontally and ``climb_speed``
 vertically (``land_speed`` when landing); the ground is the start altitude. Its LOCAL_NED origin (the
@@ -39,6 +41,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from agent.autopilot.signing import KEY_BYTES, Refusals, sign
 from fleet.errors import FleetError
 
 log = logging.getLogger("fleet.vehicle_sim")
@@ -117,6 +120,10 @@ class SimVehicleConfig:
     streams_on_request: bool | None = None  # None: ArduPilot waits for SET_MESSAGE_INTERVAL, PX4 streams
     extra_heartbeats: bool = False  # also emit GCS, gimbal and other-companion heartbeats on the link
     refuse_commands: dict[int, int] = field(default_factory=dict)  # command id -> MAV_RESULT (tests)
+    # MAVLink 2 signing key installed on the vehicle (32 bytes); None: none, it accepts anything (as PX4
+    # without a key). With a key it signs what it sends and drops, counted, whatever arrives unsigned or
+    # signed with another key, as PX4 and ArduPilot do. SETUP_SIGNING installs, replaces or clears it.
+    signing_key: bytes | None = None
 
     def __post_init__(self) -> None:
         if self.autopilot not in ("px4", "ardupilot"):
@@ -136,6 +143,8 @@ class SimVehicleConfig:
             raise SimError(f"offboard_loss_action must be 'hold' or 'land', got {self.offboard_loss_action!r}")
         if self.streams_on_request is None:
             self.streams_on_request = self.autopilot == "ardupilot"
+        if self.signing_key is not None and len(bytes(self.signing_key)) != KEY_BYTES:
+            raise SimError(f"signing_key must be {KEY_BYTES} bytes")
         if self.url is None:
             if self.autopilot == "px4":
                 self.url = f"udpout:{self.host}:{PX4_SITL_UDP_BASE + self.instance}"
@@ -155,11 +164,14 @@ def _parse_sim_url(url: str) -> tuple[str, str, int]:
 class _Peer:
     """One remote end of the link with its own MAVLink parser (TCP client or UDP address)."""
 
-    def __init__(self, address, sock: socket.socket | None = None):
+    def __init__(self, address, sock: socket.socket | None = None, key: bytes | None = None,
+                 refusals: Refusals | None = None):
         self.address = address
         self.sock = sock
         self.parser = mavlink2.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser.robust_parsing = True  # a refused signature is a BAD_DATA, not an exception
+        if key is not None:
+            sign(self.parser, key, refusals)
         self.last_seen = time.monotonic()
 
 
@@ -203,6 +215,9 @@ class SimVehicle:
             (mavlink2.MAVLink(out, srcSystem=self.system_id, srcComponent=195), mavlink2.MAV_TYPE_ONBOARD_CONTROLLER),
         ]
         self._home = tuple(float(v) for v in config.home)
+        self._signing_key: bytes | None = None
+        self.refusals = Refusals()  # what signing refused: unsigned or wrongly signed messages
+        self._set_signing_key(None if config.signing_key is None else bytes(config.signing_key))
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -376,7 +391,8 @@ class SimVehicle:
                 "landed": self._is_landed(), "ekf_ready": self.ekf_ready,
                 "position_ned": [round(float(v), 3) for v in self._pos],
                 "home": list(self._home), "setpoints_received": self._setpoints_received,
-                "peers": len(self._peers),
+                "peers": len(self._peers), "signing": self._signing_key is not None,
+                "refused_unsigned": self.refusals.unsigned, "refused_bad_signature": self.refusals.bad_signature,
             }
 
     # ---------------------------------------------------------------- the thread
@@ -425,7 +441,7 @@ class SimVehicle:
                     continue
                 client.settimeout(0.5)  # sendall may block briefly; a stuck client is dropped, not waited for
                 client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                self._peers[address] = _Peer(address, client)
+                self._peers[address] = self._new_peer(address, client)
                 log.info("simulated vehicle %d: TCP client %s connected", self.system_id, address)
                 with self._lock:
                     self._send_heartbeat()  # greet at once instead of up to 1 s later
@@ -442,7 +458,7 @@ class SimVehicle:
                         if len(self._peers) >= 8:
                             oldest = min(self._peers.values(), key=lambda p: p.last_seen)
                             del self._peers[oldest.address]
-                        peer = self._peers[address] = _Peer(address)
+                        peer = self._peers[address] = self._new_peer(address)
                         if self._scheme == "udpin":
                             with self._lock:
                                 self._send_heartbeat()
@@ -795,12 +811,42 @@ class SimVehicle:
             self._guided_target = target_ned
             self._takeoff_z = None  # a position target replaces a takeoff in progress (ArduCopter)
 
+    def _on_setup_signing(self, msg) -> None:
+        # With a key on, only a message signed with it gets here (the parser drops the rest): as PX4, a
+        # key is installed freely while there is none, and replaced or cleared only by who holds it.
+        if not self._for_me(msg):
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            self._set_signing_key(None)
+            self._event("signing", on=False, source=msg.get_srcSystem())
+            return
+        self._set_signing_key(key)
+        self._event("signing", on=True, source=msg.get_srcSystem())
+
     _HANDLERS = {
+        "SETUP_SIGNING": _on_setup_signing,
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
         "SET_POSITION_TARGET_LOCAL_NED": _on_local_setpoint,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_global_setpoint,
     }
+
+    # ---------------------------------------------------------------- signing
+
+    def _new_peer(self, address, sock: socket.socket | None = None) -> _Peer:
+        return _Peer(address, sock, self._signing_key, self.refusals)
+
+    def _set_signing_key(self, key: bytes | None) -> None:
+        """Install (or clear) the key: on what the vehicle sends and on every peer's parser."""
+        self._signing_key = key
+        for mav in [self._mav, *(p.parser for p in self._peers.values())]:
+            if key is None:
+                mav.signing.secret_key = None
+                mav.signing.sign_outgoing = False
+                mav.signing.allow_unsigned_callback = None
+            else:
+                sign(mav, key, self.refusals)
 
     # ---------------------------------------------------------------- behaviour
 

@@ -1,8 +1,7 @@
 """The autopilot link against the MAVLink vehicle simulator: real MAVLink 2 bytes (pymavlink) on loopback.
 
-Every wait polls with a deadline (generous: the CI machine has 2 loaded cores); the simulator and the
-link are configured fast (short pre-stream, quick retries, fast vehicle) so the file stays well under a
-minute. Order of events is asserted from the simulator's side, from what it received.
+Waits poll with deadlines (tests/mavlink_rig.py). Order of events is asserted from the simulator's side,
+from what it received.
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from mavlink_rig import FAST_SIM, Rig, wait_until
 
 from agent.autopilot import (
     AutopilotConfig,
@@ -25,46 +25,11 @@ from agent.autopilot import (
 from agent.vehicle_sim import DEFAULT_HOME, SimVehicle, sim_home
 from fleet.errors import FleetError
 
-WAIT = 20.0  # s: upper bound for anything that normally takes 1-3 s
-
-FAST_SIM = {"speed": 12.0, "climb_speed": 6.0, "land_speed": 6.0, "heartbeat_hz": 5.0}
-FAST_LINK = {"offboard_prestream": 0.3, "speed_max": 12.0, "takeoff_alt": 2.0, "command_timeout": 1.0,
-             "command_retries": 3, "retry_interval": 0.2, "link_timeout": 1.5, "heartbeat_timeout": 10.0,
-             "goal_tolerance": 0.3}
-
-
-def wait_until(predicate, what: str, timeout: float = WAIT, status=None):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            extra = f"; last status: {json.dumps(status())}" if status else ""
-            pytest.fail(f"timed out after {timeout:g} s waiting for {what}{extra}")
-        time.sleep(0.05)
-
 
 @pytest.fixture
 def rig():
-    """rig(autopilot, sim={...}, link={...}) -> (sim, autopilot), both stopped at teardown."""
-    made = []
-
-    def make(autopilot: str, sim: dict | None = None, link: dict | None = None, start: bool = True):
-        url = "udpin:127.0.0.1:0" if autopilot == "px4" else "tcpin:127.0.0.1:0"  # port 0: a free one
-        vehicle = SimVehicle(autopilot=autopilot, url=url, **{**FAST_SIM, **(sim or {})}).start()
-        made.append(vehicle)
-        config = {"url": vehicle.agent_url, "system_id": vehicle.system_id, "origin": list(DEFAULT_HOME),
-                  "home_offset": [0.0, 0.0, 0.0], **FAST_LINK, **(link or {})}
-        ap = MavlinkAutopilot(config)
-        made.append(ap)
-        if start:
-            ap.start()
-        return vehicle, ap
-
-    yield make
-    for thing in reversed(made):
-        thing.close() if isinstance(thing, MavlinkAutopilot) else thing.stop()
+    with Rig() as r:
+        yield r.make
 
 
 def state_is(ap, *states):

@@ -36,6 +36,7 @@ The package is split the way MAVSDK splits its plugins, one module per concern:
   dispatch, COMMAND_LONG with ACK and retries);
 - ``telemetry``: what the vehicle says about itself, the streams asked for, its LOCAL_NED frame;
 - ``offboard``: PX4 OFFBOARD; ``guided``: ArduPilot GUIDED;
+- ``signing``: MAVLink 2 signing keys (``fleet mavlink-key``, ``docs/autopilot.md``);
 - ``link``: ``MavlinkAutopilot``, which puts them together (state, setpoint stream, command sequences);
 - ``kinematic``: ``KinematicAutopilot``, an in-process point vehicle for tests and simulations.
 """

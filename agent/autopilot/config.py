@@ -156,6 +156,7 @@ class AutopilotConfig:
     telemetry_hz: float = 20.0  # requested LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate
     max_origin_distance: float = 5000.0  # m: a vehicle origin farther from the fleet origin is a config error
     start_position: tuple[float, float, float] | None = None  # kinematic only; default: home_offset or 0
+    signing_key: str | None = None  # MAVLink 2 signing key file (`fleet mavlink-key init`); None: unsigned
 
     @classmethod
     def from_dict(cls, d: Mapping) -> AutopilotConfig:
@@ -202,6 +203,9 @@ class AutopilotConfig:
                                  f"got {self.setpoint_frame!r}")
         if not isinstance(self.url, str) or not self.url:
             raise AutopilotError(f"autopilot config: url must be a non-empty string, got {self.url!r}")
+        if self.signing_key is not None and (not isinstance(self.signing_key, str) or not self.signing_key):
+            raise AutopilotError(f"autopilot config: signing_key must be the path of a key file, "
+                                 f"got {self.signing_key!r}")
         if not isinstance(self.arm, bool):
             raise AutopilotError(f"autopilot config: arm must be true or false, got {self.arm!r}")
         if not isinstance(self.geofence, Geofence):

@@ -28,6 +28,7 @@ from agent.autopilot.protocol import (
     MAV_TYPE_ONBOARD_CONTROLLER,
     NOT_A_VEHICLE_TYPES,
 )
+from agent.autopilot.signing import Refusals, sign
 
 log = logging.getLogger("fleet.autopilot")
 
@@ -42,8 +43,11 @@ class MavlinkConnection:
     (``on_lost`` may return a callable, run after the lock is released).
     """
 
-    def __init__(self, config: AutopilotConfig, lock: threading.RLock, stop: threading.Event):
+    def __init__(self, config: AutopilotConfig, lock: threading.RLock, stop: threading.Event,
+                 signing_key: bytes | None = None):
         self.config = config
+        self._signing_key = signing_key  # never logged: only whether it is set
+        self.refusals = Refusals()  # what signing refused from the vehicle's side of the link
         self.lock = lock
         self._ack_cond = threading.Condition(lock)
         self._send_lock = threading.Lock()
@@ -103,6 +107,7 @@ class MavlinkConnection:
             conn.handle_eof = broken
             conn.handle_disconnect = broken
         self._link_broken = False
+        self._sign(conn, None)
         self._conn = conn
         self._thread = threading.Thread(target=self._rx_loop, name=f"autopilot-{cfg.system_id}-rx", daemon=True)
         self._thread.start()
@@ -130,6 +135,7 @@ class MavlinkConnection:
         except Exception:
             return
         with self._send_lock:
+            self._sign(conn, self._conn)
             old, self._conn = self._conn, conn
             conn.handle_eof = conn.handle_disconnect = lambda: setattr(self, "_link_broken", True)
             self._link_broken = False
@@ -139,6 +145,18 @@ class MavlinkConnection:
             except Exception:
                 pass
         log.info("system %d: TCP link %s reopened", self.config.system_id, self.config.url)
+
+    @property
+    def signing(self) -> bool:
+        return self._signing_key is not None
+
+    def _sign(self, conn, previous) -> None:
+        """Sign on a new (or reopened) connection; its timestamp never goes back (a vehicle refuses replays)."""
+        if self._signing_key is None:
+            return
+        sign(conn.mav, self._signing_key, self.refusals, link_id=self.config.system_id & 0xFF)
+        if previous is not None:
+            conn.mav.signing.timestamp = max(conn.mav.signing.timestamp, previous.mav.signing.timestamp + 1)
 
     def who(self) -> str:
         name = {"px4": "PX4", "ardupilot": "ArduPilot"}.get(self.kind or "", "the autopilot")

@@ -30,6 +30,7 @@ from agent.autopilot.protocol import (
     MULTICOPTER_TYPES,
     TYPE_MASK_POSITION_ONLY,
 )
+from agent.autopilot.signing import load_key
 from agent.autopilot.telemetry import Telemetry
 from agent.frames import VehicleFrame
 
@@ -46,7 +47,9 @@ class MavlinkAutopilot(Autopilot):
         self.config = cfg
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        self.connection = MavlinkConnection(cfg, self._lock, self._stop)
+        key = load_key(cfg.signing_key) if cfg.signing_key is not None else None
+        self.connection = MavlinkConnection(cfg, self._lock, self._stop, signing_key=key)
+        del key
         self.connection.on_lost = self._on_link_lost
         self.connection.on_recovered = self._on_link_recovered
         self.telemetry = Telemetry(cfg, self.connection)
@@ -99,9 +102,12 @@ class MavlinkAutopilot(Autopilot):
         while not conn.vehicle_seen.wait(0.1):
             if time.monotonic() > deadline:
                 ignored = ", ".join(f"{n} {what}" for what, n in conn.ignored.items()) or "none"
+                refused = conn.refusals.total()
+                signing = (f"; signing refused {conn.refusals.describe()} messages: is this key installed on the "
+                           "vehicle (fleet mavlink-key install)?" if refused else "")
                 self.close()
                 raise AutopilotError(f"no heartbeat from an autopilot with system id {cfg.system_id} on {cfg.url} "
-                                     f"within {cfg.heartbeat_timeout:g} s (heartbeats ignored: {ignored})")
+                                     f"within {cfg.heartbeat_timeout:g} s (heartbeats ignored: {ignored}){signing}")
         with self._lock:
             kind, vehicle_type = conn.kind, conn.vehicle_type
         if cfg.autopilot != "auto" and kind != cfg.autopilot:
@@ -202,6 +208,8 @@ class MavlinkAutopilot(Autopilot):
                 "ekf_ready": tm.ekf_ready(),
                 "vehicle_origin": None if frame is None else frame.vehicle_origin.as_list(),
                 "home_enu": None if frame is None else rounded(frame.home_offset_enu),
+                "signing": conn.signing,
+                "signing_refused": conn.refusals.total(),
             }
 
     # ------------------------------------------------------------ helpers
