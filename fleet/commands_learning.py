@@ -122,6 +122,8 @@ def train(
     labels: str = typer.Option("hungarian", help="hungarian (the paper) or local: imitate the L-hop optimum, "
                                                  "what a robot can know after L rounds"),
     val_graphs: int = typer.Option(500, help="validation graphs per team size (another seed)"),
+    init: Path | None = typer.Option(None, help="warm start from this model file (matching shapes; a model for "
+                                                "more rounds gives its first layers)"),
     features: int | None = typer.Option(None, help="feature size F (default: the variant's)"),
     edges: int | None = typer.Option(None, help="goals kept per robot K (default: the variant's)"),
     threads: int = typer.Option(2, help="CPU threads for torch"),
@@ -159,7 +161,8 @@ def train(
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
     cfg = TrainConfig(robots=parse_sizes(robots), graphs=graphs, epochs=epochs, batch=batch, seed=seed, lr=lr,
                       density=(density_min, density_max), cost=cost, alpha=alpha, beta=beta, matching=matching,
-                      row_ce=row_ce, labels=labels, val_graphs=val_graphs, threads=threads)
+                      row_ce=row_ce, labels=labels, val_graphs=val_graphs, threads=threads,
+                      init=None if init is None else str(init))
     with Progress(TextColumn("[bold]training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
                   TextColumn("epoch {task.fields[epoch]}"), TimeRemainingColumn(), transient=as_json) as bar:
         task = bar.add_task("train", total=None, epoch=0)

@@ -76,10 +76,11 @@ VARIANTS: dict[str, ModelConfig] = {
     "paper-uflinear": ModelConfig(update_linear=True),
     "paper-mfulinear": ModelConfig(message_linear=True, update_linear=True),
     "fleet": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True),
-    # The scalable fleet model (issue 8): residual updates and per-vector layer norm, 12 kept goals
-    # of F = 24 (12 x 26 x 4 + 100 = 1348 B per round message, one frame).
-    "fleet-res": ModelConfig(features=24, edges_per_robot=12, edge_features="local", aggregate="mean",
-                             compare_costs=True, residual=True, norm=True),
+    # The fleet model of issue 8: "fleet" with residual updates (h <- h + phi(...)), which trained
+    # faster in every team size in our trials; per-vector layer norm (norm=True) trained slower.
+    # Message: 8 x (32 + 2) x 4 + 100 = 1188 B per round.
+    "fleet-res": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
+                             residual=True),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

@@ -162,20 +162,17 @@ class RobotDGNN:
             return hears, np.zeros((k, f)), nbr_lc
         try:
             sizes = [m.goals.shape[0] for m in received]
-            rows = [m.embedding.shape[0] for m in received]
-            lc_rows = [m.log_costs.shape[0] for m in received]
+            goals = np.concatenate([m.goals for m in received]).astype(np.int64, copy=False)
+            emb = np.concatenate([m.embedding for m in received])
+            lcs = np.concatenate([m.log_costs for m in received])
         except (AttributeError, IndexError):  # not arrays (or 0-d): convert, then check the same way
             received = [RoundMessage(np.atleast_1d(np.asarray(m.goals)), np.asarray(m.embedding),
                                      np.atleast_1d(np.asarray(m.log_costs))) for m in received]
             return self._heard(received)
-        goals = np.concatenate([m.goals for m in received]).astype(np.int64, copy=False)
-        try:
-            emb = np.concatenate([m.embedding for m in received])
-            lcs = np.concatenate([m.log_costs for m in received])
         except ValueError:
             raise ValueError("a neighbour's message does not fit this model (shapes)") from None
-        if (sizes != rows or sizes != lc_rows or goals.ndim != 1 or lcs.ndim != 1 or emb.ndim != 2
-                or emb.shape[1] != f):
+        # Each message's shapes are validated on arrival (fleet.wire); here the totals must agree.
+        if (goals.ndim != 1 or lcs.shape != goals.shape or emb.ndim != 2 or emb.shape != (goals.size, f)):
             raise ValueError("a neighbour's message does not fit this model (shapes)")
         if goals.size and (goals.min() < 0 or goals.max() >= self.goal_count):
             raise ValueError("a neighbour's message names a goal outside this goal set")
@@ -190,9 +187,9 @@ class RobotDGNN:
         if np.count_nonzero(hears) != ours.size:
             raise ValueError("a neighbour's message names a goal twice")
         nbr_lc[who, where] = lcs[ours]
-        pick = np.zeros((k, goals.size))
-        pick[where, ours] = 1.0
-        h_sum = pick @ emb  # [K, F]
+        pick = np.zeros((k, ours.size), dtype=emb.dtype)
+        pick[where, np.arange(ours.size)] = 1.0
+        h_sum = pick @ emb[ours]  # [K, F]
         return hears, h_sum, nbr_lc
 
     def _neighbour_max(self, received: Sequence[RoundMessage], own_h: np.ndarray) -> np.ndarray:

@@ -45,6 +45,7 @@ class TrainConfig:
     row_ce: float = 0.0  # weight of a row-wise softmax cross-entropy on the logits (0: paper)
     labels: str = "hungarian"  # "hungarian" (paper) or "local": the L-hop optimum (what a robot can know)
     val_graphs: int = 500  # per training size, drawn with another seed
+    init: str | None = None  # start from this model file's weights (same shapes; extra layers ignored)
     threads: int = 2
 
     def __post_init__(self) -> None:
@@ -185,6 +186,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
         model_cfg = dataclasses.replace(model_cfg, cost_scale=round(scale, 3))
     data_seconds = time.perf_counter() - t_data
     model = DGNNGA(model_cfg)
+    if cfg.init is not None:
+        init_weights(model, cfg.init)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     batches_per_epoch = sum(math.ceil(len(d) / cfg.batch) for d in train_sets)
     total_steps = max(1, batches_per_epoch * cfg.epochs)
@@ -245,6 +248,21 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
             **(note or {})}
     to_model_file(model, meta).save(out)
     return meta
+
+
+def init_weights(model: DGNNGA, path: str | Path) -> None:
+    """Warm start: copy every parameter of a model file whose name and shape match (a model for
+    L + 1 rounds gives all but its last layer); the encoder and decoder must match."""
+    from fleet.modelfile import read_model_file
+
+    state = model.state_dict()
+    given = read_model_file(path).weights
+    taken = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in given.items()
+             if k in state and tuple(state[k].shape) == v.shape}
+    if not any(k.startswith("enc.") for k in taken) or not any(k.startswith("dec.") for k in taken):
+        raise FleetError(f"{path} does not fit this model configuration (encoder or decoder shapes differ)")
+    state.update(taken)
+    model.load_state_dict(state)
 
 
 def parse_sizes(text: str | Sequence[int]) -> tuple[int, ...]:

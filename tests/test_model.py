@@ -16,6 +16,14 @@ from fleet.robot import RobotDGNN, Weights, keep_edges
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
 
+# Options no named variant uses, each run apart against batched too.
+OPTION_SETS = {
+    "fleet-res-norm": ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "norm": True}),
+    "paper-norm": ModelConfig(norm=True),
+    "meanmax-res-norm": ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "aggregate": "meanmax", "norm": True}),
+}
+ALL_CONFIGS = {**VARIANTS, **OPTION_SETS}
+
 
 def make_model(cfg: ModelConfig, seed: int = 0) -> DGNNGA:
     torch.manual_seed(seed)
@@ -45,12 +53,12 @@ def per_robot_logits(weights: Weights, costs: np.ndarray, adjacency: np.ndarray)
     return np.stack([r.logits() for r in robots])
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("variant", sorted(ALL_CONFIGS))
 @pytest.mark.parametrize("robots,goals,k", [(6, 6, 10), (8, 11, 5)])
 def test_batched_equals_per_robot(variant, robots, goals, k):
     for cost, scale in (("sqdist", 50.0), ("uniform", 1.0)):
         # Messages travel as float32 (the wire format): keep activations O(1) like a trained model's.
-        cfg = ModelConfig(**{**VARIANTS[variant].to_dict(), "edges_per_robot": k, "rounds": 3, "cost_scale": scale})
+        cfg = ModelConfig(**{**ALL_CONFIGS[variant].to_dict(), "edges_per_robot": k, "rounds": 3, "cost_scale": scale})
         model = make_model(cfg)
         weights = Weights(to_model_file(model))
         inst, _ = generate(3, robots, goals, cost=cost, density=(0.2, 0.7), seed=3)
@@ -60,8 +68,9 @@ def test_batched_equals_per_robot(variant, robots, goals, k):
             np.testing.assert_allclose(batched[b], alone, atol=1e-5, rtol=0)
 
 
-def test_locality_far_robots_do_not_matter_but_neighbours_do():
-    cfg = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "rounds": 2})
+@pytest.mark.parametrize("variant", ["fleet", "fleet-res-norm"])
+def test_locality_far_robots_do_not_matter_but_neighbours_do(variant):
+    cfg = ModelConfig(**{**ALL_CONFIGS[variant].to_dict(), "rounds": 2})
     model = make_model(cfg, seed=1)
     # A path graph 0-1-2-3-4-5: robot 0 is 3+ hops from robots 3, 4, 5.
     n = 6
@@ -82,9 +91,9 @@ def test_locality_far_robots_do_not_matter_but_neighbours_do():
     assert np.abs(batched_logits(model, Instances(near, adj[None]))[0, 0] - base).max() > 1e-6
 
 
-@pytest.mark.parametrize("variant", ["paper", "fleet"])
+@pytest.mark.parametrize("variant", ["paper", "fleet", "fleet-res", "fleet-res-norm"])
 def test_permutation_equivariance(variant):
-    cfg = VARIANTS[variant]
+    cfg = ALL_CONFIGS[variant]
     model = make_model(cfg, seed=2)
     inst, _ = generate(2, 7, cost="uniform", density=0.5, seed=5)
     kept = keep_edges(inst.costs, cfg.edges_per_robot)
@@ -164,3 +173,35 @@ def test_training_and_inference_paths_agree():
     full = model(*args)
     assert full.requires_grad
     np.testing.assert_allclose(full.detach().numpy(), lean.numpy(), atol=1e-10)
+
+
+def test_residual_and_norm_change_the_computation():
+    """The options are live in both implementations (a flag that did nothing would pass the
+    equivalence test above)."""
+    inst, _ = generate(1, 6, density=0.5, seed=1)
+    base = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "rounds": 2})
+    outs = {}
+    for name, extra in (("plain", {}), ("residual", {"residual": True}), ("norm", {"norm": True})):
+        model = make_model(ModelConfig(**{**base.to_dict(), **extra}), seed=7)
+        outs[name] = per_robot_logits(Weights(to_model_file(model)), inst.costs[0], inst.adjacency[0])
+    assert np.abs(outs["plain"] - outs["residual"]).max() > 1e-3
+    assert np.abs(outs["plain"] - outs["norm"]).max() > 1e-3
+
+
+def test_a_neighbour_message_that_does_not_fit_is_refused():
+    from fleet.robot import RoundMessage
+
+    model = make_model(VARIANTS["fleet-res"], seed=1)
+    weights = Weights(to_model_file(model))
+    inst, _ = generate(1, 10, density=1.0, seed=2)
+    robots = [RobotDGNN(weights, inst.costs[0, i]) for i in range(3)]
+    good = robots[1].message()
+    robots[0].message()
+    k = good.goals.shape[0]
+    bad = [RoundMessage(good.goals, good.embedding[:, :5], good.log_costs),  # wrong F
+           RoundMessage(good.goals[:-1], good.embedding, good.log_costs),  # K disagree
+           RoundMessage(np.full(k, 10, dtype=np.int32), good.embedding, good.log_costs),  # goal outside
+           RoundMessage(np.zeros(k, dtype=np.int32), good.embedding, good.log_costs)]  # a goal twice
+    for msg in bad:
+        with pytest.raises(ValueError):
+            robots[0].step([robots[2].message(), msg])
