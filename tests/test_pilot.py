@@ -249,7 +249,8 @@ def test_every_user_mistake_is_one_line(tmp_path, capfd, monkeypatch):
         out = fleet_in_process(capfd, monkeypatch, "goals", "send", *args, "--dry-run")
         line = one_line_error(out)
         assert message in line, (args, line)
-        assert time.monotonic() - t0 < 10, (args, "took too long")
+        if args[0] == big:  # refused from its size: parsing it took 40 s and 1.7 GB
+            assert time.monotonic() - t0 < 5, "the 50 MB file was not refused fast"
 
     # A port in use (this robot's agent is already running, or another program holds it).
     data = yaml.safe_load(cfg.read_text())
