@@ -84,8 +84,10 @@ def send(
         return
     with GroundStation(cfg, watch_state=True) as gs:
         ready = gs.wait_ready(timeout=ready_timeout) & set(cfg.robot_ids)
-        if not ready:
-            raise FleetError(f"no agent of fleet {cfg.fleet!r} is running (waited {ready_timeout} s)")
+        if not ready:  # not a mistake in the command: the fleet is not there (exit code 1)
+            typer.secho(f"error: no agent of fleet {cfg.fleet!r} is running (waited {ready_timeout} s); "
+                        "nothing was sent", err=True, fg=typer.colors.RED)
+            raise typer.Exit(1)
         check_enough_goals(len(ids), len(ready))
         goals = gs.publish_goals(ids, pos)
         if timeout is None:
@@ -121,19 +123,21 @@ def _print_result(result: dict) -> None:
 
     from groundstation.station import gap_line
 
-    table = Table(title=f"mission {result['mission']}: {result['decided']}/{result['robots']} robots decided")
-    for col in ("robot", "goal", "cost", "DGNN choice", "position", "ms", "timeouts", "state"):
+    how = f" ({result['method']}, {result['exchanges']} exchanges)" if result.get("exchanges") else ""
+    table = Table(title=f"mission {result['mission']}: {result['decided']}/{result['robots']} robots decided{how}")
+    for col in ("robot", "goal", "cost", "choice", "exchanges", "position", "ms", "timeouts", "state"):
         table.add_column(col)
     for r in result["assignment"]:
         if "missing" in r:
-            table.add_row(r["robot"], f"[red]{r['missing']}[/red]", "", "", "", "", "", "")
+            table.add_row(r["robot"], f"[red]{r['missing']}[/red]", "", "", "", "", "", "", "")
             continue
         pos = "" if r.get("position") is None else ", ".join(f"{v:.1f}" for v in r["position"])
         state = r.get("status") or ""
         if r.get("error"):
             state = f"[red]{state}: {r['error']}[/red]"
         table.add_row(r["robot"], str(r["goal"]), "" if r["cost"] is None else f"{r['cost']:.2f}",
-                      str(r.get("dgnn_choice") or ""), pos, "" if r.get("ms") is None else f"{r['ms']:.1f}",
+                      str(r.get("dgnn_choice") or ""), "" if r.get("exchanges") is None else str(r["exchanges"]),
+                      pos, "" if r.get("ms") is None else f"{r['ms']:.1f}",
                       str(r.get("timeouts") or 0), state)
     console = Console()
     console.print(table)

@@ -107,7 +107,7 @@ def test_land_while_two_status_watch_run_reaches_every_agent_within_a_second(tmp
         assert [p.returncode for p in watch] == [0, 0], [p.stderr.read() for p in watch]
 
 
-def test_a_command_nobody_carries_out_fails_in_one_line_within_its_timeout(tmp_path):
+def test_a_command_or_goal_set_nobody_carries_out_fails_in_one_line_within_its_timeout(tmp_path):
     path = write_fleet_config(tmp_path, POSITIONS[:2])  # nobody runs this fleet
     t0 = time.monotonic()
     out = fleet_cli("land", "--all", "--config", path, "--timeout", "1.5")
@@ -115,6 +115,8 @@ def test_a_command_nobody_carries_out_fails_in_one_line_within_its_timeout(tmp_p
     line = one_line_error(out, rc=1)
     assert "land reached no robot" in line and "r0 (not running)" in line and "r1 (not running)" in line
     assert elapsed < 1.5 + 15  # the timeout, plus starting Python and Zenoh on a loaded machine
+    line = one_line_error(fleet_cli("goals", "send", SQUARE, "--config", path, "--ready-timeout", "1"), rc=1)
+    assert "no agent of fleet 'test' is running" in line
 
 
 def _unreachable_mavlink(**extra) -> dict:
