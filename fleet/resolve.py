@@ -118,3 +118,48 @@ class RobotResolver:
         changed = new != self.choice
         self.choice = new
         return changed
+
+
+def resolve_budgets(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, budgets: np.ndarray) -> Resolution:
+    """`resolve` with a round budget per robot, budgets int [B, N], as the robots run it apart
+    (`fleet.methods.per_robot.ResolutionRobot`): a robot takes part in its first budgets[i] rounds;
+    after that it stands by the last claim it sent (its neighbours keep hearing it, though its own
+    last round may have moved it), and a robot with no round at all is never heard."""
+    choice = np.asarray(choice, dtype=np.int64).copy()
+    budgets = np.asarray(budgets, dtype=np.int64)
+    b, n, m = costs.shape
+    bi = np.arange(b)[:, None]
+    ri = np.arange(n)[None, :]
+    ids = np.arange(n)
+    nbr = adjacency & ~np.eye(n, dtype=bool) & (budgets > 0)[:, None, :]  # heard neighbours
+    lost = np.zeros((b, n, m), dtype=bool)
+    rounds = np.zeros(b, dtype=np.int64)
+    claims = choice.copy()
+    for r in range(int(budgets.max(initial=0))):
+        active = budgets > r
+        claims = np.where(active, choice, claims)
+        valid, claimed_ok = choice >= 0, claims >= 0
+        own_cost = np.where(valid, costs[bi, ri, np.maximum(choice, 0)], np.inf)
+        claim_cost = np.where(claimed_ok, costs[bi, ri, np.maximum(claims, 0)], np.inf)
+        same = nbr & (claims[:, None, :] == choice[:, :, None]) & valid[:, :, None]
+        better = (claim_cost[:, None, :] < own_cost[:, :, None]) | (
+            (claim_cost[:, None, :] == own_cost[:, :, None]) & (ids[None, None, :] < ids[None, :, None]))
+        loses = (same & better).any(axis=2) & active
+        needs = (loses | ~valid) & active
+        if not needs.any():
+            break
+        lb, li = np.nonzero(loses)
+        lost[lb, li, choice[lb, li]] = True
+        onehot = np.zeros((b, n, m + 1), dtype=bool)
+        onehot[bi, ri, np.where(claimed_ok, claims, m)] = True
+        claimed = (nbr.astype(np.int32) @ onehot[:, :, :m].astype(np.int32)) > 0
+        masked = np.where(lost | claimed, np.inf, costs)
+        best = masked.argmin(axis=2)
+        free = np.isfinite(masked[bi, ri, best])
+        new = np.where(needs, np.where(free, best, -1), choice)
+        changed = (new != choice).any(axis=1)
+        choice = new
+        if not changed.any():
+            break
+        rounds += changed
+    return Resolution(choice, rounds, count_conflicts(choice))

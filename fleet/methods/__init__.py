@@ -21,7 +21,7 @@ from typing import ClassVar
 import numpy as np
 
 from fleet.instances import Instances
-from fleet.resolve import count_conflicts, resolve
+from fleet.resolve import count_conflicts, resolve, resolve_budgets
 
 # name -> "module:Class"; every entry is a decentralized method unless the class says otherwise.
 REGISTRY: dict[str, str] = {
@@ -56,6 +56,10 @@ class Choice:
     rounds_used: np.ndarray  # int [B]: communication rounds actually used (<= L)
     converged: np.ndarray  # bool [B]: the method reached its own fixed point within L rounds
     scores: np.ndarray | None = None  # float [B, N, M] where the method has them (dgnn)
+    # int [B, N], fixed-point methods: the exchanges each robot knows its method used (see
+    # fleet.methods._common.known_exchanges); a robot's resolution budget under a cap counts from it.
+    # None: every robot counts the instance's rounds_used.
+    robot_exchanges: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -85,6 +89,9 @@ class Method:
     # Deterministic, round-independent steps: the method's exchanges are counted to its fixed point
     # (`Choice.rounds_used`); otherwise every round of the budget counts.
     fixed_point: ClassVar[bool] = False
+    # Takes a per-message byte budget (constructor option `msg_bytes`, None = unlimited). The others
+    # send nothing (hungarian, random) or a message that fits by design (dgnn: kept goals x width).
+    budgeted: ClassVar[bool] = False
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         raise NotImplementedError
@@ -110,24 +117,13 @@ class Method:
         if resolve_conflicts and self.decentralized:
             if exchanges_max is None:
                 res = resolve(choice.assignment, inst.costs, inst.adjacency, max_rounds=resolution_rounds)
-            else:  # per instance: what the cap leaves after the method's own exchanges
-                res = resolve_capped(choice.assignment, inst, np.maximum(exchanges_max - used, 0))
+            else:  # per robot: what the cap leaves after the method's exchanges it knows of
+                own = choice.robot_exchanges if self.fixed_point and choice.robot_exchanges is not None else None
+                own = np.broadcast_to(used[:, None], choice.assignment.shape) if own is None else own
+                res = resolve_budgets(choice.assignment, inst.costs, inst.adjacency, np.maximum(exchanges_max - own, 0))
             return AssignResult(res.assignment, choice, res.rounds, res.conflicts, used)
         zero = np.zeros(inst.batch, dtype=np.int64)
         return AssignResult(choice.assignment.copy(), choice, zero, count_conflicts(choice.assignment), used)
-
-
-def resolve_capped(choice: np.ndarray, inst: Instances, budget: np.ndarray):
-    """`resolve` with a round budget per instance (grouped by budget)."""
-    from fleet.resolve import Resolution
-
-    assignment = np.asarray(choice, dtype=np.int64).copy()
-    rounds = np.zeros(inst.batch, dtype=np.int64)
-    for cap in np.unique(budget):
-        idx = np.flatnonzero(budget == cap)
-        res = resolve(assignment[idx], inst.costs[idx], inst.adjacency[idx], max_rounds=int(cap))
-        assignment[idx], rounds[idx] = res.assignment, res.rounds
-    return Resolution(assignment, rounds, count_conflicts(assignment))
 
 
 class UnknownMethod(ValueError):
@@ -146,8 +142,13 @@ def robot_method(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def get_method(name: str, **options) -> Method:
+def get_method(name: str, msg_bytes: int | None = None, **options) -> Method:
+    """The batched method `name`; `msg_bytes` (per-message byte budget, None = unlimited) goes to
+    the methods that take one (`Method.budgeted`), so callers can pass it to every method."""
     if name not in REGISTRY:
         raise UnknownMethod(f"unknown method {name!r}; choose one of {', '.join(REGISTRY)}")
-    module, cls = REGISTRY[name].split(":")
-    return getattr(importlib.import_module(module), cls)(**options)
+    module, cls_name = REGISTRY[name].split(":")
+    cls = getattr(importlib.import_module(module), cls_name)
+    if msg_bytes is not None and cls.budgeted:
+        options["msg_bytes"] = msg_bytes
+    return cls(**options)

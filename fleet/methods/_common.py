@@ -198,3 +198,54 @@ def check_budget(msg_bytes: int | None) -> int | None:
     if isinstance(msg_bytes, bool) or not isinstance(msg_bytes, int | np.integer) or msg_bytes < 0:
         raise ValueError(f"msg_bytes must be a positive number of bytes or None (unlimited), got {msg_bytes!r}")
     return int(msg_bytes)
+
+
+def row_capacity(msg_bytes: int | None, goals: int, base: int) -> int | None:
+    """Entries (goal <i4, cost <f8) of its cost row a robot of LH or D-CAPT may send; None: the whole
+    row fits (8 B a cost, in goal order). `base`: the message's bytes without its row."""
+    if msg_bytes is None or base + 8 * goals <= msg_bytes:
+        return None
+    cap = (msg_bytes - base) // 12
+    if cap < 1:
+        raise ValueError(f"msg_bytes = {msg_bytes} leaves no room for one cost (at least {base + 12})")
+    return int(cap)
+
+
+def row_entries(costs: np.ndarray, goal: np.ndarray, cap: int | None) -> np.ndarray:
+    """The entries of its row each robot sends under a budget, bool [..., M]: the cost of its own
+    goal, then its cheapest others (ties: lower goal) up to `cap`; all of them when cap is None."""
+    if cap is None:
+        return np.ones(costs.shape, dtype=bool)
+    goal = np.asarray(goal)
+    own = np.arange(costs.shape[-1]) == goal[..., None]
+    order = np.argsort(np.where(own, -np.inf, costs), axis=-1, kind="stable")
+    rank = np.argsort(order, axis=-1, kind="stable")
+    return rank < cap
+
+
+def known_cross(costs: np.ndarray, assignment: np.ndarray, sent: np.ndarray) -> np.ndarray:
+    """known[b, i, k]: robot i's cost of robot k's goal is in what i sent (always when k holds none)."""
+    b, n = assignment.shape
+    held = np.take_along_axis(sent, np.maximum(assignment, 0)[:, None, :].repeat(n, axis=1), axis=2)
+    return held | (assignment[:, None, :] < 0)
+
+
+def known_exchanges(changes: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Per robot, the method exchanges it knows were used, int [B, N]: one more than the latest
+    exchange at which it knows some robot changed (0: none), as `RobotMethod.exchanges_used`.
+
+    changes [B, T, N] bool: robot k's state changed at exchange t (T: the exchanges run). Every
+    message carries the latest change its sender knows of, so robot i knows of a change of robot k
+    at exchange t after exchange t + hops(i, k): if that is at most T - 1. Its resolution budget is
+    counted from this, as the robots run apart do."""
+    from fleet.instances import hops
+
+    b, t_run, n = changes.shape
+    out = np.zeros((b, n), dtype=np.int64)
+    if t_run == 0 or not changes.any():
+        return out
+    dist = hops(adjacency)
+    for t in range(t_run):
+        heard = ((dist <= t_run - 1 - t) & changes[:, t, None, :]).any(axis=2)
+        out = np.where(heard, t + 1, out)
+    return out

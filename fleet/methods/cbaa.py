@@ -47,7 +47,7 @@ import numpy as np
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
-from fleet.methods._common import check_budget, fields_bound
+from fleet.methods._common import check_budget, fields_bound, known_exchanges
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 
@@ -197,6 +197,7 @@ def choose_tables(score: np.ndarray, adjacency: np.ndarray, rounds: int, cap: in
     pending = np.zeros((b, n, m), dtype=bool)
     rounds_used = np.full(b, rounds, dtype=np.int64)
     fixed = np.zeros(b, dtype=bool)
+    changes = np.zeros((b, rounds, n), dtype=bool)
     for l in range(rounds + 1):
         bi, ri, goal = auction(score, bids, winners, choice)
         y, z, x, st, pend = bids.copy(), winners.copy(), choice.copy(), stamp.copy(), pending.copy()
@@ -221,11 +222,12 @@ def choose_tables(score: np.ndarray, adjacency: np.ndarray, rounds: int, cap: in
         fixed |= unchanged
         if l == rounds or fixed.all():
             break
+        changes[:, l] = robot_changed
         bids, winners, choice, stamp, pending = new_y, new_z, x, st, pend
     bi, ri, goal = auction(score, bids, winners, choice)
     final = choice.copy()
     final[bi, ri] = goal
-    return final, rounds_used, fixed
+    return final, rounds_used, fixed, None, known_exchanges(changes, adjacency)
 
 
 class CBAAMethod(Method):
@@ -233,6 +235,7 @@ class CBAAMethod(Method):
 
     name = "cbaa"
     fixed_point = True
+    budgeted = True
 
     def __init__(self, msg_bytes: int | None = None):
         self.msg_bytes = check_budget(msg_bytes)
@@ -248,6 +251,7 @@ class CBAAMethod(Method):
         bids, winners = log.tables(m)
         rounds_used = np.full(b, rounds, dtype=np.int64)
         fixed = np.zeros(b, dtype=bool)
+        changes = np.zeros((b, rounds, n), dtype=bool)
         # Round l runs on the state after l - 1 rounds; round rounds + 1 only checks for a fixed point.
         for l in range(rounds + 1):
             bi, ri, goal = auction(score, bids, winners, choice)
@@ -265,11 +269,13 @@ class CBAAMethod(Method):
             fixed |= unchanged
             if l == rounds or fixed.all():
                 break
+            changes[:, l] = ((new_choice != choice) | (new_bids != bids).any(axis=2)
+                             | (new_winners != winners).any(axis=2))
             bids, winners, choice = new_bids, new_winners, new_choice
         bi, ri, goal = auction(score, bids, winners, choice)
         final = choice.copy()
         final[bi, ri] = goal
-        return Choice(final, rounds_used, fixed)
+        return Choice(final, rounds_used, fixed, None, known_exchanges(changes, inst.adjacency))
 
 
 class CBAARobot(RobotMethod):
@@ -283,10 +289,10 @@ class CBAARobot(RobotMethod):
     fields = {"goals": Field("<i4", ("K",)), "bids": Field("<f8", ("K",)), "winners": Field("<i4", ("K",))}
     fixed_point = True
 
-    def __init__(self, ctx: RobotContext, costs: np.ndarray, msg_bytes: int | None = None):
+    def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
         m = ctx.goals
-        self.cap = capacity(check_budget(ctx.msg_bytes if msg_bytes is None else msg_bytes))
+        self.cap = capacity(check_budget(ctx.msg_bytes))
         if self.cap is not None and self.cap >= m:
             self.cap = None  # a full table always fits
         self.score = -self.costs

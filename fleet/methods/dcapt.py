@@ -30,19 +30,38 @@ deterministic function of the assignment, the costs and the graph).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import numpy as np
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
-from fleet.methods._common import improves, pair_improvable, run_improvement, swap_costs
+from fleet.methods._common import (
+    check_budget,
+    fields_bound,
+    improves,
+    known_cross,
+    pair_improvable,
+    row_capacity,
+    row_entries,
+    run_improvement,
+    swap_costs,
+)
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
+# Bytes of the state message without its row (goal, row, cols, proposal); see `row_capacity`.
+_BASE = fields_bound({"row": 0, "cols": 0}, ("goal", "proposal"))
 
-def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """Each robot's proposal: its partner in the greedy matching of what it sees, -1 = none. int [B, N]."""
+
+def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray,
+              cap: int | None = None) -> np.ndarray:
+    """Each robot's proposal: its partner in the greedy matching of what it sees, -1 = none. int [B, N].
+
+    Under a byte budget (`cap` row entries, see `row_entries`) a robot sees a pair only if it knows
+    the four costs: its own row whole, the others' as far as they sent them."""
     assignment = np.asarray(assignment, dtype=np.int64)
+    known = None if cap is None else known_cross(costs, assignment, row_entries(costs, assignment, cap))
     b, n = assignment.shape
     eye = np.eye(n, dtype=bool)
     closed = adjacency | eye
@@ -74,6 +93,8 @@ def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) 
             break
         xr, yr = x[:, r:r + 1], y[:, r:r + 1]  # [B, 1]
         sees = valid[:, r:r + 1] & pending & closed[bi, xr, vi] & closed[bi, yr, vi]
+        if known is not None:  # x's cost of y's goal is known to v (v is x, or x sent it), and y's of x's
+            sees &= ((vi == xr) | known[bi, xr, yr]) & ((vi == yr) | known[bi, yr, xr])
         free = sees & ~taken[bi, vi, xr] & ~taken[bi, vi, yr]
         taken[bi, vi, xr] |= free
         taken[bi, vi, yr] |= free
@@ -84,15 +105,16 @@ def proposals(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) 
     return proposal
 
 
-def partners(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+def partners(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, cap: int | None = None) -> np.ndarray:
     """The round's swaps: partner[b, i] is i's partner, -1 when i keeps its goal. int [B, N]."""
-    proposal = proposals(assignment, costs, adjacency)
+    proposal = proposals(assignment, costs, adjacency, cap)
     n = proposal.shape[1]
     back = np.take_along_axis(proposal, np.maximum(proposal, 0), axis=1)
     return np.where((proposal >= 0) & (back == np.arange(n)[None, :]), proposal, -1)
 
 
-def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int) -> np.ndarray:
+def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int,
+                  cap: int | None = None) -> np.ndarray:
     """One D-CAPT exchange on the given graph. assignment [B, N] (-1 none) -> new [B, N].
 
     The input is not modified. A robot holding no goal counts as holding a zero-cost "no goal", so
@@ -100,7 +122,7 @@ def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarr
     pairing follows the gains, not a rotating priority.
     """
     assignment = np.asarray(assignment, dtype=np.int64)
-    partner = partners(assignment, costs, adjacency)
+    partner = partners(assignment, costs, adjacency, cap)
     mate_goal = np.take_along_axis(assignment, np.maximum(partner, 0), axis=1)
     return np.where(partner >= 0, mate_goal, assignment)
 
@@ -115,25 +137,33 @@ class DCAPTMethod(Method):
 
     name = "dcapt"
     exchanges_per_round = 2
+    budgeted = True
+
+    def __init__(self, msg_bytes: int | None = None):
+        self.msg_bytes = check_budget(msg_bytes)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
+        cap = row_capacity(self.msg_bytes, inst.goals, _BASE)
         assignment, rounds_used, converged = run_improvement(
-            inst.costs, inst.adjacency, rounds, rng, improve_round, stable)
+            inst.costs, inst.adjacency, rounds, rng, functools.partial(improve_round, cap=cap), stable)
         return Choice(assignment, rounds_used, converged)
 
 
-def robot_proposal(me: int, view: np.ndarray, goal: np.ndarray, rows: np.ndarray, graph: np.ndarray) -> int:
+def robot_proposal(me: int, view: np.ndarray, goal: np.ndarray, rows: np.ndarray, graph: np.ndarray,
+                   known: np.ndarray | None = None) -> int:
     """`proposals` for one robot: its partner in the greedy matching of what it sees, -1 none.
 
     view: the robots of its closed neighbourhood, increasing; goal [V] and rows [V, M] theirs;
-    graph: the topology (which of them are neighbours)."""
+    graph: the topology (which of them are neighbours); known [V, M]: the costs it has of each row
+    (None: all; its own row is whole)."""
     held = np.maximum(goal, 0)
     own = np.where(goal >= 0, rows[np.arange(view.size), held], 0.0)
     cross = np.where(goal[None, :] >= 0, rows[:, held], 0.0)  # cross[a, b]: a's cost of b's goal
+    seen = np.ones(cross.shape, dtype=bool) if known is None else known[:, held] | (goal[None, :] < 0)
     pairs = []
     for a in range(view.size):
         for b in range(a + 1, view.size):
-            if not graph[view[a], view[b]]:
+            if not graph[view[a], view[b]] or not (seen[a, b] and seen[b, a]):
                 continue
             before, after = own[a] + own[b], cross[a, b] + cross[b, a]
             if improves(before, after):
@@ -154,12 +184,15 @@ class DCAPTRobot(RobotMethod):
     """One robot's D-CAPT: per round a state (goal and cost row) and a proposal (its partner in the
     greedy matching it sees, or -1); two robots that propose to each other swap goals.
 
-    Both exchanges send `goal`, `row` (the cost row in the state, empty in the proposal) and
-    `proposal` (-1 in the state). Which neighbours are neighbours of each other: `ctx.graph`.
+    Both exchanges send `goal`, `row`, `cols` and `proposal`. The state: `row` is the cost row in
+    goal order (`cols` empty) or, when it does not fit the byte budget, the cost of its own goal and
+    of its cheapest others, of the goals `cols`; `proposal` -1. The proposal: `row` and `cols`
+    empty. Which neighbours are neighbours of each other: `ctx.graph`.
     """
 
     name = "dcapt"
-    fields = {"goal": Field("int"), "row": Field("<f8", ("M",)), "proposal": Field("int")}
+    fields = {"goal": Field("int"), "row": Field("<f8", ("M",)), "cols": Field("<i4", ("M",)),
+              "proposal": Field("int")}
     exchanges_per_round = 2
     needs_start = True
 
@@ -167,32 +200,36 @@ class DCAPTRobot(RobotMethod):
         super().__init__(ctx, costs)
         if ctx.start is None or ctx.graph is None:
             raise ValueError("dcapt needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
         self.goal = int(ctx.start[ctx.robot])
         self.proposal = -1
         self.goals_heard: dict[int, int] = {}
 
     def message(self) -> Message:
-        if self.exchange % 2 == 0:
-            return {"goal": self.goal, "row": self.costs.astype("<f8"), "proposal": -1}
-        return {"goal": self.goal, "row": np.zeros(0), "proposal": self.proposal}
+        none = np.zeros(0, dtype="<i4")
+        if self.exchange % 2 == 1:
+            return {"goal": self.goal, "row": np.zeros(0), "cols": none, "proposal": self.proposal}
+        if self.cap is None:
+            return {"goal": self.goal, "row": self.costs.astype("<f8"), "cols": none, "proposal": -1}
+        cols = np.flatnonzero(row_entries(self.costs, np.array(self.goal), self.cap))
+        return {"goal": self.goal, "row": self.costs[cols].astype("<f8"), "cols": cols.astype("<i4"), "proposal": -1}
 
     def check(self, msg: Message) -> None:
         n, m = self.ctx.robots, self.ctx.goals
         if not -1 <= int(msg["goal"]) < m or not -1 <= int(msg["proposal"]) < n:
             raise MessageError("range", "goal and proposal must be a goal and a robot of this mission, or -1")
-        row = msg["row"]
-        if row.size not in (0, m) or not np.isfinite(row).all() or (row < 0).any():
-            raise MessageError("range", f"row has 0 or {m} finite costs >= 0")
+        check_row(msg, m)
 
     def update(self, received: Mapping[int, Message]) -> bool:
-        me = self.ctx.robot
+        me, m = self.ctx.robot, self.ctx.goals
         if self.exchange % 2 == 0:  # the state: decide whom to propose to
-            heard = {k: msg for k, msg in received.items() if msg["row"].size == self.ctx.goals}
+            heard = {k: msg for k, msg in received.items() if msg["row"].size}
             view = np.array(sorted([me, *heard]), dtype=np.int64)
             goal = np.array([self.goal if k == me else int(heard[k]["goal"]) for k in view], dtype=np.int64)
-            rows = np.stack([self.costs if k == me else heard[k]["row"] for k in view])
+            rows, known = zip(*[(self.costs, np.ones(m, dtype=bool)) if k == me else unpack_row(heard[k], m)
+                                for k in view], strict=True)
             self.goals_heard = {int(k): int(g) for k, g in zip(view, goal, strict=True)}
-            self.proposal = robot_proposal(me, view, goal, rows, self.ctx.graph)
+            self.proposal = robot_proposal(me, view, goal, np.stack(rows), self.ctx.graph, np.stack(known))
             return False
         p, self.proposal = self.proposal, -1
         if p >= 0 and p in received and int(received[p]["proposal"]) == me:
@@ -202,3 +239,23 @@ class DCAPTRobot(RobotMethod):
 
     def decision(self) -> int:
         return self.goal
+
+
+def check_row(msg: Message, goals: int) -> None:
+    """A row as LH and D-CAPT send it: whole (no cols), or the costs of distinct goals `cols`, or empty."""
+    row, cols = msg["row"], msg["cols"]
+    if cols.size == 0 and row.size not in (0, goals) or cols.size and row.size != cols.size:
+        raise MessageError("shape", f"row has 0 or {goals} costs, or one per goal of cols")
+    if cols.size and (cols.min() < 0 or cols.max() >= goals or np.unique(cols).size != cols.size):
+        raise MessageError("range", "cols must be distinct goals of this goal set")
+    if not np.isfinite(row).all() or (row < 0).any():
+        raise MessageError("range", "costs must be finite and >= 0")
+
+
+def unpack_row(msg: Message, goals: int) -> tuple[np.ndarray, np.ndarray]:
+    """(costs [M], known [M]) of a neighbour's row message: whole, or its entries `cols`."""
+    if msg["cols"].size == 0:
+        return msg["row"], np.ones(goals, dtype=bool)
+    row, known = np.zeros(goals), np.zeros(goals, dtype=bool)
+    row[msg["cols"]], known[msg["cols"]] = msg["row"], True
+    return row, known

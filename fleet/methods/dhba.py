@@ -34,9 +34,9 @@ from collections.abc import Mapping
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from fleet.instances import Instances
+from fleet.instances import Instances, hops
 from fleet.methods import Choice, Method
-from fleet.methods._common import check_budget, fields_bound, run_until_fixed
+from fleet.methods._common import check_budget, fields_bound, known_exchanges, run_until_fixed
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 
@@ -144,6 +144,7 @@ def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_b
     first = np.where(eye, 0, np.iinfo(np.int32).max)[None].repeat(b, axis=0).astype(np.int64)
     rows = np.arange(b, dtype=np.int64)[:, None]
     exchange = [0]  # run_until_fixed calls one_round once per round, in order
+    changes = np.zeros((b, rounds, n), dtype=bool)
 
     def one_round(state):
         cnt, fst, index = state
@@ -153,6 +154,8 @@ def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_b
         for k in range(n):  # the best each robot heard from its neighbours, from the same snapshot
             new = np.maximum(new, np.where(adj[:, :, k, None], sent[:, k, None, :], 0))
         fst = np.where((cnt == 0) & (new > 0), exchange[0] + 1, fst)
+        if exchange[0] < rounds:  # not the check step
+            changes[index[:, 0], exchange[0]] = (new != cnt).any(axis=2)
         exchange[0] += 1
         return new, fst, index
 
@@ -165,7 +168,7 @@ def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_b
             members = np.flatnonzero(count[bi, i] > 0)
             known = rank[bi, members] < count[bi, i, members, None]
             choice[bi, i] = own_goal(costs[bi, members], known, members, i)
-    return choice, rounds_used, converged
+    return choice, rounds_used, converged, None, known_exchanges(changes, adjacency)
 
 
 class DHBAMethod(Method):
@@ -173,6 +176,7 @@ class DHBAMethod(Method):
 
     name = "dhba"
     fixed_point = True
+    budgeted = True
 
     def __init__(self, msg_bytes: int | None = None):
         self.msg_bytes = check_budget(msg_bytes)
@@ -192,7 +196,12 @@ class DHBAMethod(Method):
             return merge_knowledge(known_now, adjacency[index[:, 0]]), index
 
         (known, _), rounds_used, converged = run_until_fixed((known, rows), one_round, rounds)
-        return Choice(solve_known(inst.costs, known), rounds_used, converged)
+        # Robot k's knowledge grows at exchange t while robots t + 1 hops away exist.
+        dist = hops(adjacency)
+        ecc = np.where(dist < n, dist, 0).max(axis=2)  # [B, N]
+        changes = np.arange(rounds)[None, :, None] + 1 <= ecc[:, None, :]
+        return Choice(solve_known(inst.costs, known), rounds_used, converged, None,
+                      known_exchanges(changes, adjacency))
 
 
 class DHBARobot(RobotMethod):
@@ -209,10 +218,10 @@ class DHBARobot(RobotMethod):
               "goals": Field("<i4", ("E",)), "costs": Field("<f8", ("E",))}
     fixed_point = True
 
-    def __init__(self, ctx: RobotContext, costs: np.ndarray, msg_bytes: int | None = None):
+    def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
         n, m = ctx.robots, ctx.goals
-        self.msg_bytes = check_budget(ctx.msg_bytes if msg_bytes is None else msg_bytes)
+        self.msg_bytes = check_budget(ctx.msg_bytes)
         if self.msg_bytes is not None and self.msg_bytes < min_msg_bytes(m):
             raise ValueError(f"dhba needs msg_bytes >= {min_msg_bytes(m)} for {m} goals, got {self.msg_bytes}")
         # Per row: its goals cheapest first and their costs; the first count[r] are known.

@@ -26,6 +26,7 @@ one of them solves and answers) reaches two hops, l calls 2l hops, and the tests
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import numpy as np
@@ -33,7 +34,19 @@ from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
-from fleet.methods._common import cross_costs, improves, pair_improvable, robot_priority, run_improvement
+from fleet.methods._common import (
+    check_budget,
+    cross_costs,
+    fields_bound,
+    improves,
+    known_cross,
+    pair_improvable,
+    robot_priority,
+    row_capacity,
+    row_entries,
+    run_improvement,
+)
+from fleet.methods.dcapt import check_row, unpack_row
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 NO_PRIORITY = np.iinfo(np.uint64).max
@@ -65,20 +78,31 @@ def groups(adjacency: np.ndarray, round_index: int) -> np.ndarray:
     return members
 
 
-def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int) -> np.ndarray:
+# Bytes of a request without its row (goal, join, row, cols, members, moves); see `row_capacity`.
+_BASE = fields_bound({"row": 0, "cols": 0, "members": 0, "moves": 0}, ("goal", "join"))
+
+
+def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int,
+                  cap: int | None = None) -> np.ndarray:
     """One LH exchange on the given graph. assignment [B, N] (-1 none) -> new [B, N].
 
     Every group solves the assignment over the goals its members hold and adopts it if it is
     cheaper. The input is not modified. A robot holding no goal takes part with a zero-cost "no goal".
+    Under a byte budget (`cap` row entries, see `row_entries`) the leader knows its own row and of
+    each member the entries it sent: a member is never given a goal whose cost the leader does not know.
     """
     assignment = np.asarray(assignment, dtype=np.int64)
     members = groups(adjacency, round_index)
     cross = cross_costs(costs, assignment)  # cross[b, i, k]: i's cost for k's goal
+    if cap is not None:
+        known = known_cross(costs, assignment, row_entries(costs, assignment, cap))
     new = assignment.copy()
     sizes = members.sum(axis=2)
     for b, g in zip(*np.nonzero(sizes >= 2), strict=True):
         group = np.flatnonzero(members[b, g])
         sub = cross[b][np.ix_(group, group)]
+        if cap is not None:
+            sub = np.where(known[b][np.ix_(group, group)] | (group == g)[:, None], sub, np.inf)
         rows, cols = linear_sum_assignment(sub)
         if improves(np.trace(sub), sub[rows, cols].sum()):
             new[b, group[rows]] = assignment[b, group[cols]]
@@ -116,10 +140,15 @@ class LocalHungarianMethod(Method):
 
     name = "lh"
     exchanges_per_round = 2
+    budgeted = True
+
+    def __init__(self, msg_bytes: int | None = None):
+        self.msg_bytes = check_budget(msg_bytes)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
+        cap = row_capacity(self.msg_bytes, inst.goals, _BASE)
         assignment, rounds_used, converged = run_improvement(
-            inst.costs, inst.adjacency, rounds, rng, improve_round, stable)
+            inst.costs, inst.adjacency, rounds, rng, functools.partial(improve_round, cap=cap), stable)
         return Choice(assignment, rounds_used, converged)
 
 
@@ -137,13 +166,14 @@ class LHRobot(RobotMethod):
     """One robot's Local Hungarian: per round a request (goal, cost row, the leader it joins) and a
     reply (a leader's new goals for its group, when the group's optimum is cheaper).
 
-    Both exchanges send the same fields: `goal`, `join`, `row` (the cost row in the request, empty in
-    the reply), `members` and `moves` (a leader's reply: member ids and their new goals, else empty).
-    The groups follow from the topology (`ctx.graph`) and the round's priority hashes.
+    Both exchanges send the same fields: `goal`, `join`, `row` and `cols` (the cost row in the
+    request as D-CAPT sends it: whole, or under the byte budget its own goal's and cheapest costs;
+    empty in the reply), `members` and `moves` (a leader's reply: member ids and their new goals,
+    else empty). The groups follow from the topology (`ctx.graph`) and the round's priority hashes.
     """
 
     name = "lh"
-    fields = {"goal": Field("int"), "join": Field("int"), "row": Field("<f8", ("M",)),
+    fields = {"goal": Field("int"), "join": Field("int"), "row": Field("<f8", ("M",)), "cols": Field("<i4", ("M",)),
               "members": Field("<i4", ("N",)), "moves": Field("<i4", ("N",))}
     exchanges_per_round = 2
     needs_start = True
@@ -152,6 +182,7 @@ class LHRobot(RobotMethod):
         super().__init__(ctx, costs)
         if ctx.start is None or ctx.graph is None:
             raise ValueError("lh needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
         self.goal = int(ctx.start[ctx.robot])
         self.plan: tuple[np.ndarray, np.ndarray] | None = None  # a leader's (members, new goals)
 
@@ -160,55 +191,61 @@ class LHRobot(RobotMethod):
 
     def message(self) -> Message:
         none = np.zeros(0, dtype="<i4")
+        msg = {"goal": self.goal, "join": self._leader(), "row": np.zeros(0), "cols": none,
+               "members": none, "moves": none}
         if self.exchange % 2 == 0:
-            return {"goal": self.goal, "join": self._leader(), "row": self.costs.astype("<f8"),
-                    "members": none, "moves": none}
-        members, moves = self.plan if self.plan is not None else (none, none)
-        return {"goal": self.goal, "join": self._leader(), "row": np.zeros(0), "members": members.astype("<i4"),
-                "moves": moves.astype("<i4")}
+            if self.cap is None:
+                msg["row"] = self.costs.astype("<f8")
+            else:
+                cols = np.flatnonzero(row_entries(self.costs, np.array(self.goal), self.cap))
+                msg["row"], msg["cols"] = self.costs[cols].astype("<f8"), cols.astype("<i4")
+        elif self.plan is not None:
+            msg["members"], msg["moves"] = self.plan[0].astype("<i4"), self.plan[1].astype("<i4")
+        return msg
 
     def check(self, msg: Message) -> None:
         n, m = self.ctx.robots, self.ctx.goals
         if not -1 <= int(msg["goal"]) < m or not -1 <= int(msg["join"]) < n:
             raise MessageError("range", "goal and join must be a goal and a robot of this mission, or -1")
-        if msg["row"].size not in (0, m) or msg["members"].shape != msg["moves"].shape:
-            raise MessageError("shape", f"row has 0 or {m} costs, members and moves one entry each")
-        row = msg["row"]
-        if not np.isfinite(row).all() or (row < 0).any():
-            raise MessageError("range", "costs must be finite and >= 0")
+        check_row(msg, m)
         members, moves = msg["members"], msg["moves"]
+        if members.shape != moves.shape:
+            raise MessageError("shape", "members and moves: one entry each")
         if members.size and (members.min() < 0 or members.max() >= n or moves.min() < -1 or moves.max() >= m):
             raise MessageError("range", "members are robots, moves goals (or -1) of this mission")
 
     def update(self, received: Mapping[int, Message]) -> bool:
-        me = self.ctx.robot
+        me, m = self.ctx.robot, self.ctx.goals
         if self.exchange % 2 == 0:  # the request: a leader solves its group
             self.plan = None
             if self._leader() != me:
                 return False
-            heard = {k: m for k, m in received.items() if int(m["join"]) == me and m["row"].size == self.ctx.goals}
+            heard = {k: msg for k, msg in received.items() if int(msg["join"]) == me and msg["row"].size}
             group = np.array(sorted([me, *heard]), dtype=np.int64)
             if group.size < 2:
                 return False
             goal = np.array([self.goal if k == me else int(heard[k]["goal"]) for k in group])
-            rows = np.stack([self.costs if k == me else heard[k]["row"] for k in group])
-            # The batched cross_costs: i's cost of k's goal, 0 when k holds none.
-            sub = np.where(goal[None, :] >= 0, rows[:, np.maximum(goal, 0)], 0.0)
+            rows, known = zip(*[(self.costs, np.ones(m, dtype=bool)) if k == me else unpack_row(heard[k], m)
+                                for k in group], strict=True)
+            rows, known = np.stack(rows), np.stack(known)
+            held = np.maximum(goal, 0)
+            # The batched cross_costs: i's cost of k's goal, 0 when k holds none; unknown: never given.
+            sub = np.where(goal[None, :] >= 0, rows[:, held], 0.0)
+            if self.cap is not None:
+                sub = np.where(known[:, held] | (goal[None, :] < 0) | (group == me)[:, None], sub, np.inf)
             r, c = linear_sum_assignment(sub)
             if improves(np.trace(sub), sub[r, c].sum()):
                 self.plan = (group[r], goal[c])
             return False
         old = self.goal
-        plans = [(self.plan if self._leader() == me else None)]
         leader = self._leader()
+        plan = self.plan if leader == me else None
         if leader != me and leader in received:
-            members, moves = received[leader]["members"], received[leader]["moves"]
-            plans.append((members, moves))
-        for plan in plans:
-            if plan is not None:
-                hit = np.flatnonzero(plan[0] == me)
-                if hit.size:
-                    self.goal = int(plan[1][hit[0]])
+            plan = (received[leader]["members"], received[leader]["moves"])
+        if plan is not None:
+            hit = np.flatnonzero(plan[0] == me)
+            if hit.size:
+                self.goal = int(plan[1][hit[0]])
         return self.goal != old
 
     def decision(self) -> int:
