@@ -1,47 +1,137 @@
-"""Benchmark of the learning core (issue 2): every figure printed beside its target.
+"""Benchmark of the learning core (issue 8): every figure printed beside its target.
 
-    python bench/bench_learning.py            # the full run (trains the paper's configuration)
-    python bench/bench_learning.py --quick    # a few minutes: smaller sets, no full training
+    python bench/bench_learning.py            # 1000 graphs per cell (tens of minutes on 2 cores)
+    python bench/bench_learning.py --quick    # 100 graphs per cell (N = 100: 50, N = 200: 20)
 
-What it measures:
-1. Training the paper's configuration (22 000 graphs, 40 epochs, N = 10, L = 5, paper variant,
-   uniform costs): wall time against the 6-minute target, and its test F1 beside Table I.
-2. The shipped model on the paper's family (uniform costs): F1 per (N, density) cell, the mean
-   at N = 10 (target >= 85 %) and the minimum over the grid (target >= 75 %), beside Table I.
-3. The shipped model on squared distances: F1 against the information limit in every cell of
-   N in {5, 10, 20, 50} x density {20, 50, 90 %} (target >= 80 % of the limit), and the mean E %
-   at N = 10, D ~ 50 % (target <= 10 %).
-4. One robot's compute for one round (target <= 0.1 ms) and `fleet assign` on 1000 instances of
-   N = 50 (target <= 20 s).
+Test instances are drawn fresh, from seeds no training uses (training draws from `generate` with
+seeds from 1215 on; these start at 91000), from two generators:
+- `generate`, the project's (arena grows with the number of points, goals uniform), and
+- `generate_varied` (arena 2 sqrt(N) + 4 m, half the goals in 3 clusters) which no model is trained
+  or tuned on.
+
+What it prints, per generator:
+1. Squared distances, L = 5: F1 (s_ij > 0.5 against the Hungarian labels, all edges) beside the
+   L-hop information limit, in every cell N in {5, 10, 20, 50} x D in {20, 50, 90} % (target
+   F1 / limit >= 0.9) and zero-shot at N = 100 and 200 (>= 0.8); E % after the decentralized
+   resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %).
+2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
+   (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
+   (>= 85 %).
+Then one robot's round at N = 200 (<= 0.2 ms) and its message size, and the training time of each
+shipped model (<= 30 min on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+SQ_SIZES = (5, 10, 20, 50)
+ZERO_SHOT = (100, 200)
+SQ_DENSITIES = ((0.15, 0.25), (0.45, 0.55), (0.85, 0.95))
+GAP_TARGETS = {10: 3.0, 20: 4.0, 50: 5.0}
+TEST_SEED = 91000
+
 
 def row(label: str, value: str, target: str, ok: bool | None) -> None:
     mark = "" if ok is None else ("  ok" if ok else "  MISSED")
-    print(f"  {label:<52} {value:>14}   target {target}{mark}", flush=True)
+    print(f"  {label:<58} {value:>14}   target {target}{mark}", flush=True)
 
 
-def robot_round_ms(model_path: Path | None, repeats: int = 2000) -> float:
+def test_set(gen_name: str, n: int, density: tuple[float, float], graphs: int, cost: str, seed: int):
+    from fleet.evaluate import TestSet
+    from fleet.instances import Instances, generate, generate_varied, hungarian
+
+    gen = generate if gen_name == "generate" else generate_varied
+    # In chunks of 100: the generators' separation check holds [B, 2N, 2N] distances at once.
+    parts = [gen(min(100, graphs - s), n, cost=cost, density=density, seed=seed * 1000 + s)[0]
+             for s in range(0, graphs, 100)]
+    inst = Instances(*(np.concatenate([getattr(p, f) for p in parts])
+                       for f in ("costs", "adjacency", "robot_pos", "goal_pos")), cost_family=cost)
+    return TestSet(n, density, inst, hungarian(inst.costs))
+
+
+def evaluate(path: Path, sets, rounds: int = 5):
+    from fleet.evaluate import evaluate_choices, information_limit
+    from fleet.methods.dgnn import DGNNMethod
+
+    method = DGNNMethod(path)
+    cells = []
+    for ts in sets:
+        choice = method.choose(ts.inst, rounds, np.random.default_rng(0))
+        cells.append(evaluate_choices("dgnn", ts, choice.assignment, choice.scores,
+                                      information_limit(ts.inst, rounds)))
+    return cells
+
+
+def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int, graphs_200: int,
+                      results: dict) -> None:
+    print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
+          f"{large_graphs}, N = 200: {graphs_200})", flush=True)
+    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  limit E %  conflict-free %  target")
+    cells = []
+    for n in SQ_SIZES + ZERO_SHOT:
+        for di, dens in enumerate(SQ_DENSITIES):
+            t0 = time.perf_counter()
+            count = graphs_200 if n == 200 else large_graphs if n in ZERO_SHOT else graphs
+            ts = test_set(gen_name, n, dens, count, "sqdist",
+                          TEST_SEED + 100 * n + di + (0 if gen_name == "generate" else 50_000))
+            c, = evaluate(path, [ts])
+            ratio = c.f1 / c.limit_f1
+            target = 0.8 if n in ZERO_SHOT else 0.9
+            cells.append({**c.to_dict(), "ratio": ratio, "generator": gen_name, "graphs": count,
+                          "seconds": time.perf_counter() - t0})
+            print(f"    {n:>3}  {100 * c.density:6.0f}  {100 * c.f1:5.1f}  {100 * c.limit_f1:9.1f}  {ratio:8.2f}  "
+                  f"{c.gap_percent:6.1f}  {c.limit_gap_percent:8.1f}  {100 * c.conflict_free:14.0f}   "
+                  f">= {target}{'  ok' if ratio >= target else '  MISSED'}", flush=True)
+    results[f"sqdist_{gen_name}"] = cells
+    small = [c["ratio"] for c in cells if c["robots"] in SQ_SIZES]
+    large = [c["ratio"] for c in cells if c["robots"] in ZERO_SHOT]
+    row(f"[{gen_name}] worst F1 / limit, N = 5-50 (12 cells)", f"{min(small):.2f}", ">= 0.9", min(small) >= 0.9)
+    row(f"[{gen_name}] worst F1 / limit, zero-shot N = 100, 200", f"{min(large):.2f}", ">= 0.8", min(large) >= 0.8)
+    for n, target in GAP_TARGETS.items():
+        c = next(c for c in cells if c["robots"] == n and c["density_bin"] == SQ_DENSITIES[1])
+        row(f"[{gen_name}] E % at N = {n}, D = 50 % (limit {c['limit_gap_percent']:.1f} %)",
+            f"{c['gap_percent']:.1f} %", f"<= {target:.0f} %", c["gap_percent"] <= target)
+
+
+def uniform_costs(gen_name: str, path: Path, graphs: int, results: dict) -> None:
+    from fleet.evaluate import DEFAULT_BINS, DEFAULT_SIZES, PAPER_TABLE1_NT10
+
+    print(f"\n2. Uniform costs, L = 5, generator `{gen_name}` ({graphs} graphs per cell, density bins 15-99 %)",
+          flush=True)
+    print("    N_E   min F1 %  mean F1 %  limit min %  limit mean %  paper min % (N_T = 10)  target")
+    cells = []
+    for n in DEFAULT_SIZES:
+        sets = [test_set(gen_name, n, b, graphs, "uniform", TEST_SEED + 7 + 100 * n + bi
+                         + (0 if gen_name == "generate" else 50_000)) for bi, b in enumerate(DEFAULT_BINS)]
+        cs = evaluate(path, sets)
+        cells += [{**c.to_dict(), "generator": gen_name} for c in cs]
+        f1s, lims = [c.f1 for c in cs], [c.limit_f1 for c in cs]
+        target = min(PAPER_TABLE1_NT10[n] / 100, 0.95 * min(lims))
+        print(f"    {n:>3}   {100 * min(f1s):7.1f}  {100 * np.mean(f1s):8.1f}  {100 * min(lims):10.1f}  "
+              f"{100 * np.mean(lims):11.1f}  {PAPER_TABLE1_NT10[n]:20.2f}   >= {100 * target:.1f}"
+              f"{'  ok' if min(f1s) >= target else '  MISSED'}", flush=True)
+    results[f"uniform_{gen_name}"] = cells
+    mean10 = float(np.mean([c["f1"] for c in cells if c["robots"] == 10]))
+    row(f"[{gen_name}] uniform: mean F1 at N = 10 (paper's training F1 81.0 %)", f"{100 * mean10:.1f} %", ">= 85 %",
+        mean10 >= 0.85)
+
+
+def robot_round_ms(path: Path, n: int = 200, density: float = 0.5, repeats: int = 300) -> tuple[float, int, int]:
+    """Median time of one robot's round (its message, then its step with its neighbours' messages)."""
     from fleet.instances import generate
     from fleet.robot import RobotDGNN, Weights
 
-    weights = Weights.load(model_path)
-    inst, _ = generate(1, 10, density=0.5, seed=0)
-    robots = [RobotDGNN(weights, inst.costs[0, i]) for i in range(10)]
+    weights = Weights.load(path)
+    inst, _ = generate(1, n, density=density, seed=0)
+    robots = [RobotDGNN(weights, inst.costs[0, i]) for i in range(n)]
     msgs = [r.message() for r in robots]
-    nbrs = [msgs[k] for k in range(1, 10) if inst.adjacency[0, 0, k]]
+    nbrs = [msgs[k] for k in range(1, n) if inst.adjacency[0, 0, k]]
     r = robots[0]
     times = []
     for _ in range(repeats):
@@ -50,110 +140,55 @@ def robot_round_ms(model_path: Path | None, repeats: int = 2000) -> float:
         r.message()
         r.step(nbrs)
         times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times))
-
-
-def assign_seconds(model_path: Path | None, tmp: Path) -> float:
-    from fleet.instances import generate
-
-    inst, _ = generate(1000, 50, density=(0.15, 0.99), seed=5)
-    inst.save(tmp / "n50.npz")
-    cmd = [sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--rounds", "5", "--in",
-           str(tmp / "n50.npz"), "--out", str(tmp / "n50_out.npz"), "--json"]
-    if model_path is not None:
-        cmd += ["--checkpoint", str(model_path)]
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
-    return time.perf_counter() - t0
+    return 1000 * float(np.median(times)), len(nbrs), weights.config.message_bytes()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="small test sets, skip the full paper training")
-    ap.add_argument("--model", type=Path, default=None, help="squared-distance model (default: shipped default)")
-    ap.add_argument("--uniform-model", type=Path, default=None,
-                    help="model for the paper's uniform family (default: shipped uniform.npz)")
-    ap.add_argument("--graphs", type=int, default=None, help="graphs per test cell (default 1000, quick 100)")
-    ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="100 graphs per cell (50 at N >= 100)")
+    ap.add_argument("--model", type=Path, default=None, help="squared-distance L = 5 model (default: shipped)")
+    ap.add_argument("--uniform-model", type=Path, default=None, help="uniform-family L = 5 model (default: shipped)")
+    ap.add_argument("--graphs", type=int, default=None, help="graphs per cell (default 1000, quick 100)")
+    ap.add_argument("--large-graphs", type=int, default=None,
+                    help="graphs per cell at N = 100 (default: --graphs; quick 50)")
+    ap.add_argument("--graphs-200", type=int, default=None,
+                    help="graphs per cell at N = 200 (default: --graphs; quick 20; each takes ~0.5 s here)")
+    ap.add_argument("--generators", default="generate,generate_varied")
+    ap.add_argument("--parts", default="sqdist,uniform,speed,training")
     ap.add_argument("--json", type=Path, default=None, help="also write all figures to this file")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
+    large = args.large_graphs or (50 if args.quick else graphs)
+    graphs_200 = args.graphs_200 or (20 if args.quick else graphs)
+    parts = set(args.parts.split(","))
 
-    from fleet.evaluate import DEFAULT_BINS, DEFAULT_SIZES, PAPER_TABLE1_NT10, evaluate_models, make_test_sets
-    from fleet.modelconfig import VARIANTS
-    from fleet.modelfile import default_model_path, read_model_file
-    from fleet.train import TrainConfig, train
+    from fleet.modelfile import model_for_rounds, read_model_file, shipped_models
 
-    results: dict = {}
-    tmp = Path(tempfile.mkdtemp(prefix="fleet-bench-"))
-    model = args.model or default_model_path()
-    uniform_model = args.uniform_model or default_model_path().with_name("uniform.npz")
+    model = args.model or model_for_rounds(5, "sqdist")
+    uniform_model = args.uniform_model or model_for_rounds(5, "uniform")
     for what, path in (("squared distances", model), ("uniform costs", uniform_model)):
-        meta = read_model_file(path).meta
-        print(f"model for {what}: {path}")
-        print(f"  trained with: {meta.get('command', json.dumps(meta.get('train_config')))}")
-
-    # 1. The paper's configuration, trained here.
-    if not (args.quick or args.skip_train):
-        print("\n1. Training the paper's configuration (22 000 graphs, 40 epochs, N = 10, L = 5, paper variant)")
-        t0 = time.perf_counter()
-        pmeta = train(VARIANTS["paper"], TrainConfig(), tmp / "paper.npz")
-        wall = time.perf_counter() - t0
-        results["paper_training_seconds"] = wall
-        row("wall time (data + training + validation)", f"{wall / 60:.1f} min", "<= 6 min", wall <= 360)
-        row("training F1 at N = 10 (paper: 81.02 %)", f"{100 * pmeta['train_f1_n10']:.1f} %", "-", None)
-        sets = make_test_sets(DEFAULT_SIZES, DEFAULT_BINS, graphs, "uniform")
-        cells = evaluate_models({"paper": tmp / "paper.npz"}, sets, with_limit=False)
-        print("   paper variant, test F1 (%) per N: min over densities [mean]  beside the paper's Table I (N_T = 10)")
-        for n in DEFAULT_SIZES:
-            f1s = [c.f1 for c in cells if c.robots == n]
-            print(f"     N = {n:>2}: {100 * min(f1s):5.1f} [{100 * np.mean(f1s):5.1f}]"
-                  f"   paper {PAPER_TABLE1_NT10[n]:.2f}")
-        results["paper_cells"] = [c.to_dict() for c in cells]
-
-    # 2. The shipped model on the paper's family.
-    print(f"\n2. Shipped uniform-family model, uniform random costs ({graphs} graphs per cell, L = 5)")
-    sets = make_test_sets(DEFAULT_SIZES, DEFAULT_BINS, graphs, "uniform")
-    cells = evaluate_models({"shipped": uniform_model}, sets, with_limit=True)
-    results["uniform_cells"] = [c.to_dict() for c in cells]
-    print("     N  density   F1 %   limit %   E %   conflict-free %")
-    for c in cells:
-        print(f"    {c.robots:>2}   {100 * c.density:5.0f}   {100 * c.f1:5.1f}   {100 * c.limit_f1:6.1f}  "
-              f"{c.gap_percent:5.1f}   {100 * c.conflict_free:5.0f}")
-    for n in DEFAULT_SIZES:
-        f1s = [c.f1 for c in cells if c.robots == n]
-        print(f"   Table I cell N_E = {n:>2}: min {100 * min(f1s):5.1f} %, mean {100 * np.mean(f1s):5.1f} %"
-              f"   (paper, N_T = 10: min {PAPER_TABLE1_NT10[n]:.2f} %)")
-    mean10 = float(np.mean([c.f1 for c in cells if c.robots == 10]))
-    grid_min = float(min(c.f1 for c in cells))
-    row("F1 at N = 10, mean over density bins (paper 81.0 %)", f"{100 * mean10:.1f} %", ">= 85 %", mean10 >= 0.85)
-    row("F1 minimum over the grid (paper's best 71.6 %)", f"{100 * grid_min:.1f} %", ">= 75 %", grid_min >= 0.75)
-
-    # 3. Squared distances against the information limit.
-    print(f"\n3. Shipped model, squared-distance costs ({graphs} graphs per cell, L = 5)")
-    sq_bins = ((0.15, 0.25), (0.45, 0.55), (0.85, 0.95))
-    sets = make_test_sets((5, 10, 20, 50), sq_bins, graphs, "sqdist")
-    cells = evaluate_models({"shipped": model}, sets, with_limit=True)
-    results["sqdist_cells"] = [c.to_dict() for c in cells]
-    worst = 1e9
-    print("     N  density   F1 %   limit %   ratio   E %   limit E %   conflict-free %")
-    for c in cells:
-        ratio = c.f1 / c.limit_f1
-        worst = min(worst, ratio)
-        print(f"    {c.robots:>2}   {100 * c.density:5.0f}   {100 * c.f1:5.1f}   {100 * c.limit_f1:6.1f}   "
-              f"{ratio:5.2f}  {c.gap_percent:5.1f}   {c.limit_gap_percent:7.1f}   {100 * c.conflict_free:5.0f}")
-    row("worst F1 / information limit over the 12 cells", f"{worst:.2f}", ">= 0.80", worst >= 0.8)
-    gap50 = next(c.gap_percent for c in cells if c.robots == 10 and c.density_bin == (0.45, 0.55))
-    row("E % mean at N = 10, L = 5, D ~ 50 % (prototype 17-21 %)", f"{gap50:.1f} %", "<= 10 %", gap50 <= 10)
-
-    # 4. Speed.
-    print("\n4. Speed")
-    ms = robot_round_ms(model)
-    row("one robot, one round (numpy, N = 10, D = 50 %)", f"{ms:.3f} ms", "<= 0.1 ms", ms <= 0.1)
-    secs = assign_seconds(model, tmp)
-    row("fleet assign --method dgnn, 1000 instances of N = 50", f"{secs:.1f} s", "<= 20 s", secs <= 20)
-    results.update(robot_round_ms=ms, assign_n50_seconds=secs, mean_f1_n10=mean10, grid_min_f1=grid_min,
-                   worst_limit_ratio=worst, gap_n10_d50=gap50)
+        print(f"model for {what}: {path}\n  trained with: {read_model_file(path).meta.get('command')}")
+    results: dict = {"graphs": graphs, "large_graphs": large, "graphs_200": graphs_200}
+    t_all = time.perf_counter()
+    for gen_name in args.generators.split(","):
+        if "sqdist" in parts:
+            squared_distances(gen_name, model, graphs, large, graphs_200, results)
+        if "uniform" in parts:
+            uniform_costs(gen_name, uniform_model, graphs, results)
+    if "speed" in parts:
+        print("\n3. One robot (numpy, what the agent runs)")
+        ms, heard, size = robot_round_ms(model)
+        row(f"one round at N = 200, D = 50 % ({heard} neighbours heard)", f"{ms:.3f} ms", "<= 0.2 ms", ms <= 0.2)
+        row("round message on the wire (K x (F + 2) x 4 + 100 B)", f"{size} B", "<= 1400 B", size <= 1400)
+        results.update(robot_round_ms_n200=ms, message_bytes=size)
+    if "training" in parts:
+        print("\n4. Training time of each shipped model (wall, data + epochs, 1 torch thread, shared 2-core machine)")
+        for name, path in shipped_models().items():
+            meta = read_model_file(path).meta
+            minutes = (meta.get("train_seconds", 0) + meta.get("data_seconds", 0)) / 60
+            row(f"{name}: {meta.get('command', '')[:40]}", f"{minutes:.1f} min", "<= 30 min", minutes <= 30)
+            results.setdefault("training_minutes", {})[name] = minutes
+    print(f"\n(benchmark wall time {(time.perf_counter() - t_all) / 60:.1f} min)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

@@ -75,6 +75,21 @@ def test_information_limit_is_exact_with_full_communication_and_local_without():
         np.testing.assert_array_equal(information_limit(alone, rounds), costs.argmin(-1))
 
 
+def test_generate_writes_the_cost_family_and_load_checks_it(tmp_path):
+    from fleet.instances import load
+
+    for cost in ("uniform", "sqdist"):
+        run = fleet("generate", "--out", str(tmp_path / f"{cost}.npz"), "--robots", "4", "--count", "3", "--cost", cost)
+        assert run.returncode == 0, run.stderr
+        assert load(tmp_path / f"{cost}.npz").cost_family == cost
+    inst = load(tmp_path / "sqdist.npz")
+    np.savez(tmp_path / "bad.npz", costs=inst.costs, adjacency=inst.adjacency, cost_family=np.arange(3))
+    run = fleet("assign", "--method", "hungarian", "--in", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "y.npz"))
+    assert run.returncode == 2 and "cost_family must be a string" in run.stderr and "Traceback" not in run.stderr
+    np.savez(tmp_path / "plain.npz", costs=inst.costs, adjacency=inst.adjacency)
+    assert load(tmp_path / "plain.npz").cost_family is None  # files without it stay valid
+
+
 def test_information_limit_knows_exactly_the_robots_within_l_hops():
     """On a path 0 - 1 - 2, robot 0 alone with robot 1 takes goal 0; once it knows robot 2 (2 hops),
     which needs goal 0 more, the joint optimum sends robot 0 to goal 1."""
