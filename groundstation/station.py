@@ -351,7 +351,8 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
             decided[robot] = d
             rows.append({"robot": robot, "goal": d.goal_id, "goal_index": d.goal,
                          "cost": None if d.goal < 0 else round(d.cost, 4),
-                         "dgnn_choice": goals.ids[d.choice], "position": list(d.position),
+                         "dgnn_choice": goals.ids[d.choice] if d.choice >= 0 else None, "position": list(d.position),
+                         "method": d.method, "exchanges": d.exchanges,
                          "ms": d.timings.get("total_ms"), "timeouts": d.timings.get("timeouts", 0),
                          "decided_at": d.timings.get("decided")})
         elif isinstance(d, dict):  # from the queryable: no position or timings
@@ -369,7 +370,11 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
             by_goal[r["goal"]].append(r["robot"])
     conflicts = {g: rs for g, rs in by_goal.items() if len(rs) > 1}
     total = float(sum(r["cost"] for r in rows if r.get("cost") is not None))
+    methods = {d.method for d in decided.values()}
     out = {"mission": goals.mission, "goals": len(goals.ids), "robots": len(robots), "decided": len(done),
+           # The method's exchanges and the resolution's together, the most any robot used.
+           "method": methods.pop() if len(methods) == 1 else sorted(methods) or None,
+           "exchanges": max((d.exchanges for d in decided.values()), default=None),
            "assignment": rows, "conflicts": conflicts, "missing": missing, "total_cost": round(total, 4),
            "optimal_cost": None, "decision_gap_percent": None, "gap_percent": None}
     # The optimum over the robots that decided, from the positions they reported.

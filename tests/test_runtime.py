@@ -104,6 +104,7 @@ def test_agents_equal_fleet_assign_for_every_method(tmp_path, method, n, seed):
     assert [done[f"r{i}"].goal for i in range(n)] == want["assignment"].tolist()
     assert [done[f"r{i}"].choice for i in range(n)] == want["choice"].tolist()
     assert max(d.exchanges for d in done.values()) == want["exchanges"]
+    assert (rep["method"], rep["exchanges"]) == (method, want["exchanges"])  # the ground station reports them
     for i in range(n):
         d = done[f"r{i}"]
         assert d.method == method and d.timings["timeouts"] == 0
