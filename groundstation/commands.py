@@ -59,9 +59,11 @@ def send(
 ) -> None:
     """Send a goal set under a new mission id and print the fleet's assignment.
 
-    Exit code 0: every live robot of the fleet decided and none refused its goal; 1: some robot did
-    not decide (or none did), or a goal was refused; 2: a mistake in the command, the goal file or
-    the fleet config (nothing was sent).
+    Exit code 0: every live robot of the fleet decided and none refused its goal.
+
+    Exit code 1: no agent is running, some live robot did not decide (or none did), or a goal was refused.
+
+    Exit code 2: a mistake in the command, the goal file or the fleet config (nothing was sent).
     """
     from groundstation.goals import read_goals
     from groundstation.station import GroundStation, check_enough_goals
@@ -268,6 +270,7 @@ def _command(name: str):
     command.__name__ = name
     command.__doc__ = (f"Tell robots to {name} (--robot ID, repeatable, or --all): the agents pass it to their "
                        "autopilots.\n\n"
-                       "Exit code 0 when every robot targeted carried it out (its state says so) within --timeout, "
-                       "1 otherwise (the line says who did not and why), 2 for a mistake in the command.")
+                       "Exit code 0: every robot targeted carried it out (its state says so) within --timeout.\n\n"
+                       "Exit code 1: some did not (the line says who and why).\n\n"
+                       "Exit code 2: a mistake in the command.")
     return command
