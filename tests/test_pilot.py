@@ -59,6 +59,24 @@ def port_bound(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+def connected(pid: int, port: int) -> bool:
+    """Does process `pid` hold an established TCP connection to 127.0.0.1:`port` (from /proc)?"""
+    inodes = set()
+    try:
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            target = os.readlink(fd)
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+        lines = Path("/proc/net/tcp").read_text().splitlines()[1:] + Path("/proc/net/tcp6").read_text().splitlines()[1:]
+    except OSError:
+        return False
+    for line in lines:
+        f = line.split()
+        if f[3] == "01" and int(f[2].rsplit(":", 1)[1], 16) == port and f[9] in inodes:  # 01: ESTABLISHED
+            return True
+    return False
+
+
 def wait_for(pred, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not pred():
@@ -77,7 +95,9 @@ def test_land_while_two_status_watch_run_reaches_every_agent_within_a_second(tmp
                  for _ in range(2)]
         try:
             wait_for(lambda: port_bound(gs_port), 30, "the first `status --watch` to take the listen port")
-            time.sleep(2.0)  # the second one has opened its session by now (or crashed, as it used to)
+            agent_port = int(fl.cfg.robot("r0").listen[0].rsplit(":", 1)[1])
+            for p in watch:  # both sessions are open (each has a link to r0), not crashed as they used to
+                wait_for(lambda p=p: p.poll() is not None or connected(p.pid, agent_port), 30, "a watch's session")
             assert all(p.poll() is None for p in watch), [p.stderr.read() for p in watch if p.poll() is not None]
             # A goal set too, while both watch.
             sent = fleet_cli("goals", "send", SQUARE, "--config", fl.config_path, "--json")
