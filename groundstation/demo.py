@@ -297,9 +297,11 @@ def _agent_state(st) -> tuple[str, str | None]:
         return "starting", None
     ap = st.info.get("autopilot", {}) if isinstance(st.info, dict) else {}
     state = ap.get("state") or st.status
-    error = ap.get("error") if (ap.get("state") == "error" or st.status == "autopilot_error") else None
-    if st.status == "autopilot_error" and error is None:
-        error = "the autopilot refused the goal (see the agent log)"
+    error = ap.get("error") if ap.get("state") == "error" else None
+    if st.status in ("goal_refused", "autopilot_error"):
+        from groundstation.station import refusal_reason
+
+        error = refusal_reason(st)  # the words `fleet goals send` and `fleet status` use
     return (st.status if state == "idle" else state), error
 
 
