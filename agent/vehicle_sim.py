@@ -215,6 +215,13 @@ class SimVehicle:
             (mavlink2.MAVLink(out, srcSystem=self.system_id, srcComponent=195), mavlink2.MAV_TYPE_ONBOARD_CONTROLLER),
         ]
         self._home = tuple(float(v) for v in config.home)
+        self._silent_until = 0.0  # link down (radio out, or rebooting): nothing sent, everything received dropped
+        self._boot_at: float | None = None  # a reboot in progress: the vehicle boots again at this time
+        self._ignore: set[int] = set()  # commands dropped without an ACK (tests)
+        self._reboot_sockets = False
+        self._heartbeat_muted_until = 0.0
+        self._events: list[SimEvent] = []
+        self._refuse = dict(config.refuse_commands)
         self._signing_key: bytes | None = None
         self.refusals = Refusals()  # what signing refused: unsigned or wrongly signed messages
         self._set_signing_key(None if config.signing_key is None else bytes(config.signing_key))
@@ -238,8 +245,6 @@ class SimVehicle:
         self._setpoint_times: deque[float] = deque(maxlen=4096)
         self._setpoints_received = 0
         self._last_setpoint_ned: np.ndarray | None = None
-        self._events: list[SimEvent] = []
-        self._refuse = dict(c.refuse_commands)
         self._commands_from: set = set()
         if c.streams_on_request:
             self._streams: dict[int, float] = {}
@@ -276,6 +281,8 @@ class SimVehicle:
         self._stop.clear()
         with self._lock:
             self._reset_state()
+            self._events: list[SimEvent] = []
+            self._refuse = dict(self.config.refuse_commands)
         self._thread = threading.Thread(target=self._run, name=f"sim-vehicle-{self.system_id}", daemon=True)
         self._thread.start()
         return self
@@ -381,6 +388,51 @@ class SimVehicle:
     def accept_command(self, command: int) -> None:
         with self._lock:
             self._refuse.pop(int(command), None)
+            self._ignore.discard(int(command))
+
+    def ignore_command(self, command: int) -> None:
+        """Drop ``command`` without acting or answering (a COMMAND_ACK that never comes), until ``accept_command``."""
+        with self._lock:
+            self._ignore.add(int(command))
+
+    def drop_link(self, seconds: float) -> None:
+        """The radio goes out for ``seconds``: nothing sent, nothing received; the vehicle flies on (and PX4
+        runs its offboard-loss failsafe when setpoints stop)."""
+        with self._lock:
+            self._silent_until = max(self._silent_until, time.monotonic() + float(seconds))
+            self._event("link_down", seconds=float(seconds))
+
+    def reboot(self, seconds: float = 1.0) -> None:
+        """The autopilot restarts: silent for ``seconds`` (TCP clients dropped, the port closed), then it boots
+        afresh where it is, on the ground: disarmed, boot mode, default streams (ArduPilot: none), EKF anew."""
+        with self._lock:
+            self._boot_at = time.monotonic() + float(seconds)
+            self._silent_until = max(self._silent_until, self._boot_at)
+            self._event("reboot", seconds=float(seconds))
+        self._reboot_sockets = True  # the sim thread closes them: it owns the sockets
+
+    def mute_heartbeats(self, seconds: float) -> None:
+        """No heartbeat for ``seconds`` while everything else streams on (a loaded PX4 sending late)."""
+        with self._lock:
+            self._heartbeat_muted_until = time.monotonic() + float(seconds)
+
+    def pilot_mode(self, name: str) -> None:
+        """A pilot (RC or ground station) switches the mode, outside the agent's control."""
+        with self._lock:
+            known = PX4_MODE_BY_NAME if self.config.autopilot == "px4" else ARDUCOPTER_MODE_BY_NAME
+            if name not in known:
+                raise SimError(f"unknown mode {name!r} for {self.config.autopilot}")
+            self._set_mode(name, "pilot")
+
+    def force_disarm(self, why: str = "emergency stop") -> None:
+        """Disarm now, in flight too (a kill switch, a crash detector)."""
+        with self._lock:
+            self._statustext(f"Disarmed: {why}", mavlink2.MAV_SEVERITY_CRITICAL)
+            self._disarm(why)
+
+    @property
+    def link_up(self) -> bool:
+        return time.monotonic() >= self._silent_until
 
     def status(self) -> dict:
         """A json-able snapshot: identity, link, mode, position."""
@@ -407,6 +459,7 @@ class SimVehicle:
         last_physics = now
         while not self._stop.is_set():
             now = time.monotonic()
+            self._outage(now)
             deadlines = [next_physics, next_heartbeat, *self._stream_due.values()]
             timeout = min(max(0.0, min(deadlines) - now), 0.05)
             try:
@@ -427,9 +480,38 @@ class SimVehicle:
                 except Exception:
                     log.exception("simulated vehicle %d: step failed", self.system_id)
 
+    def _outage(self, now: float) -> None:
+        """Carry out a reboot: close the sockets at its start, boot afresh at its end (on this thread)."""
+        if self._reboot_sockets:
+            self._reboot_sockets = False
+            with self._lock:
+                self._disarm("reboot")  # the motors stop with the autopilot
+            for peer in list(self._peers.values()):
+                if peer.sock is not None:
+                    self._drop_peer(peer)
+            if self._scheme == "tcpin" and self._sock is not None:
+                _close_quietly(self._sock)  # SITL restarting: connection refused until it is back
+                self._sock = None
+        if self._boot_at is not None and now >= self._boot_at:
+            with self._lock:
+                self._boot_at = None
+                if self._sock is None:
+                    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    sock.bind((self._host, self._port))
+                    sock.listen(4)
+                    sock.setblocking(False)
+                    self._sock = sock
+                x, y = float(self._pos[0]), float(self._pos[1])
+                self._reset_state()
+                self._pos = np.array([x, y, self._ground_z])
+                self._hold_point = self._pos.copy()
+                self._event("booted")
+
     def _poll(self, timeout: float) -> None:
         sock = self._sock
         if sock is None:
+            self._stop.wait(timeout)
             return
         watched = [sock] + [p.sock for p in self._peers.values() if p.sock is not None]
         readable, _, _ = select.select(watched, [], [], timeout)
@@ -486,6 +568,8 @@ class SimVehicle:
 
     def _receive(self, peer: _Peer, data: bytes) -> None:
         peer.last_seen = time.monotonic()
+        if not self.link_up:
+            return  # lost on the way (radio out) or nobody there (rebooting)
         try:
             messages = peer.parser.parse_buffer(data) or []
         except mavlink2.MAVError:
@@ -501,7 +585,7 @@ class SimVehicle:
 
     def _write(self, buf: bytes) -> None:
         sock = self._sock
-        if sock is None:
+        if sock is None or not self.link_up:
             return
         if self._scheme == "udpout":
             targets = [self._udp_dest]
@@ -526,6 +610,8 @@ class SimVehicle:
         return int((time.monotonic() - self._t_boot) * 1000) & 0xFFFFFFFF
 
     def _send_heartbeat(self) -> None:
+        if time.monotonic() < self._heartbeat_muted_until:
+            return
         if self.config.extra_heartbeats:
             for mav, mav_type in self._noise:
                 mav.heartbeat_send(mav_type, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
@@ -631,6 +717,9 @@ class SimVehicle:
     def _command(self, msg, command: int, p: list[float]) -> None:
         c = self.config
         self._commands_from.add((msg.get_srcSystem(), msg.get_srcComponent()))
+        if command in self._ignore:
+            self._event("command_ignored", command=int(command))
+            return
         if command in self._refuse:
             self._ack(msg, self._refuse[command], f"command {command} refused (simulated)")
             return

@@ -74,7 +74,8 @@ def test_px4_streams_setpoints_before_offboard_then_arms_then_reaches_the_goal(r
     wait_until(lambda: sim.setpoint_rate() >= 10.0, "setpoint stream >= 10 Hz at the goal")
     status = ap.status()
     assert status["armed"] and status["mode"] == "OFFBOARD" and status["setpoint_hz"] >= 10.0
-    assert status["position"] == pytest.approx(goal.tolist(), abs=0.35)
+    assert ap.position_enu().tolist() == pytest.approx(goal.tolist(), abs=0.35)
+    assert status["arrived"] is True and "arrived" in status["reason"]
 
 
 def test_px4_offboard_loss_failsafe_when_setpoints_stop(rig):
@@ -87,10 +88,11 @@ def test_px4_offboard_loss_failsafe_when_setpoints_stop(rig):
     failsafe = first(sim, "failsafe")
     assert failsafe.detail["action"] == "land" and failsafe.t - stopped_at >= 0.4
     # the agent sees its vehicle leave OFFBOARD and says so instead of streaming on
-    wait_until(state_is(ap, "landing", "idle"), "agent state landing", status=ap.status)
-    assert "left OFFBOARD for AUTO.LAND" in ap.status()["detail"] or ap.status()["state"] == "idle"
+    wait_until(state_is(ap, "landing", "landed"), "agent state landing", status=ap.status)
+    assert "left OFFBOARD for AUTO.LAND" in ap.status()["detail"] or ap.status()["state"] == "landed"
     wait_until(lambda: not sim.armed, "landed and disarmed")
-    wait_until(state_is(ap, "idle"), "agent state idle after landing", status=ap.status)
+    wait_until(state_is(ap, "landed"), "agent state landed after landing", status=ap.status)
+    assert "landed and disarmed" in ap.status()["reason"]
 
 
 def test_refused_command_is_a_clear_error_and_the_agent_survives(rig):
@@ -132,7 +134,7 @@ def test_a_goal_east_of_the_vehicle_makes_it_fly_east(rig, setpoint_frame, home_
     home = sim_home(DEFAULT_HOME, (20.0, -10.0, 0.0))
     sim, ap = rig("px4", sim={"home": home},
                   link={"setpoint_frame": setpoint_frame, "home_offset": home_offset})
-    wait_until(lambda: ap.position_enu() is not None and ap.status()["home_enu"] is not None, "position known")
+    wait_until(lambda: ap.position_enu() is not None and ap.vehicle_frame() is not None, "position known")
     np.testing.assert_allclose(ap.position_enu(), [20.0, -10.0, 0.0], atol=0.05)
     ap.go_to([32.0, -10.0, 3.0])  # 12 m east of the vehicle's home
     wait_until(lambda: sim.position_ned[1] > 6.0, "the vehicle's NED east (y) to grow")
@@ -175,10 +177,12 @@ def test_ardupilot_hold_then_failsafe_rtl_brings_it_home(rig):
     wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "no more setpoints while holding")
     ap.failsafe("ground station silent for 10 s")
     wait_until(lambda: sim.mode == "RTL", "RTL on the vehicle")
-    assert ap.status()["failsafe"]["reason"] == "ground station silent for 10 s"
+    status = ap.status()
+    assert status["failsafe_reason"] == "ground station silent for 10 s" and status["failsafe_action"] == "rtl"
+    assert status["state"] == "failsafe" and "ground station silent" in status["reason"]
     wait_until(lambda: not sim.armed, "landed at home and disarmed")
     np.testing.assert_allclose(sim.position_ned, [0.0, 0.0, 0.0], atol=0.2)
-    wait_until(state_is(ap, "idle"), "agent idle after the return", status=ap.status)
+    wait_until(state_is(ap, "landed"), "agent landed after the return", status=ap.status)
 
 
 def test_the_simulator_refuses_like_the_real_autopilots(rig):
@@ -226,19 +230,21 @@ def test_lost_autopilot_link_is_reported_and_the_failsafe_recorded(rig, autopilo
     sim.stop()
     wait_until(state_is(ap, "link_lost"), "link_lost", status=ap.status)
     status = ap.status()
-    assert status["connected"] is False
-    assert "no heartbeat" in status["error"]
-    assert status["failsafe"]["reason"] == "autopilot link lost" and status["failsafe"]["action"] == "land"
-    assert status["failsafe"]["sent"] is True
+    assert status["connected"] is False and status["link_losses"] == 1
+    assert "no message from system" in status["error"] and status["reason"] == status["error"]
+    assert status["failsafe_reason"] == "autopilot link lost" and status["failsafe_action"] == "land"
+    assert status["failsafe_sent"] is True
     wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "the setpoint stream to stop")
-    with pytest.raises(AutopilotError, match="no link"):
-        ap.go_to([1.0, 1.0, 3.0])
+    ap.go_to([1.0, 1.0, 3.0])  # kept, not refused: flown when the link is back
+    assert "goal kept" in ap.status()["detail"] and ap.status()["state"] == "link_lost"
     if autopilot == "ardupilot":
-        # the same TCP port comes back (SITL restarted): the link reconnects by itself
+        # the same TCP port comes back (SITL restarted, a new vehicle on the ground): the link reconnects,
+        # asks for telemetry again (ArduPilot streams nothing on a new link) and flies the kept goal
         again = SimVehicle(autopilot="ardupilot", url=f"tcpin:127.0.0.1:{port}", **FAST_SIM).start()
         try:
             wait_until(lambda: ap.status()["connected"], "the TCP link to reconnect", status=ap.status)
-            assert ap.status()["state"] != "link_lost"
+            wait_until(state_is(ap, "at_goal"), "the kept goal flown", status=ap.status)
+            np.testing.assert_allclose(again.position_ned, [1.0, 1.0, -3.0], atol=0.35)
         finally:
             again.stop()
 
@@ -314,14 +320,14 @@ def test_kinematic_autopilot_flies_at_the_speed_cap_and_lands():
     ap.rtl()
     clock.t += 100.0
     status = ap.status()
-    assert status["state"] == "idle" and not status["armed"] and status["position"] == [10.0, 0.0, 0.0]
+    assert status["state"] == "idle" and not status["armed"] and ap.position_enu().tolist() == [10.0, 0.0, 0.0]
     ap.go_to([0.0, 0.0, 3.0])
     clock.t += 1.0
     ap.failsafe("ground station silent")  # configured action: hold, where it is (2 m up)
     clock.t += 10.0
     status = ap.status()
-    assert status["failsafe"]["reason"] == "ground station silent" and status["failsafe"]["action"] == "hold"
-    assert status["state"] == "holding" and status["position"] == pytest.approx([10.0, 0.0, 2.0])
+    assert status["failsafe_reason"] == "ground station silent" and status["failsafe_action"] == "hold"
+    assert status["state"] == "holding" and ap.position_enu().tolist() == pytest.approx([10.0, 0.0, 2.0])
     ap.close()
     with pytest.raises(AutopilotError):
         ap.go_to([0.0, 0.0, 3.0])

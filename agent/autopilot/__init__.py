@@ -5,7 +5,7 @@ The agent daemon uses only the ``Autopilot`` interface::
     autopilot = make_autopilot(config_dict)   # or MavlinkAutopilot(AutopilotConfig.from_dict(...))
     autopilot.start()                          # connect, wait for the vehicle, request telemetry
     autopilot.go_to(np.array([30.0, 10.0, 8.0]))   # fleet frame, ENU metres; geofence-checked
-    autopilot.status()                         # json-able, for `fleet status`
+    autopilot.status()                         # flat scalars (state, reason, error, ...), for `fleet status`
     autopilot.close()
 
 ``go_to`` / ``hold`` / ``land`` / ``rtl`` / ``failsafe`` return at once: the MAVLink sequence (mode switch,
@@ -21,9 +21,13 @@ SET_POSITION_TARGET_GLOBAL_INT with relative altitude when ``setpoint_frame`` is
 
 Safety: goals outside the geofence are refused before any setpoint; setpoints move toward the goal no
 faster than ``speed_max`` (a "carrot" that is also kept close to the vehicle), and ArduPilot also gets
-DO_CHANGE_SPEED; when the vehicle's heartbeat stops for ``link_timeout`` seconds, or the agent calls
-``failsafe(reason)`` because the mission or ground station went silent, the configured
-``failsafe_action`` (hold, land or rtl) is commanded. ``close()`` only stops this link: the vehicle then
+DO_CHANGE_SPEED; when nothing at all comes from the vehicle for ``link_timeout`` seconds (any message
+proves the link alive, not only the heartbeat), or the agent calls ``failsafe(reason)`` because the
+mission or ground station went silent, the configured ``failsafe_action`` (hold, land or rtl) is
+commanded. A link back within ``resume_timeout`` resumes the goal that stood, or one given meanwhile;
+telemetry is asked for again on every (re)connect. A sequence that fails leaves the vehicle commanded
+(failsafe action in the air, disarmed on the ground), never hovering unattended in GUIDED; ``status()``
+says which, and why (see ``docs/autopilot.md``). ``close()`` only stops this link: the vehicle then
 applies its own failsafe (PX4: offboard loss; ArduPilot: holds its last position target).
 
 The package is split the way MAVSDK splits its plugins, one module per concern:

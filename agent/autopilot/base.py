@@ -39,7 +39,8 @@ class Autopilot(abc.ABC):
         self._action("land")
 
     def rtl(self) -> None:
-        """Return to the vehicle's home (launch point) and land."""
+        """Return to the vehicle's home and land. ArduPilot's home is where it was last armed: after a
+        re-arm elsewhere (a landing and a new takeoff), RTL goes there, not to where it first took off."""
         self._action("rtl")
 
     @abc.abstractmethod
@@ -52,7 +53,7 @@ class Autopilot(abc.ABC):
 
     @abc.abstractmethod
     def status(self) -> dict:
-        """A json-able snapshot (see the module docstring of agent.autopilot for the keys)."""
+        """A small flat dict of scalars: state, reason, error, ... (MavlinkAutopilot.status has the keys)."""
 
     @abc.abstractmethod
     def close(self) -> None:

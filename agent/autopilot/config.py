@@ -144,7 +144,8 @@ class AutopilotConfig:
     speed_max: float = 5.0  # m/s, setpoint motion and ArduPilot DO_CHANGE_SPEED
     geofence: Geofence = field(default_factory=Geofence)
     failsafe_action: str = "hold"  # on link loss or failsafe(reason): "hold", "land" or "rtl"
-    link_timeout: float = 3.0  # s without a vehicle heartbeat: link lost
+    link_timeout: float = 3.0  # s without any message from the vehicle: link lost
+    resume_timeout: float = 60.0  # s: a link back within this resumes the goal (or the command) that stood
     heartbeat_timeout: float = 30.0  # s that start() waits for the first vehicle heartbeat
     command_timeout: float = 1.5  # s to wait for each COMMAND_ACK
     command_retries: int = 5  # attempts per command before the refusal is final
@@ -215,8 +216,9 @@ class AutopilotConfig:
             raise AutopilotError(f"autopilot config: system_id must be in 1..254, got {self.system_id}")
         self.baud = _number(self.baud, "baud", positive=True, integer=True)
         self.command_retries = _number(self.command_retries, "command_retries", minimum=1, integer=True)
-        for name in ("takeoff_alt", "speed_max", "link_timeout", "heartbeat_timeout", "command_timeout",
-                     "ready_timeout", "takeoff_timeout", "goal_tolerance", "telemetry_hz", "max_origin_distance"):
+        for name in ("takeoff_alt", "speed_max", "link_timeout", "resume_timeout", "heartbeat_timeout",
+                     "command_timeout", "ready_timeout", "takeoff_timeout", "goal_tolerance", "telemetry_hz",
+                     "max_origin_distance"):
             setattr(self, name, float(_number(getattr(self, name), name, positive=True)))
         for name in ("retry_interval", "offboard_prestream"):
             setattr(self, name, float(_number(getattr(self, name), name, minimum=0)))

@@ -39,7 +39,9 @@ class MavlinkConnection:
     ``lock`` is the owner's: every handler runs under it, so the plugins share one consistent state.
     Handlers: ``subscribe(TYPE, fn(msg))`` for messages from the vehicle (system id, component 1),
     ``on_heartbeat(fn(msg, kind))``; ``on_lost(silent_s)`` and ``on_recovered(lost_for_s)`` are called
-    under the lock when the vehicle goes silent for ``link_timeout`` and when it is heard again
+    under the lock when the vehicle sends nothing at all for ``link_timeout`` (any message it sends
+    proves the link alive: a loaded PX4 keeps streaming when a heartbeat is late) and when its
+    heartbeat is heard again
     (``on_lost`` may return a callable, run after the lock is released).
     """
 
@@ -66,6 +68,9 @@ class MavlinkConnection:
         self.vehicle_type: int | None = None
         self.connected = False
         self.last_heartbeat: float | None = None
+        self.last_heard: float | None = None  # any message from the vehicle proves the link alive
+        self.heard: dict[int, float] = {}  # message id -> when it last came from the vehicle
+        self.reopened = 0  # TCP reconnects and link recoveries: telemetry is asked for again after each
         self.link_lost_at: float | None = None
         self.ignored = Counter()
         self.statustexts: deque = deque(maxlen=20)
@@ -144,6 +149,8 @@ class MavlinkConnection:
                 old.close()
             except Exception:
                 pass
+        with self.lock:
+            self.reopened += 1
         log.info("system %d: TCP link %s reopened", self.config.system_id, self.config.url)
 
     @property
@@ -169,7 +176,7 @@ class MavlinkConnection:
         while not self._stop.is_set():
             msg = None
             if self._link_broken:
-                if time.monotonic() - last_reconnect >= 1.0:
+                if time.monotonic() - last_reconnect >= 0.5:  # a rebooting SITL is back within seconds
                     last_reconnect = time.monotonic()
                     self._reconnect_tcp()
                 else:
@@ -204,6 +211,9 @@ class MavlinkConnection:
         with self.lock:
             if not self._from_vehicle(msg):
                 return
+            now = time.monotonic()
+            self.last_heard = now
+            self.heard[msg.get_msgId()] = now
             if kind == "COMMAND_ACK":
                 target_system = getattr(msg, "target_system", 0)
                 target_component = getattr(msg, "target_component", 0)
@@ -242,14 +252,17 @@ class MavlinkConnection:
             now = time.monotonic()
             if self.kind is None:
                 self.kind, self.vehicle_type = kind, int(msg.type)
-            self.last_heartbeat = now
+            self.last_heartbeat = self.last_heard = now
+            self.heard[0] = now
             for handler in self._heartbeat_handlers:
                 handler(msg, kind)
             if not self.connected:
+                # Back only on a heartbeat: it brings armed state and mode, which the resumed goal needs.
                 self.connected = True
                 if self.link_lost_at is not None:
                     lost_for = now - self.link_lost_at
                     self.link_lost_at = None
+                    self.reopened += 1
                     if self.on_recovered is not None:
                         self.on_recovered(lost_for)
         self.vehicle_seen.set()
@@ -260,9 +273,9 @@ class MavlinkConnection:
 
     def _watchdog(self) -> None:
         with self.lock:
-            if not self.connected or self.last_heartbeat is None:
+            if not self.connected or self.last_heard is None:
                 return
-            silent = time.monotonic() - self.last_heartbeat
+            silent = time.monotonic() - self.last_heard
             if silent <= self.config.link_timeout:
                 return
             self.connected = False

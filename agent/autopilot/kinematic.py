@@ -8,7 +8,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from agent.autopilot.base import Autopilot, rounded
+from agent.autopilot.base import Autopilot
 from agent.autopilot.config import AutopilotConfig, AutopilotError
 
 
@@ -143,21 +143,25 @@ class KinematicAutopilot(Autopilot):
             self._advance()
 
     def status(self) -> dict:
+        """The same flat keys as MavlinkAutopilot.status() where they apply."""
         with self._lock:
             self._advance()
             distance = None if self._goal is None else round(float(np.linalg.norm(self._position - self._goal)), 3)
+            failsafe = self._failsafe or {}
             return {
                 "autopilot": "kinematic",
+                "system_id": self.config.system_id,
                 "connected": self._started,
                 "armed": self._armed,
                 "mode": self._mode,
                 "state": self._state if self._started or not self._closed else "closed",
                 "error": self._error,
-                "position": rounded(self._position),
-                "goal": rounded(self._goal),
-                "setpoint_hz": 0.0,  # no setpoint stream: the motion is computed
-                "system_id": self.config.system_id,
                 "detail": None,
-                "failsafe": None if self._failsafe is None else dict(self._failsafe),
+                "arrived": self._goal is not None and distance is not None and distance < 1e-6,
                 "distance_to_goal": distance,
+                "setpoint_hz": 0.0,  # no setpoint stream: the motion is computed
+                "failsafe_reason": failsafe.get("reason"),
+                "failsafe_action": failsafe.get("action"),
+                "failsafe_at": failsafe.get("time"),
+                "failsafe_sent": failsafe.get("sent"),
             }

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from agent.autopilot.base import Autopilot, Refused, Superseded, rounded
+from agent.autopilot.base import Autopilot, Refused, Superseded
 from agent.autopilot.config import AutopilotConfig, AutopilotError
 from agent.autopilot.connection import MavlinkConnection
 from agent.autopilot.guided import ArduPilotGuided
@@ -58,11 +58,16 @@ class MavlinkAutopilot(Autopilot):
         self._requests: queue.Queue = queue.Queue()
         self._threads: list[threading.Thread] = []
         self._started = False
+        self._starting = False
         self._closed = False
         # what we are doing
         self._state = "idle"
+        self._reason: str | None = None  # why the vehicle is in this state, in a line
         self._error: str | None = None
         self._detail: str | None = None
+        self._pending: tuple | None = None  # ("goto", None) or ("action", name): carried out once the link is up
+        self._arrived = False  # reached the current goal (at_goal at least once)
+        self._link_losses = 0
         self._goal: np.ndarray | None = None
         self._carrot: np.ndarray | None = None  # the setpoint being streamed (fleet ENU)
         self._carrot_target: np.ndarray | None = None  # where the carrot is heading (None: stay on the vehicle)
@@ -91,9 +96,17 @@ class MavlinkAutopilot(Autopilot):
             return
         cfg = self.config
         conn = self.connection
-        self._state = "connecting"
+        with self._lock:
+            self._starting = True
+            self._state = "connecting"
+            self._reason = f"waiting for the heartbeat of system {cfg.system_id} on {cfg.url}"
+        self._stop.clear()
         deadline = time.monotonic() + cfg.heartbeat_timeout
-        conn.open(deadline)
+        try:
+            conn.open(deadline)
+        except AutopilotError as exc:
+            self._start_failed(str(exc))
+            raise
         self._started = True
         for name, target in (("tx", self._tx_loop), ("worker", self._worker_loop)):
             thread = threading.Thread(target=target, name=f"autopilot-{cfg.system_id}-{name}", daemon=True)
@@ -105,36 +118,55 @@ class MavlinkAutopilot(Autopilot):
                 refused = conn.refusals.total()
                 signing = (f"; signing refused {conn.refusals.describe()} messages: is this key installed on the "
                            "vehicle (fleet mavlink-key install)?" if refused else "")
-                self.close()
-                raise AutopilotError(f"no heartbeat from an autopilot with system id {cfg.system_id} on {cfg.url} "
-                                     f"within {cfg.heartbeat_timeout:g} s (heartbeats ignored: {ignored}){signing}")
+                raise self._start_failed(f"no heartbeat from an autopilot with system id {cfg.system_id} on "
+                                         f"{cfg.url} within {cfg.heartbeat_timeout:g} s (heartbeats ignored: "
+                                         f"{ignored}){signing}")
         with self._lock:
             kind, vehicle_type = conn.kind, conn.vehicle_type
         if cfg.autopilot != "auto" and kind != cfg.autopilot:
-            self.close()
-            raise AutopilotError(f"config says autopilot {cfg.autopilot} but system {cfg.system_id} on {cfg.url} "
-                                 f"is {kind} (from its heartbeat)")
+            raise self._start_failed(f"config says autopilot {cfg.autopilot} but system {cfg.system_id} on "
+                                     f"{cfg.url} is {kind} (from its heartbeat)")
         if kind == "ardupilot" and vehicle_type not in MULTICOPTER_TYPES:
-            self.close()
-            raise AutopilotError(f"system {cfg.system_id} is an ArduPilot vehicle of MAV_TYPE {vehicle_type}, "
-                                 "not a multicopter: only ArduCopter mode numbers are supported")
+            raise self._start_failed(f"system {cfg.system_id} is an ArduPilot vehicle of MAV_TYPE {vehicle_type}, "
+                                     "not a multicopter: only ArduCopter mode numbers are supported")
         with self._lock:
+            self._starting = False
             self._state = "idle"
+            self._reason = f"{kind} system {cfg.system_id} connected"
+            if self._pending is not None:
+                self._run_pending("the link is up")  # a goal given while it was starting
         log.info("autopilot link %s: %s system %d connected", cfg.url, kind, cfg.system_id)
-        self._requests.put(("telemetry", None, None))
 
-    def close(self) -> None:
-        """Stop the threads and close the link (idempotent). Nothing is sent to the vehicle."""
+    def _start_failed(self, message: str) -> AutopilotError:
+        """Stop what start() began, keep the reason in status(); start() may be called again (a goal given
+        meanwhile is kept for it)."""
+        self._stop_threads()
+        with self._lock:
+            self._starting = False
+            self._started = False
+            self._state = "error"
+            self._error = self._reason = message
+            self._streaming = False
+        log.error("system %d: %s", self.config.system_id, message)
+        return AutopilotError(message)
+
+    def _stop_threads(self) -> None:
         self._stop.set()
         for thread in self._threads:
             if thread is not threading.current_thread():
                 thread.join(timeout=3.0)
         self._threads.clear()
         self.connection.close()
+
+    def close(self) -> None:
+        """Stop the threads and close the link (idempotent). Nothing is sent to the vehicle."""
+        self._stop_threads()
         with self._lock:
             self._streaming = False
             if self._state not in ("error",):
                 self._state = "closed"
+                self._reason = "the agent closed the link"
+            self._pending = None
         self._started = False
         self._closed = True
 
@@ -150,14 +182,21 @@ class MavlinkAutopilot(Autopilot):
             return self.telemetry.position_enu()
 
     def go_to(self, goal_enu: np.ndarray) -> None:
-        self._require_started()
+        """Fly to the goal; while the link is starting or lost, the goal is kept and flown once it is up."""
+        if not self._starting:
+            self._require_started()
         goal = self._accepted_goal(goal_enu)
         with self._lock:
-            if not self.connection.connected:
-                raise AutopilotError(f"system {self.config.system_id}: no link to the autopilot "
-                                     f"({self._state}); goal not sent")
+            if self._goal is None or not np.allclose(goal, self._goal):
+                self._arrived = False
             self._goal = goal
             self._error = None
+            if self._starting or not self.connection.connected:
+                self._pending = ("goto", None)
+                self._detail = "goal kept: flown as soon as the link to the vehicle is up"
+                log.warning("system %d: no link to the vehicle (%s); %s", self.config.system_id, self._state,
+                            self._detail)
+                return
             if self._state in FLYING_STATES:
                 if self._takeoff_z is None:
                     self._carrot_target = goal
@@ -166,10 +205,14 @@ class MavlinkAutopilot(Autopilot):
                 return  # the running stream just heads for the new goal
             if self._state == "arming":
                 return  # the sequence in progress reads the latest goal
-            self._generation += 1
-            self._state = "arming"
-            self._detail = "starting"
-            self._requests.put(("goto", self._generation, None))
+            self._queue_goto("flying to the goal")
+
+    def _queue_goto(self, reason: str) -> None:
+        self._generation += 1
+        self._state = "arming"
+        self._reason = reason
+        self._detail = "starting"
+        self._requests.put(("goto", self._generation, None))
 
     def failsafe(self, reason: str) -> None:
         self._require_started()
@@ -177,40 +220,62 @@ class MavlinkAutopilot(Autopilot):
         with self._lock:
             self._failsafe = {"reason": str(reason), "action": action, "time": time.time(), "sent": True}
         log.warning("system %d: failsafe (%s): %s", self.config.system_id, reason, action)
-        self._action(action)
+        self._action(action, state="failsafe", reason=f"failsafe: {reason}")
 
     def status(self) -> dict:
+        """A small flat dict of scalars (the agent publishes it in its state): what the vehicle is doing and why.
+
+        ``state``: connecting, idle, arming, takeoff, flying, at_goal, holding, landing, returning, failsafe,
+        link_lost, overridden (someone else took the mode), landed, disarmed (in flight, or not by us),
+        error, closed; ``reason`` says why in a line, ``error`` what failed, ``arrived`` whether the current
+        goal was reached, ``failsafe_*`` the last failsafe the link took."""
         with self._lock:
             tm, conn = self.telemetry, self.connection
             position = tm.position_enu()
-            frame = tm.frame()
             distance = (None if position is None or self._goal is None
                         else round(float(np.linalg.norm(position - self._goal)), 3))
             kind = conn.kind or (self.config.autopilot if self.config.autopilot != "auto" else "unknown")
-            age = None if conn.last_heartbeat is None else round(time.monotonic() - conn.last_heartbeat, 3)
+            now = time.monotonic()
+            age = None if conn.last_heartbeat is None else round(now - conn.last_heartbeat, 3)
+            heard = None if conn.last_heard is None else round(now - conn.last_heard, 3)
+            position_age = tm.position_age()
+            failsafe = self._failsafe or {}
             return {
                 "autopilot": kind,
+                "system_id": self.config.system_id,
                 "connected": conn.connected,
                 "armed": tm.armed,
                 "mode": tm.mode,
                 "state": self._state,
+                "reason": self._reason,
                 "error": self._error,
-                "position": rounded(position),
-                "goal": rounded(self._goal),
-                "setpoint_hz": round(self._measured_setpoint_hz(), 2),
-                "system_id": self.config.system_id,
-                "url": self.config.url,
                 "detail": self._detail,
-                "failsafe": None if self._failsafe is None else dict(self._failsafe),
+                "arrived": self._arrived,
                 "distance_to_goal": distance,
-                "heartbeat_age_s": age,
+                "setpoint_hz": round(self._measured_setpoint_hz(), 2),
                 "setpoints_sent": self._setpoints_sent,
+                "heartbeat_age_s": age,
+                "message_age_s": heard,
+                "position_age_s": None if position_age is None else round(position_age, 3),
                 "ekf_ready": tm.ekf_ready(),
-                "vehicle_origin": None if frame is None else frame.vehicle_origin.as_list(),
-                "home_enu": None if frame is None else rounded(frame.home_offset_enu),
+                "link_losses": self._link_losses,
+                "telemetry_requests": tm.requests,
+                "failsafe_reason": failsafe.get("reason"),
+                "failsafe_action": failsafe.get("action"),
+                "failsafe_at": failsafe.get("time"),
+                "failsafe_sent": failsafe.get("sent"),
                 "signing": conn.signing,
                 "signing_refused": conn.refusals.total(),
             }
+
+    def goal_enu(self) -> np.ndarray | None:
+        with self._lock:
+            return None if self._goal is None else self._goal.copy()
+
+    def vehicle_frame(self) -> VehicleFrame | None:
+        """The vehicle's LOCAL_NED frame in the fleet frame (its EKF origin), once known."""
+        with self._lock:
+            return self.telemetry.frame()
 
     # ------------------------------------------------------------ helpers
 
@@ -234,11 +299,15 @@ class MavlinkAutopilot(Autopilot):
 
     def _on_link_lost(self, silent: float):
         action = self.config.failsafe_action
+        if self._goal is not None and self._state in (*FLYING_STATES, "arming"):
+            self._pending = ("goto", None)  # resumed if the link is back within resume_timeout
         self._generation += 1  # abort any sequence
         self._streaming = False
+        self._link_losses += 1
         self._state = "link_lost"
-        self._error = (f"autopilot link lost: no heartbeat from system {self.config.system_id} "
+        self._error = (f"autopilot link lost: no message from system {self.config.system_id} "
                        f"for {silent:.1f} s; failsafe action {action}")
+        self._reason = self._error
         self._detail = None
         was_armed = self.telemetry.armed
         self._failsafe = {"reason": "autopilot link lost", "action": action, "time": time.time(),
@@ -251,11 +320,30 @@ class MavlinkAutopilot(Autopilot):
         return lambda: self.connection.send_command(MAV_CMD_DO_SET_MODE, params, 0)
 
     def _on_link_recovered(self, lost_for: float) -> None:
-        if self._state == "link_lost":
-            self._state = MODE_STATE.get(self.telemetry.mode, "overridden") if self.telemetry.armed else "idle"
-            self._detail = f"link recovered after {lost_for:.1f} s; send a goal again to resume"
-            self._error = None
         log.warning("system %d: autopilot link recovered after %.1f s", self.config.system_id, lost_for)
+        if self._state != "link_lost":
+            return
+        self._error = None
+        back = f"link back after {lost_for:.1f} s"
+        if self._pending is not None and lost_for <= self.config.resume_timeout:
+            self._run_pending(back)
+            return
+        if self._pending is not None:
+            back += f" (longer than resume_timeout {self.config.resume_timeout:g} s: not resumed)"
+        self._pending = None
+        mode = self.telemetry.mode
+        self._state = MODE_STATE.get(mode, "overridden") if self.telemetry.armed else "idle"
+        self._reason = f"{back}; the vehicle is in {mode}" + ("" if self.telemetry.armed else ", disarmed")
+        self._detail = "send a goal again to fly"
+
+    def _run_pending(self, why: str) -> None:
+        """Carry out what was asked while the link was down or starting (under the lock)."""
+        pending, self._pending = self._pending, None
+        log.info("system %d: %s: resuming %s", self.config.system_id, why, pending[0])
+        if pending[0] == "goto" and self._goal is not None:
+            self._queue_goto(f"{why}: resuming the goal")
+        elif pending[0] == "action":
+            self._queue_action(pending[1], ACTION_STATE[pending[1]], f"{why}: {pending[1]} as asked")
 
     # ------------------------------------------------------------ the setpoint stream
 
@@ -277,12 +365,15 @@ class MavlinkAutopilot(Autopilot):
     def _tx_loop(self) -> None:
         period = 1.0 / self.config.setpoint_hz
         now = time.monotonic()
-        next_setpoint, next_heartbeat, last_tick = now, now, now
+        next_setpoint, next_heartbeat, next_streams, last_tick = now, now, now, now
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_heartbeat:
                 self.connection.send_heartbeat()
                 next_heartbeat = now + 1.0
+            if now >= next_streams:
+                self.telemetry.keep_streams(now)  # sends only: never holds up the setpoints
+                next_streams = now + 0.2
             if now >= next_setpoint:
                 try:
                     self._setpoint_tick(min(now - last_tick, 0.25))
@@ -344,8 +435,9 @@ class MavlinkAutopilot(Autopilot):
                 self._streaming = False
                 self._expected_mode = None
                 said = self.connection.recent_statustext(now - 5.0)
-                self._state = "error"
+                self._state = "disarmed"
                 self._error = f"{self._who()} disarmed during {state}" + (f" (it says: '{said}')" if said else "")
+                self._reason = self._error
                 log.warning("system %d: %s", self.config.system_id, self._error)
                 return
             position = tm.position_enu()
@@ -362,11 +454,14 @@ class MavlinkAutopilot(Autopilot):
             carrot_at_goal = self._carrot_target is not None and np.allclose(self._carrot_target, self._goal)
             if state == "flying" and carrot_at_goal and distance <= self.config.goal_tolerance:
                 self._state = "at_goal"
+                self._arrived = True
+                self._reason = f"arrived: within {self.config.goal_tolerance:g} m of the goal"
                 self._detail = "at the goal; holding it with setpoints"
             elif state == "at_goal" and distance > 2 * self.config.goal_tolerance:
                 self._state = "flying"
-        elif state in ("landing", "returning") and not tm.armed and now - tm.armed_at > 2.0:
-            self._state = "idle"
+        elif state in ("landing", "returning", "failsafe", "holding") and not tm.armed and now - tm.armed_at > 2.0:
+            self._state = "landed"
+            self._reason = f"landed and disarmed after {state} ({tm.mode})"
             self._detail = "landed and disarmed"
 
     def _on_mode_taken(self, expected: str) -> None:
@@ -377,6 +472,8 @@ class MavlinkAutopilot(Autopilot):
         self._state = MODE_STATE.get(mode, "overridden")
         self._detail = (f"vehicle left {expected} for {mode}" + (f" (it says: '{said}')" if said else "")
                         + "; goal suspended, send a goal again to resume")
+        # Not fought over: a pilot (or the vehicle's own failsafe) has it, in a mode of its own.
+        self._reason = f"the vehicle left {expected} for {mode}, not at the agent's request"
         log.warning("system %d: %s", self.config.system_id, self._detail)
 
     # ------------------------------------------------------------ the worker: command sequences
@@ -390,30 +487,53 @@ class MavlinkAutopilot(Autopilot):
             if generation is not None and generation != self._generation:
                 continue  # superseded before it started
             try:
-                if job == "telemetry":
-                    self.telemetry.request(lambda *a, **k: self._command(None, *a, **k))
-                elif job == "goto":
+                if job == "goto":
                     self._flight.go_to(generation)
                 elif job == "action":
                     self._run_action(generation, arg)
+                elif job == "disarm":
+                    self._command(generation, MAV_CMD_COMPONENT_ARM_DISARM, "disarming (COMPONENT_ARM_DISARM 400)",
+                                  [0], retries=2)
+                    self._set_detail(generation, "disarmed on the ground after the failure")
             except Superseded:
                 pass
             except Refused as exc:
-                self._fail(generation, str(exc))
+                self._fail(generation, str(exc), job, arg)
             except Exception as exc:  # a bug must not kill the link: report it like a refusal
                 log.exception("system %d: %s failed", self.config.system_id, job)
-                self._fail(generation, f"internal error during {job}: {exc!r}")
+                self._fail(generation, f"internal error during {job}: {exc!r}", job, arg)
 
-    def _fail(self, generation: int | None, message: str) -> None:
+    # When a command sequence fails, what makes the vehicle safe: a failed goal or hold -> the
+    # failsafe action (a failed land: none left); on the ground, armed -> disarm. Never a silent hover.
+    _ESCALATE = {"hold": "land", "rtl": "land", "land": None}
+
+    def _fail(self, generation: int | None, message: str, job: str | None = None, arg=None) -> None:
         with self._lock:
             if generation is not None and generation != self._generation:
                 return
             self._state = "error"
-            self._error = message
+            self._error = self._reason = message
             self._detail = None
             self._streaming = False
             self._expected_mode = None
-        log.error("system %d: %s", self.config.system_id, message)
+            tm = self.telemetry
+            if not (self.connection.connected and tm.armed) or job == "disarm":
+                safe = None
+            elif tm.on_ground():
+                safe = "disarm"
+            elif job == "action":
+                safe = self._ESCALATE.get(arg)
+            else:
+                safe = self.config.failsafe_action
+            if safe == "disarm":
+                self._generation += 1
+                self._detail = "disarming on the ground"
+                self._requests.put(("disarm", self._generation, None))
+            elif safe is not None:
+                self._failsafe = {"reason": message, "action": safe, "time": time.time(), "sent": True}
+                self._queue_action(safe, "failsafe", f"failsafe {safe} after: {message}", keep_error=True)
+        log.error("system %d: %s%s", self.config.system_id, message,
+                  f"; making it safe: {safe}" if safe else "")
 
     # What the flight-mode plugins use to run their sequences (package-internal).
 
@@ -455,8 +575,10 @@ class MavlinkAutopilot(Autopilot):
             with self._lock:
                 frame = self.telemetry.frame()
                 position = self.telemetry.position_enu()
-                local = self.telemetry.local_ned
-            if frame is not None and position is not None and local is not None:
+                age = self.telemetry.position_age()
+            # Fresh, not what was heard before a loss or a reboot.
+            if frame is not None and position is not None and age is not None and \
+                    age <= max(1.0, 5.0 / self.config.telemetry_hz):
                 break
             if time.monotonic() > deadline:
                 raise Refused(f"{self._who()}: no LOCAL_POSITION_NED / GLOBAL_POSITION_INT (or no EKF origin) "
@@ -496,17 +618,31 @@ class MavlinkAutopilot(Autopilot):
 
     # ------------------------------------------------------------ hold, land, rtl
 
-    def _action(self, action: str) -> None:
+    def _action(self, action: str, state: str | None = None, reason: str | None = None) -> None:
         self._require_started()
         with self._lock:
-            self._generation += 1
-            if self._carrot is not None:
-                self._carrot_target = self._carrot.copy()  # freeze the stream until the mode switch lands
-                self._takeoff_z = None
-            self._state = ACTION_STATE[action]
-            self._detail = f"{action} requested"
+            if not self.connection.connected:
+                # Kept for when the link is back, and tried once now: the link may be one-way only.
+                self._pending = ("action", action)
+                self._detail = f"{action} kept: sent again when the link is back"
+                params = self._flight.action_params(action)
+            else:
+                self._queue_action(action, state or ACTION_STATE[action], reason or f"{action} requested")
+                return
+        self.connection.send_command(MAV_CMD_DO_SET_MODE, params, 0)
+
+    def _queue_action(self, action: str, state: str, reason: str, keep_error: bool = False) -> None:
+        self._generation += 1
+        if self._carrot is not None:
+            self._carrot_target = self._carrot.copy()  # freeze the stream until the mode switch lands
+            self._takeoff_z = None
+        self._state = state
+        self._reason = reason
+        self._detail = f"{action} requested"
+        if not keep_error:
             self._error = None
-            self._requests.put(("action", self._generation, action))
+        self._pending = None
+        self._requests.put(("action", self._generation, action))
 
     def _run_action(self, generation: int, action: str) -> None:
         flight = self._flight

@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 
-from agent.autopilot.base import Refused
 from agent.autopilot.config import AutopilotConfig
 from agent.autopilot.protocol import (
     MAV_CMD_REQUEST_MESSAGE,
@@ -53,6 +52,13 @@ class Telemetry:
         self.reported_origin: GeodeticPoint | None = None
         self.derived_origin: GeodeticPoint | None = None
         self._frame_cache: tuple = (None, None)
+        self.lock = connection.lock
+        self.requests = 0  # SET_MESSAGE_INTERVAL / REQUEST_MESSAGE sent
+        self._epoch = -1
+        self._asked_epoch_t = 0.0
+        self._next_ask: dict[int, float] = {}
+        self._backoff: dict[int, float] = {}
+        self._origin_asks = 0
         connection.on_heartbeat(self._on_heartbeat)
         for msg_type, handler in (("LOCAL_POSITION_NED", self._on_local_position),
                                   ("GLOBAL_POSITION_INT", self._on_global_position),
@@ -158,22 +164,56 @@ class Telemetry:
 
     # ------------------------------------------------------------ asking for it
 
-    def request(self, command) -> None:
-        """Ask for the streams the link reads; ``command(id, name, params, retries)`` is the connection's."""
+    def wanted_streams(self) -> dict[int, float]:
+        """The messages the link reads, and their rates (Hz): nothing else is asked for."""
         cfg = self.config
-        wanted = [(MSG_LOCAL_POSITION_NED, cfg.telemetry_hz), (MSG_GLOBAL_POSITION_INT, cfg.telemetry_hz),
-                  (MSG_EXTENDED_SYS_STATE, 2.0)]
+        wanted = {MSG_LOCAL_POSITION_NED: cfg.telemetry_hz, MSG_GLOBAL_POSITION_INT: cfg.telemetry_hz,
+                  MSG_EXTENDED_SYS_STATE: 2.0}
         if self.connection.kind == "ardupilot":
-            wanted.append((MSG_EKF_STATUS_REPORT, 2.0))
-        for msg_id, hz in wanted:
-            try:
-                command(MAV_CMD_SET_MESSAGE_INTERVAL, f"SET_MESSAGE_INTERVAL for message {msg_id}",
-                        [msg_id, 1e6 / hz], retries=2)
-            except Refused as exc:
-                log.warning("system %d: %s", cfg.system_id, exc)  # not fatal: it may stream it anyway
-        if self.configured_frame is None:
-            try:
-                command(MAV_CMD_REQUEST_MESSAGE, "REQUEST_MESSAGE GPS_GLOBAL_ORIGIN", [MSG_GPS_GLOBAL_ORIGIN],
-                        retries=2)
-            except Refused as exc:
-                log.info("system %d: %s; the origin will be inferred from positions", cfg.system_id, exc)
+            wanted[MSG_EKF_STATUS_REPORT] = 2.0  # readiness to arm and take off; PX4 has no such message
+        return wanted
+
+    def keep_streams(self, now: float) -> None:
+        """Ask (again) for every wanted stream that is not arriving: on every (re)connect, after a reboot
+        (ArduPilot streams nothing on a new link), and whenever one goes stale. Sends only, never waits:
+        an answer is the stream itself. Called often by the link's sending thread; each stream is asked
+        again after 0.5 s, backing off to 5 s while it stays away."""
+        conn = self.connection
+        with self.lock:
+            if not conn.connected or conn.kind is None:
+                return
+            if conn.reopened != self._epoch:  # a new link, or the vehicle back: ask at once
+                self._epoch = conn.reopened
+                self._asked_epoch_t = now  # what came on the old link says nothing about this one
+                self._next_ask.clear()
+                self._backoff.clear()
+                self._origin_asks = 0
+            due = []
+            for msg_id, hz in self.wanted_streams().items():
+                heard = conn.heard.get(msg_id)
+                if heard is not None and now - heard <= max(1.0, 5.0 / hz) and heard >= self._asked_epoch_t:
+                    self._backoff.pop(msg_id, None)
+                    continue
+                if now < self._next_ask.get(msg_id, 0.0):
+                    continue
+                backoff = self._backoff.get(msg_id, 0.5)
+                self._next_ask[msg_id] = now + backoff
+                self._backoff[msg_id] = min(2 * backoff, 5.0)
+                due.append((msg_id, hz))
+            origin = (self.configured_frame is None and self.reported_origin is None and self._origin_asks < 5
+                      and now >= self._next_ask.get(MSG_GPS_GLOBAL_ORIGIN, 0.0))
+            if origin:
+                self._origin_asks += 1
+                self._next_ask[MSG_GPS_GLOBAL_ORIGIN] = now + 1.0
+            self.requests += len(due) + origin
+        for msg_id, hz in due:
+            conn.send_command(MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / hz], 0)
+        if origin:
+            conn.send_command(MAV_CMD_REQUEST_MESSAGE, [MSG_GPS_GLOBAL_ORIGIN], 0)
+        if due:
+            log.info("system %d: asked for telemetry %s", self.config.system_id, [m for m, _ in due])
+
+    def position_age(self) -> float | None:
+        """Seconds since the last LOCAL_POSITION_NED; None if none came yet."""
+        heard = self.connection.heard.get(MSG_LOCAL_POSITION_NED)
+        return None if heard is None else time.monotonic() - heard

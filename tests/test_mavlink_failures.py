@@ -1,0 +1,189 @@
+"""The autopilot link through reboots, lost links and every way a sequence can fail, against the vehicle
+simulator (real MAVLink 2 bytes on loopback). Each failure must end in a safe, commanded state that
+status() names with its reason. Waits poll with deadlines (tests/mavlink_rig.py)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from mavlink_rig import FAST_SIM, Rig, wait_until
+
+from agent.autopilot import AutopilotError, MavlinkAutopilot
+from agent.vehicle_sim import SimVehicle
+
+MSG_LOCAL_POSITION_NED = 32
+
+
+@pytest.fixture
+def rig():
+    with Rig() as r:
+        yield r.make
+
+
+def state_is(ap, *states):
+    return lambda: ap.status()["state"] in states
+
+
+def fly_to(ap, goal):
+    ap.go_to(np.array(goal, dtype=float))
+    wait_until(state_is(ap, "at_goal"), f"at_goal {goal}", status=ap.status)
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_reboot_in_flight_position_fresh_within_2_s_and_the_goal_resumed(rig, autopilot):
+    sim, ap = rig(autopilot)
+    fly_to(ap, [3.0, 2.0, 3.0])
+    sim.reboot(2.5)  # past link_timeout (1.5 s): the loss is declared
+    wait_until(state_is(ap, "link_lost"), "link_lost", status=ap.status)
+    wait_until(lambda: sim.first_event("booted") is not None, "the vehicle to boot again")
+    booted = sim.first_event("booted").t
+    # Position fresh again: a LOCAL_POSITION_NED of the new boot (ArduPilot sends none until asked again).
+    wait_until(lambda: (ap.connection.heard.get(MSG_LOCAL_POSITION_NED) or 0) > booted, "fresh position",
+               status=ap.status)
+    latency = ap.connection.heard[MSG_LOCAL_POSITION_NED] - booted
+    print(f"\n{autopilot}: position fresh {latency:.2f} s after the vehicle came back")
+    assert latency <= 2.0
+    wait_until(lambda: [e for e in sim.events("command") if e.detail["command"] == 511 and e.t > booted],
+               "telemetry asked for again on the new link (PX4 streams anyway, ArduPilot only when asked)")
+    # The rebooted vehicle is disarmed on the ground: the goal that stood is flown again, from arming.
+    wait_until(state_is(ap, "at_goal"), "the goal resumed after the reboot", status=ap.status)
+    assert "resuming the goal" in (ap.status()["reason"] or "") or ap.status()["arrived"]
+    assert [e for e in sim.events("armed") if e.t > booted]
+    np.testing.assert_allclose(sim.position_ned, [2.0, 3.0, -3.0], atol=0.35)
+
+
+def test_a_radio_loss_resumes_the_goal_given_meanwhile(rig):
+    sim, ap = rig("px4", sim={"offboard_loss_timeout": 0.5})
+    fly_to(ap, [0.0, 3.0, 3.0])
+    sim.drop_link(3.0)
+    wait_until(state_is(ap, "link_lost"), "link_lost", status=ap.status)
+    assert ap.status()["failsafe_reason"] == "autopilot link lost"
+    ap.go_to(np.array([4.0, 3.0, 3.0]))  # the mission goes on: a new goal while the link is down
+    assert ap.status()["state"] == "link_lost" and "goal kept" in ap.status()["detail"]
+    wait_until(lambda: sim.mode == "AUTO.LOITER", "PX4's own offboard-loss hold meanwhile")
+    wait_until(state_is(ap, "at_goal"), "the kept goal flown when the link is back", status=ap.status)
+    np.testing.assert_allclose(sim.position_ned, [3.0, 4.0, -3.0], atol=0.35)
+    assert sim.mode == "OFFBOARD" and ap.status()["link_losses"] == 1
+
+
+def test_telemetry_keeps_the_link_alive_without_heartbeats(rig):
+    sim, ap = rig("px4")
+    fly_to(ap, [2.0, 0.0, 2.5])
+    sim.mute_heartbeats(4.0)  # > link_timeout 1.5 s, while positions stream on
+    time.sleep(3.0)
+    status = ap.status()
+    assert status["heartbeat_age_s"] > 1.5, "the heartbeats really stopped"
+    assert status["link_losses"] == 0 and status["connected"] and status["state"] == "at_goal"
+    assert status["message_age_s"] < 1.0
+
+
+def test_no_ack_for_takeoff_disarms_on_the_ground(rig):
+    sim, ap = rig("ardupilot", link={"command_retries": 2, "command_timeout": 0.6})
+    sim.ignore_command(22)  # NAV_TAKEOFF: no COMMAND_ACK ever
+    ap.go_to(np.array([2.0, 0.0, 3.0]))
+    wait_until(lambda: sim.first_event("disarmed", why="commanded") is not None, "the agent to disarm it",
+               status=ap.status)
+    status = ap.status()
+    assert status["state"] == "error" and "refused takeoff" in status["error"]
+    assert "no COMMAND_ACK" in status["error"] and "after 2 attempt(s)" in status["error"]
+    assert not sim.armed and sim.landed and len(sim.events("command_ignored")) == 2
+
+
+def test_an_unsupported_command_is_not_retried(rig):
+    sim, ap = rig("px4")
+    sim.refuse_command(176, result=3)  # MAV_RESULT_UNSUPPORTED
+    ap.go_to(np.array([2.0, 0.0, 3.0]))
+    wait_until(state_is(ap, "error"), "the refusal", status=ap.status)
+    assert "UNSUPPORTED" in ap.status()["error"] and "after 1 attempt(s)" in ap.status()["error"]
+    assert len([e for e in sim.events("command") if e.detail["command"] == 176]) == 1
+    assert not sim.armed
+
+
+def test_disarm_in_flight_is_reported_with_its_reason(rig):
+    sim, ap = rig("px4")
+    fly_to(ap, [2.0, 2.0, 3.0])
+    sim.force_disarm("kill switch")
+    wait_until(state_is(ap, "disarmed"), "state disarmed", status=ap.status)
+    status = ap.status()
+    assert "disarmed during at_goal" in status["reason"] and "kill switch" in status["reason"]
+    wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "no more setpoints to a disarmed vehicle")
+
+
+def test_a_pilot_taking_the_mode_is_not_fought(rig):
+    sim, ap = rig("ardupilot")
+    fly_to(ap, [3.0, 0.0, 3.0])
+    sim.pilot_mode("LOITER")
+    wait_until(state_is(ap, "holding"), "the agent to see LOITER", status=ap.status)
+    assert "left GUIDED for LOITER, not at the agent's request" in ap.status()["reason"]
+    wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "the setpoint stream to stop")
+    time.sleep(1.0)
+    assert sim.mode == "LOITER" and not [e for e in sim.events("mode") if e.detail["why"] != "pilot"
+                                         and e.t > sim.first_event("mode", why="pilot").t]
+
+
+def test_takeoff_timeout_lands_instead_of_hovering_in_guided(rig):
+    sim, ap = rig("ardupilot", sim={"climb_speed": 0.2},
+                  link={"takeoff_timeout": 2.0, "failsafe_action": "land", "takeoff_alt": 3.0})
+    ap.go_to(np.array([2.0, 0.0, 3.0]))
+    wait_until(lambda: sim.mode == "LAND", "LAND commanded after the takeoff timeout", status=ap.status)
+    status = ap.status()
+    assert status["state"] == "failsafe" and status["failsafe_action"] == "land"
+    assert "did not reach the takeoff altitude" in status["error"] == status["failsafe_reason"]
+    wait_until(state_is(ap, "landed"), "landed", status=ap.status)
+    assert not sim.armed
+
+
+def test_an_ekf_never_ready_is_an_error_with_nothing_armed(rig):
+    sim, ap = rig("ardupilot", sim={"ekf_ready_after": 1e6}, link={"ready_timeout": 1.5})
+    ap.go_to(np.array([2.0, 0.0, 3.0]))
+    wait_until(state_is(ap, "error"), "the EKF timeout", status=ap.status)
+    assert "EKF not ready after 1.5 s" in ap.status()["error"]
+    assert not sim.armed and not sim.events("armed")
+
+
+def test_a_refused_hold_holds_on_a_fixed_setpoint(rig):
+    sim, ap = rig("px4")
+    fly_to(ap, [3.0, 3.0, 3.0])
+    sim.refuse_command(176, result=4)
+    ap.hold()
+    wait_until(lambda: "refused hold" in (ap.status()["error"] or ""), "the refused hold", status=ap.status)
+    status = ap.status()
+    assert status["state"] == "holding" and "holding on a fixed setpoint in OFFBOARD" in status["error"]
+    here = sim.position_ned.copy()
+    wait_until(lambda: sim.setpoint_rate() >= 10.0, "the setpoints to go on")
+    time.sleep(1.0)
+    np.testing.assert_allclose(sim.position_ned, here, atol=0.3)
+    assert sim.mode == "OFFBOARD" and sim.armed
+
+
+def test_start_fails_then_a_goal_given_during_the_next_start_is_flown(rig):
+    probe = SimVehicle(autopilot="px4", url="udpin:127.0.0.1:0", **FAST_SIM).start()
+    port, url = probe.port, probe.agent_url
+    probe.stop()  # nobody there yet
+    ap = MavlinkAutopilot({"url": url, "system_id": 1, "origin": [47.397742, 8.545594, 488.0],
+                           "home_offset": [0.0, 0.0, 0.0], "heartbeat_timeout": 1.5, "offboard_prestream": 0.3,
+                           "speed_max": 12.0, "takeoff_alt": 2.0, "goal_tolerance": 0.3})
+    sim = None
+    try:
+        with pytest.raises(AutopilotError, match="no heartbeat"):
+            ap.start()
+        assert ap.status()["state"] == "error" and "no heartbeat" in ap.status()["reason"]
+        with pytest.raises(AutopilotError, match="call start"):
+            ap.go_to(np.array([1.0, 1.0, 2.0]))  # not started, not starting: refused
+        ap.config.heartbeat_timeout = 20.0
+        starting = threading.Thread(target=ap.start, daemon=True)
+        starting.start()
+        wait_until(lambda: ap.status()["state"] == "connecting", "the second start")
+        ap.go_to(np.array([2.0, 1.0, 2.5]))  # while starting: kept
+        assert "goal kept" in ap.status()["detail"]
+        sim = SimVehicle(autopilot="px4", url=f"udpin:127.0.0.1:{port}", **FAST_SIM).start()
+        starting.join(timeout=25.0)
+        wait_until(state_is(ap, "at_goal"), "the goal kept during start() flown", status=ap.status)
+        np.testing.assert_allclose(sim.position_ned, [1.0, 2.0, -2.5], atol=0.35)
+    finally:
+        ap.close()
+        if sim is not None:
+            sim.stop()
