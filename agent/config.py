@@ -58,6 +58,18 @@ class Neighbours:
     range: float = math.inf
     links: dict[str, frozenset[str]] = dataclasses.field(default_factory=dict)
 
+    def matrix(self, ids: list[str], positions: list) -> np.ndarray:
+        """The rule over a whole mission at once: bool [P, P] (diagonal left to the caller)."""
+        n = len(ids)
+        if self.mode == "all":
+            return np.ones((n, n), dtype=bool)
+        if self.mode == "list":
+            return np.array([[b in self.links.get(a, ()) for b in ids] for a in ids], dtype=bool).reshape(n, n)
+        known = np.array([p is not None for p in positions])
+        pos = np.array([p if p is not None else (np.nan,) * 3 for p in positions], dtype=np.float64).reshape(n, -1)
+        d = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1)
+        return (d <= self.range) & known[:, None] & known[None, :]
+
     def __call__(self, a: str, b: str, pa, pb) -> bool:
         if self.mode == "all":
             return True

@@ -58,6 +58,12 @@ def addressed(neighbours: int, participants: int) -> bool:
     return neighbours < ADDRESS_SHARE * (participants - 1)
 
 
+# s between a flying robot's claims in flight. Every agent hears every flying robot's claim, so
+# at 50 drones the state rate (4 Hz) would make this the fleet's largest traffic (~10k messages/s);
+# robots that meet in flight close a few metres per second, so 1 Hz settles them in time.
+FLIGHT_PERIOD = 1.0
+
+
 class Superseded(Exception):
     """A newer goal set arrived: the running mission stops where it is."""
 
@@ -126,6 +132,7 @@ class Agent:
         self._last_goals: wire.GoalSet | None = None  # goal set of the last mission we decided
         self._hear_last: frozenset[str] = frozenset()  # its neighbours
         self._next_state = 0.0
+        self._next_flight = 0.0
         self._until = None  # what the agent thread waits for (evaluated under the lock)
         # The goal being flown: (mission id, goal set, its RobotResolver with what it lost), so that
         # conflicts left after the resolution rounds are settled when the robots meet on the way.
@@ -420,7 +427,9 @@ class Agent:
         state = wire.State(self.cfg.fleet, self.id, time.time(), None if pos is None else tuple(map(float, pos)),
                            self.status, mission, self.goal, self.goal_id, info, cost)
         self._publish(wire.state_key(self.cfg.fleet, self.id), state, realtime=False)
-        if cost is not None:  # the claim in flight, for the other agents
+        now = time.monotonic()
+        if cost is not None and now >= self._next_flight:  # the claim in flight, for the other agents
+            self._next_flight = now + FLIGHT_PERIOD
             self._publish(wire.flight_key(self.cfg.fleet, self.id), dataclasses.replace(state, info={}),
                           realtime=False)
 
@@ -480,7 +489,7 @@ class Agent:
         if pos.shape != (3,) or not np.isfinite(pos).all():
             return
         now = time.monotonic()
-        fresh = max(1.0, 4 * self.cfg.state_period)  # an older state may be of a robot gone out of range
+        fresh = 2.5 * FLIGHT_PERIOD  # an older claim may be of a robot gone out of range
         with self._wake:
             peers = list(self._peers.items())
         claims, names = {}, {}

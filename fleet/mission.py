@@ -28,7 +28,7 @@ import collections
 import dataclasses
 import zlib
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -61,16 +61,25 @@ def sq_distances(position, goal_positions: np.ndarray) -> np.ndarray:
     return (d ** 2).sum(-1)
 
 
-def neighbour_graph(participants: Iterable[str], positions: Mapping[str, object], link: Link) -> dict[str, set[str]]:
-    """Who hears whom among the participants, by the fleet's link rule on the joined positions."""
+def link_matrix(participants: Sequence[str], positions: Mapping[str, object], link: Link) -> np.ndarray:
+    """Who hears whom among the participants, bool [P, P] with a true diagonal, by the fleet's link
+    rule on the joined positions (vectorized when the rule offers `matrix`, as the fleet's does)."""
     ids = list(participants)
-    graph: dict[str, set[str]] = {r: set() for r in ids}
-    for i, a in enumerate(ids):
-        for b in ids[i + 1:]:
-            if link(a, b, positions[a], positions[b]):
-                graph[a].add(b)
-                graph[b].add(a)
-    return graph
+    if hasattr(link, "matrix"):
+        adjacency = np.asarray(link.matrix(ids, [positions[r] for r in ids]), dtype=bool)
+    else:
+        adjacency = np.zeros((len(ids), len(ids)), dtype=bool)
+        for i, a in enumerate(ids):
+            for j in range(i + 1, len(ids)):
+                adjacency[i, j] = adjacency[j, i] = link(a, ids[j], positions[a], positions[ids[j]])
+    return adjacency | np.eye(len(ids), dtype=bool)
+
+
+def neighbour_graph(participants: Iterable[str], positions: Mapping[str, object], link: Link) -> dict[str, set[str]]:
+    """The same as `link_matrix`, as {robot: its neighbours}."""
+    ids = list(participants)
+    adjacency = link_matrix(ids, positions, link)
+    return {a: {ids[k] for k in np.flatnonzero(adjacency[i]) if k != i} for i, a in enumerate(ids)}
 
 
 def diameter(graph: Mapping[str, set[str]]) -> int:
@@ -276,8 +285,10 @@ class MissionProtocol:
                                        + ", ".join(missing)))
         self.participants = sorted((r for r, j in self.joins.items() if not j.sit_out), key=self.order.__getitem__)
         positions = {r: self.joins[r].position for r in self.participants}
-        self.graph = neighbour_graph(self.participants, positions, self.plan.link)
-        self.neighbours = sorted(self.graph[self.me], key=self.order.__getitem__)
+        self.adjacency = link_matrix(self.participants, positions, self.plan.link)
+        me = self.participants.index(self.me)
+        self.neighbours = [self.participants[k] for k in np.flatnonzero(self.adjacency[me]) if k != me]
+        self.hops = int(component_hops(self.adjacency)[me])
         self.hear = frozenset(self.neighbours)
         self.index = {r: i for i, r in enumerate(self.participants)}
         self.barrier_ms = 1000 * (now - self.phase_started)
@@ -367,14 +378,9 @@ class MissionProtocol:
         if provisional:
             return RobotContext(0, len(self.expected), m, (), 0, rounds, None, self.plan.msg_bytes)
         n = len(self.participants)
-        adjacency = np.eye(n, dtype=bool)
-        for r, nbrs in self.graph.items():
-            for k in nbrs:
-                adjacency[self.index[r], self.index[k]] = True
-        me = self.index[self.me]
         start = shared_start(self.cls, 1, n, m, mission_seed(self.goals.mission))
-        return RobotContext(me, n, m, tuple(self.index[k] for k in self.neighbours), int(component_hops(adjacency)[me]),
-                            rounds, None if start is None else start[0], self.plan.msg_bytes, adjacency)
+        return RobotContext(self.index[self.me], n, m, tuple(self.index[k] for k in self.neighbours), self.hops,
+                            rounds, None if start is None else start[0], self.plan.msg_bytes, self.adjacency)
 
     def _make_robot(self, ctx: RobotContext) -> RobotMethod:
         return self.cls(ctx, self.costs, **self.options)

@@ -25,7 +25,6 @@ the wire layer can validate any method's messages by the same code (`check_messa
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -199,27 +198,22 @@ def check_message(cls: type[RobotMethod], msg: Any, robots: int, goals: int) -> 
 # ---------------------------------------------------------------------------- the synchronous reference
 
 def component_hops(adjacency: np.ndarray) -> np.ndarray:
-    """Per robot, the diameter of its connected component (hops), int [N]. adjacency [N, N] bool."""
+    """Per robot, the diameter of its connected component (hops), int [N]. adjacency [N, N] bool.
+
+    Reachability by matrix products (R_k = robots within k hops), not a BFS per robot: a mission's
+    graph at 50 robots costs a few products, not thousands of Python steps."""
     n = adjacency.shape[0]
+    a = (np.asarray(adjacency, dtype=bool) | np.eye(n, dtype=bool)).astype(np.float32)
+    reach = np.eye(n, dtype=bool)
     ecc = np.zeros(n, dtype=np.int64)
-    comp = np.full(n, -1, dtype=np.int64)
-    for s in range(n):
-        dist = np.full(n, -1, dtype=np.int64)
-        dist[s] = 0
-        todo = deque([s])
-        while todo:
-            a = todo.popleft()
-            for b in np.flatnonzero(adjacency[a]):
-                if dist[b] < 0:
-                    dist[b] = dist[a] + 1
-                    todo.append(b)
-        ecc[s] = dist.max()
-        if comp[s] < 0:
-            comp[dist >= 0] = s
-    hops = np.zeros(n, dtype=np.int64)
-    for c in np.unique(comp):
-        hops[comp == c] = ecc[comp == c].max()
-    return hops
+    for k in range(1, n + 1):
+        grown = (reach.astype(np.float32) @ a) > 0
+        changed = (grown != reach).any(axis=1)
+        if not changed.any():
+            break
+        ecc[changed] = k
+        reach = grown
+    return (np.where(reach, ecc[None, :], 0)).max(axis=1)
 
 
 def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray | None = None,
