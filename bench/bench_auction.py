@@ -85,6 +85,7 @@ def cell(gen, n: int, d: float, count: int, seed: int) -> dict:
         "bound_pct_max": float(np.nanmax(100 * cold.choice.bound[conv] / inst.costs[conv].min(axis=2).sum(axis=1)))
         if conv.any() else float("nan"),
         "ex_cold_median": med_cold, "ex_cold_p90": float(np.percentile(cold.exchanges[c], 90)) if c.any() else None,
+        "ex_cold_max": int(cold.exchanges[c].max()) if c.any() else None,
         "ex_warm_median": med_warm, "ratio": med_warm / med_cold,
         "warm_conflict_free_connected": float(warm.conflict_free[c].mean()) if c.any() else float("nan"),
         "E_warm_conv_mean": float(gap_percent(inst.costs, warm.assignment, opt)[warm.choice.converged].mean())
@@ -109,7 +110,7 @@ def main() -> None:
     for gname, gen in gens:
         print(f"\n## {gname} instances ({gen.__module__}.{gen.__name__}), {count} per cell, L = {L}")
         print("| N | D % | connected % | auction conflict-free % (conn.) [100] | E % at conv. mean / max [<= 1] "
-              "| certified bound % of Σ min c, max | exchanges cold med / p90 | dgnn-auction med | ratio "
+              "| certified bound % of Σ min c, max | exchanges cold med / p90 / max | dgnn-auction med | ratio "
               "[<= 0.5 at N >= 20] | cap 2 diam + L med | E % dgnn-auction / DHBA at cap [<=] |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for n in ROBOTS:
@@ -119,7 +120,8 @@ def main() -> None:
                 rows.append(r)
                 print(f"| {n} | {int(100 * d)} | {100 * r['connected']:.0f} | {100 * r['conflict_free_connected']:.1f} "
                       f"| {r['E_conv_mean']:.4f} / {r['E_conv_max']:.3f} | {r['bound_pct_max']:.2f} "
-                      f"| {r['ex_cold_median']:.0f} / {r['ex_cold_p90']:.0f} | {r['ex_warm_median']:.0f} "
+                      f"| {r['ex_cold_median']:.0f} / {r['ex_cold_p90']:.0f} / {r['ex_cold_max']} "
+                      f"| {r['ex_warm_median']:.0f} "
                       f"| {r['ratio']:.2f} | {r['cap_median']:.0f} "
                       f"| {r['E_warm_capped']:.1f} / {r['E_dhba_capped']:.1f} |", flush=True)
     sizes = {m: message_bytes(m) for m in (10, 50, 100, 150)}
