@@ -29,6 +29,8 @@ def assign(
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
     exchanges_max: int | None = typer.Option(None, "--exchanges-max",
                                              help="cap on message exchanges in all (method + resolution)"),
+    msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
+                                  "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
     as_json: bool = typer.Option(False, "--json", help="print a JSON summary"),
 ) -> None:
     """Assign goals to robots for every instance of a file, with one method."""
@@ -40,16 +42,22 @@ def assign(
         raise FleetError(f"--rounds must be >= 0, got {rounds}")
     if exchanges_max is not None and exchanges_max < 0:
         raise FleetError(f"--exchanges-max must be >= 0, got {exchanges_max}")
+    budget = cli_msg_bytes(msg_bytes)
     inst = load(inp)
     options = {}
     if method == "dgnn" and checkpoint is not None:
         options["checkpoint"] = checkpoint
     try:
-        m = get_method(method, **options)
+        m = get_method(method, msg_bytes=budget, **options)
     except UnknownMethod as exc:
         raise FleetError(str(exc)) from None
     t0 = time.perf_counter()
-    result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve, exchanges_max=exchanges_max)
+    try:
+        result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve, exchanges_max=exchanges_max)
+    except ValueError as exc:
+        if "msg_bytes" not in str(exc):
+            raise
+        raise FleetError(f"--msg-bytes {msg_bytes}: {exc}") from None
     seconds = time.perf_counter() - t0
     arrays = {"assignment": result.assignment.astype(np.int64),
               "conflicts": result.conflicts.astype(np.int64),
@@ -67,7 +75,7 @@ def assign(
     gap = gap_percent(inst.costs, result.assignment, hungarian(inst.costs))
     summary = {
         "method": method, "rounds": rounds, "instances": inst.batch, "robots": inst.robots,
-        "goals": inst.goals, "seconds": round(seconds, 4),
+        "goals": inst.goals, "msg_bytes": budget, "seconds": round(seconds, 4),
         "conflict_free": float(result.conflict_free.mean()),
         "gap_percent_mean": float(gap.mean()), "exchanges_mean": float(result.exchanges.mean()),
         "exchanges_max": int(result.exchanges.max()), "out": str(out),
@@ -78,6 +86,16 @@ def assign(
         typer.echo(f"{method}: {inst.batch} instances of {inst.robots} robots, {seconds:.2f} s; "
                    f"conflict-free {100 * summary['conflict_free']:.1f} %, mean E {summary['gap_percent_mean']:.1f} %"
                    f" -> {out}")
+
+
+def cli_msg_bytes(text: str) -> int | None:
+    """--msg-bytes as the commands take it (a clear error, never a traceback)."""
+    from fleet.methods._common import parse_msg_bytes
+
+    try:
+        return parse_msg_bytes(text)
+    except ValueError as exc:
+        raise FleetError(str(exc)) from None
 
 
 def generate(

@@ -140,13 +140,20 @@ def budgeted():
     return [name for name in NAMES if name in REGISTRY and type(batched_method(name)).budgeted]
 
 
-# Tight enough to bind at N = 10 and 20 for every budgeted method (DHBA and CBAA at 5 too).
-BUDGETS = (330, 700)
+# A budget that binds at N = 10 and 20 for every budgeted method (its own smallest where larger),
+# and a looser one.
+TIGHT = {"dhba": 340}
+BUDGETS = ("tight", 700)
+
+
+def budget(name, which):
+    return TIGHT.get(name, 300) if which == "tight" else which
 
 
 @pytest.mark.parametrize("name", budgeted())
-@pytest.mark.parametrize("msg_bytes", BUDGETS)
-def test_under_a_byte_budget_robots_apart_equal_the_batched_method(name, msg_bytes):
+@pytest.mark.parametrize("which", BUDGETS)
+def test_under_a_byte_budget_robots_apart_equal_the_batched_method(name, which):
+    msg_bytes = budget(name, which)
     cls = robot_method(name)
     for _, inst in cases():
         for rounds in (1, 3):
@@ -159,8 +166,8 @@ def test_every_message_fits_the_budget_and_the_budget_binds(name):
     inst = cases()[6][1]  # N = 20
     rounds = 3
     _, _, free = messages(name, inst, rounds)
-    assert max(message_bytes(msg) for msg in free) > BUDGETS[0]
-    for msg_bytes in BUDGETS:
+    assert max(message_bytes(msg) for msg in free) > budget(name, "tight")
+    for msg_bytes in (budget(name, which) for which in BUDGETS):
         cls, robot, sent = messages(name, inst, rounds, msg_bytes=msg_bytes)
         assert max(message_bytes(msg) for msg in sent) <= msg_bytes
         for msg in sent:
@@ -170,7 +177,7 @@ def test_every_message_fits_the_budget_and_the_budget_binds(name):
     differ = False
     for rounds in (3, 30):
         unlimited = batched_method(name).assign(inst, rounds, seed=5)
-        tight = batched_method(name, BUDGETS[0]).assign(inst, rounds, seed=5)
+        tight = batched_method(name, budget(name, "tight")).assign(inst, rounds, seed=5)
         differ |= bool((unlimited.choice.assignment != tight.choice.assignment).any()
                        or (unlimited.method_exchanges != tight.method_exchanges).any())
     assert differ
@@ -209,18 +216,22 @@ def test_cbaa_tables_equal_the_bid_log_without_a_budget():
             np.testing.assert_array_equal(own, ch.robot_exchanges)
 
 
-def test_dhba_budget_sends_the_cheapest_entries_own_row_first():
-    from fleet.methods.dhba import send_lengths
+def test_dhba_budget_sends_news_nearest_rows_first():
+    from fleet.methods.dhba import _BASE, piece_bytes, send_plan
 
     m = 50
     count = np.array([m, m, 7, 0, m])
     first = np.array([0, 1, 2, 99, 1])
-    sent = send_lengths(count, first, m, 900)
-    assert sent[3] == 0 and (sent <= count).all() and sent[0] >= sent[1] >= 1
-    assert sent[2] == min(7, sent[1])  # a row known in part sends no more than it knows
-    # A budget that fits everything sends everything; none sends everything.
-    np.testing.assert_array_equal(send_lengths(count, first, m, 10 ** 6), count)
-    np.testing.assert_array_equal(send_lengths(count, first, m, None), count)
+    nothing = np.zeros(5, dtype=np.int64)
+    plan = send_plan(count, nothing, first, m, 900)
+    assert plan[3] == 0 and (plan <= count).all() and plan[0] >= plan[1] >= 1
+    assert plan[2] == min(7, plan[1])  # a row known in part sends no more than it knows
+    assert piece_bytes(nothing, plan, m).sum() <= 900 - _BASE
+    # What was sent is not sent again: the next exchange goes on from there.
+    again = send_plan(count, plan, first, m, 900)
+    assert (again >= plan).all() and (again > plan).any()
+    np.testing.assert_array_equal(send_plan(count, count, first, m, 900), count)  # no news: nothing
+    np.testing.assert_array_equal(send_plan(count, nothing, first, m, 10 ** 6), count)  # all fits
 
 
 # ---------------------------------------------------------------- messages
@@ -388,3 +399,42 @@ def test_resolution_with_a_budget_per_robot_equals_the_robots_apart():
         unequal = resolve_budgets(choice, inst.costs, inst.adjacency, rng.integers(0, 3, size=(b, n)))
         differs += int((unequal.assignment != uniform.assignment).any())
     assert differs > 0
+
+
+# ---------------------------------------------------------------- fleet assign --msg-bytes
+
+
+def test_fleet_assign_takes_a_byte_budget(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from fleet.cli import app
+    from fleet.errors import FleetError
+
+    inst = cases()[6][1]
+    path = tmp_path / "x.npz"
+    inst.save(path)
+    runner = CliRunner()
+
+    def assign(budget):
+        out = tmp_path / f"y-{budget}.npz"
+        run = runner.invoke(app, ["assign", "-m", "dhba", "-L", "3", "--in", str(path), "--out", str(out),
+                                  "--msg-bytes", budget, "--json"])
+        return run, out
+
+    results = {}
+    for text in ("none", "0", "340"):
+        run, out = assign(text)
+        assert run.exit_code == 0, run.output
+        summary = json.loads(run.output.strip().splitlines()[-1])
+        assert summary["msg_bytes"] == (None if text in ("none", "0") else int(text))
+        results[text] = np.load(out)["assignment"]
+    np.testing.assert_array_equal(results["none"], results["0"])
+    np.testing.assert_array_equal(results["340"], batched_method("dhba", 340).assign(inst, 3).assignment)
+    assert (results["340"] != results["none"]).any()
+    for bad in ("abc", "-5", "100"):
+        run, _ = assign(bad)
+        # A FleetError: the command line prints it as one line (fleet.cli.main), never a traceback.
+        assert run.exit_code != 0 and isinstance(run.exception, FleetError), run.output
+        assert "msg-bytes" in str(run.exception) or "msg_bytes" in str(run.exception)

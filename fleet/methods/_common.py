@@ -249,3 +249,16 @@ def known_exchanges(changes: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
         heard = ((dist <= t_run - 1 - t) & changes[:, t, None, :]).any(axis=2)
         out = np.where(heard, t + 1, out)
     return out
+
+
+def parse_msg_bytes(text: str | int | None) -> int | None:
+    """A command line's --msg-bytes: a number of bytes, or 0 / 'none' / 'unlimited' for no cap."""
+    if text is None or isinstance(text, int):
+        return check_budget(text)
+    if text.strip().lower() in ("0", "none", "unlimited", ""):
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"--msg-bytes takes a number of bytes or 'none', got {text!r}") from None
+    return check_budget(value)

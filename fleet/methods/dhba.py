@@ -12,19 +12,29 @@ the full-row message here is honest about what a robot can know after l rounds, 
 comparison needs.
 
 Under a per-message byte budget (`msg_bytes`) a robot cannot send every row it knows. What it
-sends instead, the strongest cheap design we found: of each row, its *cheapest entries*. Every
-row a robot knows is a prefix of that row sorted by cost (ties: lower goal), because every robot
-forwards the cheapest entries it has; knowing row r means knowing its first p_r goals and costs.
-Each exchange a robot water-fills the budget: every known row gets the same number k of its
-cheapest entries (a row it knows less of sends all it has), k as large as fits, the bytes left
-over give one more entry to the rows first heard (its own row first, then one hop away, ...),
-and if not even one entry per row fits, the rows heard last are left out. A full row goes in goal
-order without goal indices (8 B an entry instead of 12). The assignment a robot then solves puts
-its unknown entries of row r at the row's largest known cost plus the spread of all known costs:
-a robot the solver sends to a goal outside its known cheapest ones pays more than anything known,
-so the robots are placed on goals they are known to reach cheaply. Unlimited (None) is the exact
-full-row method above. The per-robot form (`DHBARobot`, what the agents run) and the batched one
-are the same computation; tests hold them equal.
+sends instead, the strongest cheap design we found, rests on two observations:
+- *Cheapest entries.* An optimal assignment mostly gives a robot one of its cheapest goals. So a
+  robot forwards of each row its cheapest entries first; every row a robot knows is then a
+  prefix of that row sorted by cost (ties: lower goal), and knowing row r means knowing its first
+  p_r goals and costs.
+- *News only.* Knowledge only grows and every message reaches all neighbours, so what a robot
+  sent once its neighbours have: each exchange carries only entries it has not sent yet. Over L
+  exchanges a robot so forwards L budgets' worth, not the same budget L times.
+Each exchange a robot water-fills the budget over its news: every row is brought to the same
+prefix length k (a row it knows less of sends all it has), k as large as fits, the bytes left give
+one more entry to the rows first heard (its own row first, then one hop away, ...). A whole row
+goes in goal order without goal indices (8 B an entry instead of 12). The assignment a robot then
+solves puts its unknown entries of row r at the row's largest known cost plus the spread of all
+known costs: a robot the solver sends to a goal outside its known cheapest ones pays more than
+anything known, so robots are placed on goals they are known to reach cheaply (the optimistic
+alternative, unknown = the row's largest known cost, was 3 to 10 times worse in E %). A robot
+that still has news to send has not reached the fixed point. The cost: news lost on a link is
+not sent again (the agents' links lose few; a neighbour may still get it from another robot).
+Measured (100 instances, E % after resolution at N = 50, unlimited vs 1,400 B): L = 5: 1.2 vs
+31.8 at D = 20 %, 0.0 vs 14.3 at 50 %, 0.0 vs 0.5 at 90 %; re-sending the water-filled rows every
+exchange instead of news only gave 67.9 / 30.2 / 5.4. Unlimited (None) is the exact full-row
+method above. The per-robot form (`DHBARobot`, what the agents run) and the batched one are the
+same computation; tests hold them equal.
 """
 
 from __future__ import annotations
@@ -65,57 +75,56 @@ def solve_known(costs: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- under a byte budget
 
-# Bytes of a DHBA message beyond its entries: the fields' headers (rows, count, goals, costs, changed).
-_BASE = fields_bound({"rows": 0, "count": 0, "goals": 0, "costs": 0}, ("changed",))
-_ROW, _ENTRY, _FULL_ENTRY = 8, 12, 8  # per row sent (its id and count); per entry of a partial / full row
+# Bytes of a DHBA message beyond its entries: the fields' headers (rows, start, count, goals, costs, changed).
+_BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0}, ("changed",))
+_ROW, _ENTRY, _FULL_ENTRY = 12, 12, 8  # per row sent (id, start, count); per entry of a partial / full row
 
 
-def entry_bytes(sent: np.ndarray, goals: int) -> np.ndarray:
-    """Bytes of rows sent with `sent` entries each (0: not sent), summed over the last axis."""
-    per_row = np.where(sent >= goals, _FULL_ENTRY * goals, _ENTRY * sent) + np.where(sent > 0, _ROW, 0)
-    return per_row.sum(axis=-1)
+def piece_bytes(sent: np.ndarray, new: np.ndarray, goals: int) -> np.ndarray:
+    """Bytes of sending entries [sent, new) of each row, per row (0 when new <= sent)."""
+    delta = np.maximum(new - sent, 0)
+    whole = (sent == 0) & (new >= goals)  # a whole row: in goal order, no goal indices
+    return np.where(delta > 0, _ROW + np.where(whole, _FULL_ENTRY * goals, _ENTRY * delta), 0)
 
 
-def send_lengths(count: np.ndarray, first: np.ndarray, goals: int, msg_bytes: int | None) -> np.ndarray:
-    """How many of its cheapest entries of each row a robot sends (the water-filling of the module
-    docstring). count [..., N]: entries known per row (0 = unknown); first [..., N]: exchange at which
-    the row was first heard (own row 0); returns sent [..., N] <= count."""
+def send_plan(count: np.ndarray, sent: np.ndarray, first: np.ndarray, goals: int, msg_bytes: int) -> np.ndarray:
+    """What a robot sends under the budget (the water-filling of the module docstring): the prefix
+    length of each row it will have sent after this exchange, [..., N], sent <= new <= count.
+
+    count [..., N]: entries known per row (0: unknown); sent [..., N]: entries of it already sent;
+    first [..., N]: exchange at which the row was first heard (own row 0)."""
     count = np.asarray(count, dtype=np.int64)
-    if msg_bytes is None:
-        return count.copy()
+    sent = np.asarray(sent, dtype=np.int64)
     room = msg_bytes - _BASE
     n = count.shape[-1]
-    fits_all = entry_bytes(count, goals) <= room
-    if fits_all.all():
-        return count.copy()
 
     def total(k):
-        return entry_bytes(np.minimum(count, k[..., None]), goals)
+        return piece_bytes(sent, np.minimum(count, np.maximum(sent, k[..., None])), goals).sum(axis=-1)
 
-    # Largest uniform k in [0, goals - 1] that fits (total(k) grows with k below a full row).
+    every = piece_bytes(sent, count, goals).sum(axis=-1) <= room
+    if every.all():
+        return count.copy()
+    # The largest uniform target prefix k in [0, goals - 1] that fits (total grows with k there).
     lo = np.zeros(count.shape[:-1], dtype=np.int64)
     hi = np.full(count.shape[:-1], goals - 1, dtype=np.int64)
     while (lo < hi).any():
         mid = (lo + hi + 1) // 2
         ok = total(mid) <= room
-        lo = np.where(ok, mid, lo)
-        hi = np.where(ok, hi, mid - 1)
-    sent = np.minimum(count, lo[..., None])
-    # The bytes left give one more entry to the rows first heard, in order, while they fit.
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
+    new = np.minimum(count, np.maximum(sent, lo[..., None]))
+    # The bytes left give one more entry to the rows first heard (own row first), in order, while they fit.
     order = np.argsort(first * n + np.arange(n), axis=-1, kind="stable")
-    more = np.minimum(count, lo[..., None] + 1)
-    delta = np.take_along_axis(entry_bytes(more[..., None], goals) - entry_bytes(sent[..., None], goals), order, -1)
-    left = room - total(lo)
-    grow = np.cumsum(delta, axis=-1) <= left[..., None]
+    more = np.minimum(count, np.maximum(new, lo[..., None] + 1))
+    extra_bytes = piece_bytes(sent, more, goals) - piece_bytes(sent, new, goals)
+    grow = np.cumsum(np.take_along_axis(extra_bytes, order, -1), axis=-1) <= (room - total(lo))[..., None]
     extra = np.zeros_like(grow)
     np.put_along_axis(extra, order, grow, axis=-1)
-    sent = np.where(extra, more, sent)
-    return np.where(fits_all[..., None], count, sent)
+    return np.where(every[..., None], count, np.where(extra, more, new))
 
 
 def min_msg_bytes(goals: int) -> int:
-    """The smallest budget DHBA can work with: its own row's cheapest entry."""
-    return _BASE + _ROW + _ENTRY if goals > 1 else _BASE + _ROW + _FULL_ENTRY
+    """The smallest budget DHBA can work with: one entry of a row."""
+    return _BASE + _ROW + (_ENTRY if goals > 1 else _FULL_ENTRY)
 
 
 def known_matrix(values: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -137,29 +146,29 @@ def own_goal(values: np.ndarray, known: np.ndarray, rows: np.ndarray, robot: int
 
 
 def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_bytes: int):
-    """The batched DHBA under a byte budget: per robot, how many cheapest entries of each row it knows."""
+    """The batched DHBA under a byte budget. Per robot and row: the prefix length it knows (count),
+    the exchange it first heard the row, and the prefix length it has sent (news is what is beyond)."""
     b, n, m = costs.shape
     eye = np.eye(n, dtype=bool)
-    count = np.where(eye, m, 0)[None].repeat(b, axis=0).astype(np.int64)  # [B, viewer, row]
+    count = np.where(eye, m, 0)[None].repeat(b, axis=0).astype(np.int64)  # [B, robot, row]
     first = np.where(eye, 0, np.iinfo(np.int32).max)[None].repeat(b, axis=0).astype(np.int64)
-    rows = np.arange(b, dtype=np.int64)[:, None]
-    exchange = [0]  # run_until_fixed calls one_round once per round, in order
-    changes = np.zeros((b, rounds, n), dtype=bool)
-
-    def one_round(state):
-        cnt, fst, index = state
-        adj = adjacency[index[:, 0]]
-        sent = send_lengths(cnt, fst, m, msg_bytes)
-        new = cnt.copy()
-        for k in range(n):  # the best each robot heard from its neighbours, from the same snapshot
-            new = np.maximum(new, np.where(adj[:, :, k, None], sent[:, k, None, :], 0))
-        fst = np.where((cnt == 0) & (new > 0), exchange[0] + 1, fst)
-        if exchange[0] < rounds:  # not the check step
-            changes[index[:, 0], exchange[0]] = (new != cnt).any(axis=2)
-        exchange[0] += 1
-        return new, fst, index
-
-    (count, first, _), rounds_used, converged = run_until_fixed((count, first, rows), one_round, rounds)
+    sent = np.zeros((b, n, n), dtype=np.int64)
+    changes = np.zeros((b, rounds + 1, n), dtype=bool)
+    for l in range(rounds + 1):  # the last step only checks for a fixed point
+        plan = send_plan(count, sent, first, m, msg_bytes)
+        new = count.copy()
+        for k in range(n):  # what neighbour k sent, from the same snapshot
+            new = np.maximum(new, np.where(adjacency[:, :, k, None] & (plan[:, k] > sent[:, k])[:, None, :],
+                                           plan[:, k, None, :], 0))
+        # A robot changed: it learnt something, or it still has news to send.
+        changes[:, l] = (new != count).any(axis=2) | (new > plan).any(axis=2)
+        if l == rounds:
+            break
+        first = np.where((count == 0) & (new > 0), l + 1, first)
+        count, sent = new, plan
+    any_change = changes[:, :rounds].any(axis=2)
+    last = np.where(any_change.any(axis=1), rounds - np.argmax(any_change[:, ::-1], axis=1), 0)
+    converged = ~changes[:, rounds].any(axis=1)  # no change at one exchange: none ever again
     order = np.argsort(costs, axis=2, kind="stable")
     rank = np.argsort(order, axis=2, kind="stable")  # rank[b, r, j]: place of goal j in row r's order
     choice = np.full((b, n), -1, dtype=np.int64)
@@ -168,7 +177,7 @@ def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_b
             members = np.flatnonzero(count[bi, i] > 0)
             known = rank[bi, members] < count[bi, i, members, None]
             choice[bi, i] = own_goal(costs[bi, members], known, members, i)
-    return choice, rounds_used, converged, None, known_exchanges(changes, adjacency)
+    return choice, last, converged, None, known_exchanges(changes[:, :rounds], adjacency)
 
 
 class DHBAMethod(Method):
@@ -205,16 +214,16 @@ class DHBAMethod(Method):
 
 
 class DHBARobot(RobotMethod):
-    """One robot's DHBA: sends the rows it knows (their cheapest entries under a budget), merges its
-    neighbours', and solves the assignment over them.
+    """One robot's DHBA: sends the rows it knows (under a budget: what it has not sent yet, the
+    cheapest entries first), merges its neighbours', and solves the assignment over them.
 
-    Message: `rows` (ids, in the order first heard), `count` (entries sent of each), `goals` (goal
-    indices of the rows sent partially, cheapest first, row after row) and `costs` (all entries sent,
-    row after row: a full row in goal order, a partial one in the order of `goals`).
+    Message: `rows` (ids, in the order first heard), `start` and `count` (entries [start, count) of
+    each row's cost order are sent), `goals` (goal indices of the entries sent, row after row, except
+    for a whole row) and `costs` (the entries, row after row: a whole row in goal order).
     """
 
     name = "dhba"
-    fields = {"rows": Field("<i4", ("N",)), "count": Field("<i4", ("N",)),
+    fields = {"rows": Field("<i4", ("N",)), "start": Field("<i4", ("N",)), "count": Field("<i4", ("N",)),
               "goals": Field("<i4", ("E",)), "costs": Field("<f8", ("E",))}
     fixed_point = True
 
@@ -228,42 +237,50 @@ class DHBARobot(RobotMethod):
         self.order = np.zeros((n, m), dtype=np.int64)
         self.value = np.zeros((n, m))
         self.count = np.zeros(n, dtype=np.int64)
+        self.sent = np.zeros(n, dtype=np.int64)  # under a budget: prefix of each row already sent
         self.first = np.full(n, np.iinfo(np.int32).max, dtype=np.int64)
         me = ctx.robot
         self.order[me] = np.argsort(self.costs, kind="stable")
         self.value[me] = self.costs[self.order[me]]
         self.count[me], self.first[me] = m, 0
 
+    def _plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """(start, end) of what each row sends this exchange: all it knows, or the budget's news."""
+        if self.msg_bytes is None:
+            return np.zeros_like(self.count), self.count.copy()
+        return self.sent, send_plan(self.count, self.sent, self.first, self.ctx.goals, self.msg_bytes)
+
     def message(self) -> Message:
         m = self.ctx.goals
-        sent = send_lengths(self.count, self.first, m, self.msg_bytes)
+        start, end = self._plan()
         rows = [int(r) for r in np.argsort(self.first * self.ctx.robots + np.arange(self.ctx.robots), kind="stable")
-                if sent[r] > 0]
+                if end[r] > start[r]]
         goals, costs = [], []
         for r in rows:
-            if sent[r] >= m:
+            if start[r] == 0 and end[r] >= m:
                 row = np.empty(m)
                 row[self.order[r]] = self.value[r]
                 costs.append(row)
             else:
-                goals.append(self.order[r, :sent[r]])
-                costs.append(self.value[r, :sent[r]])
-        return {"rows": np.asarray(rows, dtype="<i4"), "count": sent[rows].astype("<i4"),
+                goals.append(self.order[r, start[r]:end[r]])
+                costs.append(self.value[r, start[r]:end[r]])
+        return {"rows": np.asarray(rows, dtype="<i4"), "start": start[rows].astype("<i4"),
+                "count": end[rows].astype("<i4"),
                 "goals": np.concatenate(goals).astype("<i4") if goals else np.zeros(0, dtype="<i4"),
                 "costs": np.concatenate(costs).astype("<f8") if costs else np.zeros(0)}
 
     def check(self, msg: Message) -> None:
         n, m = self.ctx.robots, self.ctx.goals
-        rows, count, goals, costs = msg["rows"], msg["count"], msg["goals"], msg["costs"]
-        if rows.shape != count.shape or rows.size < 1:
-            raise MessageError("shape", "rows and count must have one entry per row sent, at least one")
-        if rows.min() < 0 or rows.max() >= n or np.unique(rows).size != rows.size:
+        rows, start, count, goals, costs = msg["rows"], msg["start"], msg["count"], msg["goals"], msg["costs"]
+        if not rows.shape == start.shape == count.shape:
+            raise MessageError("shape", "rows, start and count must have one entry per row sent")
+        if rows.size and (rows.min() < 0 or rows.max() >= n or np.unique(rows).size != rows.size):
             raise MessageError("range", "rows must be distinct robots of this mission")
-        if count.min() < 1 or count.max() > m:
-            raise MessageError("range", f"each row sends 1 to {m} entries")
-        partial = count[count < m]
-        if goals.size != int(partial.sum()) or costs.size != int(count.sum()):
-            raise MessageError("shape", "goals and costs must hold the entries that count announces")
+        if rows.size and (start.min() < 0 or (count <= start).any() or count.max() > m):
+            raise MessageError("range", f"each row sends entries [start, count), 0 <= start < count <= {m}")
+        whole = (start == 0) & (count == m)
+        if goals.size != int((count - start)[~whole].sum()) or costs.size != int((count - start).sum()):
+            raise MessageError("shape", "goals and costs must hold the entries that start and count announce")
         if goals.size and (goals.min() < 0 or goals.max() >= m):
             raise MessageError("range", "goal indices out of range")
         if not np.isfinite(costs).all() or (costs < 0).any():
@@ -271,27 +288,33 @@ class DHBARobot(RobotMethod):
 
     def update(self, received: Mapping[int, Message]) -> bool:
         m = self.ctx.goals
-        grew = False
+        before = self.count.copy()
+        _, self.sent = self._plan()
         for _, msg in sorted(received.items()):
             at_goal = at_cost = 0
-            for r, c in zip(msg["rows"].tolist(), msg["count"].tolist(), strict=True):
-                if c >= m:
+            for r, a, c in zip(msg["rows"].tolist(), msg["start"].tolist(), msg["count"].tolist(), strict=True):
+                if a == 0 and c >= m:
                     row = msg["costs"][at_cost:at_cost + m]
                     order = np.argsort(row, kind="stable")
                     values = row[order]
                 else:
-                    order = msg["goals"][at_goal:at_goal + c]
-                    values = msg["costs"][at_cost:at_cost + c]
-                    at_goal += c
-                at_cost += c
-                if c > self.count[r]:
+                    order = msg["goals"][at_goal:at_goal + c - a]
+                    values = msg["costs"][at_cost:at_cost + c - a]
+                    at_goal += c - a
+                    # Positions a.. of the row's order: usable once the prefix before them is known
+                    # (always, on a lossless link: the sender sent them to us before).
+                    order = np.concatenate([self.order[r, :a], order]) if a <= self.count[r] else None
+                    values = np.concatenate([self.value[r, :a], values]) if order is not None else None
+                at_cost += c - a
+                if order is not None and c > self.count[r]:
                     self.order[r, :c], self.value[r, :c] = order, values
                     if self.count[r] == 0:
                         self.first[r] = self.exchange + 1
                     self.count[r] = c
-                    grew = True
-        return grew
-
+        grew = bool((self.count != before).any())
+        if self.msg_bytes is None:
+            return grew
+        return grew or bool((self.count > self.sent).any())  # news still to send: not a fixed point
     def decision(self) -> int:
         members = np.flatnonzero(self.count > 0)
         m = self.ctx.goals
