@@ -15,6 +15,10 @@ real autopilots make and a companion computer must survive (see ``shared/notes/a
   position targets while landed, and disarms itself when armed on the ground without taking off.
 - With a signing key (``signing_key``, or one installed by SETUP_SIGNING) it signs what it sends and
   drops, counted in ``refusals``, every message that is unsigned or signed with another key.
+- What a link must survive, on request (tests): ``reboot(s)`` (silent, TCP port closed, then a fresh
+  boot on the ground, streams back to their defaults: ArduPilot none), ``drop_link(s)`` (radio out, the
+  vehicle flies on), ``mute_heartbeats(s)`` (late heartbeats, telemetry flowing), ``ignore_command(id)``
+  (no COMMAND_ACK ever), ``pilot_mode(name)`` and ``force_disarm()``.
 
 The vehicle is a point: it moves toward its target at ``speed`` horizontally and ``climb_speed``
 vertically (``land_speed`` when landing); the ground is the start altitude. Its LOCAL_NED origin (the

@@ -6,7 +6,8 @@ The rate is measured where it matters, at the vehicle: the simulator timestamps 
 receives, and each vehicle's rate is its count over the measurement window (which covers arming,
 takeoff, the flight and the hover at the goal). The largest gap between two setpoints is printed too:
 PX4 drops out of OFFBOARD when it exceeds COM_OF_LOSS_T (1 s). Target: >= 10 Hz per vehicle (the
-link is configured for 20 Hz).
+link is configured for 20 Hz). Link losses are counted too: nothing cuts a link here, so every one is
+false (issue 12 target: 0 under CPU load).
 
 Layouts: ``processes`` runs one agent process per vehicle (as on a real fleet and in ``fleet demo``),
 the vehicles in one simulator process; ``threads`` runs all agents and vehicles in one process, the
@@ -35,10 +36,10 @@ SPACING = 5.0
 TARGET_HZ = 10.0
 
 
-def link_config(url: str, system_id: int, index: int, rate: float) -> dict:
+def link_config(url: str, system_id: int, index: int, rate: float, link_timeout: float = 3.0) -> dict:
     return {"url": url, "system_id": system_id, "origin": list(DEFAULT_HOME),
             "home_offset": [index * SPACING, 0.0, 0.0], "setpoint_hz": rate, "speed_max": 5.0,
-            "takeoff_alt": 3.0, "offboard_prestream": 1.0, "heartbeat_timeout": 30.0, "link_timeout": 5.0}
+            "takeoff_alt": 3.0, "offboard_prestream": 1.0, "heartbeat_timeout": 30.0, "link_timeout": link_timeout}
 
 
 def goals(count: int, seed: int) -> np.ndarray:
@@ -72,13 +73,14 @@ def measure(vehicles, t0: float, t1: float) -> list[dict]:
     return rows
 
 
-def run(layout: str, count: int, autopilot: str, seconds: float, rate: float, seed: int) -> dict:
+def run(layout: str, count: int, autopilot: str, seconds: float, rate: float, seed: int,
+        link_timeout: float = 3.0) -> dict:
     vehicles = start_vehicles(count, autopilot, base_port=0, spacing=SPACING, speed=5.0)
     goal_list = goals(count, seed)
     agents: list = []
     processes: list = []
     try:
-        configs = [link_config(v.agent_url, v.system_id, i, rate) for i, v in enumerate(vehicles)]
+        configs = [link_config(v.agent_url, v.system_id, i, rate, link_timeout) for i, v in enumerate(vehicles)]
         if layout == "processes":
             ctx = mp.get_context("spawn")
             out, stop = ctx.Queue(), ctx.Event()
@@ -121,6 +123,7 @@ def run(layout: str, count: int, autopilot: str, seconds: float, rate: float, se
             "min_hz": min(hz), "median_hz": statistics.median(hz), "max_gap_ms": max(r["max_gap_ms"] for r in rows),
             "failsafes": sum(r["failsafes"] for r in rows),
             "at_goal": sum(s.get("state") == "at_goal" for s in statuses),
+            "link_losses": sum(s.get("link_losses") or 0 for s in statuses),  # false ones: nothing was cut
             "agent_errors": [s.get("error") for s in statuses if s.get("state") == "error"],
             "per_vehicle": rows}
 
@@ -133,9 +136,10 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=20.0, help="configured setpoint rate, Hz")
     parser.add_argument("--layouts", default="processes,threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--link-timeout", type=float, default=3.0, help="s of silence that is a link loss")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    results = [run(layout, args.vehicles, args.autopilot, args.seconds, args.rate, args.seed)
+    results = [run(layout, args.vehicles, args.autopilot, args.seconds, args.rate, args.seed, args.link_timeout)
                for layout in args.layouts.split(",")]
     if args.json:
         print(json.dumps(results, indent=1))
@@ -144,11 +148,11 @@ def main() -> None:
           f"{os.cpu_count()} cores, configured {args.rate:g} Hz, target >= {TARGET_HZ:g} Hz, "
           f"window {args.seconds:g} s")
     print(f"{'layout':<10} {'min Hz':>7} {'median Hz':>10} {'target':>7} {'max gap ms':>11} {'failsafes':>10} "
-          f"{'at goal':>8}")
+          f"{'at goal':>8} {'link losses':>12}")
     for r in results:
         ok = "ok" if r["min_hz"] >= TARGET_HZ else "LOW"
         print(f"{r['layout']:<10} {r['min_hz']:7.1f} {r['median_hz']:10.1f} {'>=10 ' + ok:>7} {r['max_gap_ms']:11.0f} "
-              f"{r['failsafes']:10d} {r['at_goal']:>5d}/{r['vehicles']}")
+              f"{r['failsafes']:10d} {r['at_goal']:>5d}/{r['vehicles']} {r['link_losses']:12d}")
         for error in r["agent_errors"]:
             print(f"  agent error: {error}")
 

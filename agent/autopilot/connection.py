@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
 import time
 from collections import Counter, deque
@@ -112,6 +113,7 @@ class MavlinkConnection:
             conn.handle_eof = broken
             conn.handle_disconnect = broken
         self._link_broken = False
+        _roomy_receive_buffer(conn)
         self._sign(conn, None)
         self._conn = conn
         self._thread = threading.Thread(target=self._rx_loop, name=f"autopilot-{cfg.system_id}-rx", daemon=True)
@@ -139,6 +141,7 @@ class MavlinkConnection:
                                               source_component=MAV_COMP_ID_ONBOARD_COMPUTER, retries=0)
         except Exception:
             return
+        _roomy_receive_buffer(conn)
         with self._send_lock:
             self._sign(conn, self._conn)
             old, self._conn = self._conn, conn
@@ -360,3 +363,17 @@ class MavlinkConnection:
                 if left <= 0:
                     return None
                 self._ack_cond.wait(min(left, 0.1))
+
+
+RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _roomy_receive_buffer(conn) -> None:
+    """A bigger socket receive queue: PX4's onboard link sends ~400 messages a second, and on a loaded
+    host the kernel dropped tens of thousands of them from the default queue (issue 12)."""
+    sock = getattr(conn, "port", None)
+    if hasattr(sock, "setsockopt"):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)  # capped by rmem_max
+        except OSError:
+            pass
