@@ -125,6 +125,7 @@ class Agent:
         self.goal_id: str | None = None
         self.held_by: str | None = None  # a fleet command (land/hold/rtl) that keeps the vehicle put
         self.refusal: str | None = None  # why the last goal was not flown (state info `error`)
+        self.command_ack: dict | None = None  # the last fleet command's outcome (state info `command`)
         self.last_timings: dict = {}
         self.last_assignment: bytes = wire.encode_assignment(cfg.fleet, robot_id, None, {})
         self._assignment_table: dict[str, dict] = {}
@@ -327,9 +328,12 @@ class Agent:
             getattr(self.autopilot, cmd.command)()
         except Exception as exc:  # the autopilot link reports its own failures; the agent goes on
             log.error("autopilot refused %s: %s", cmd.command, exc)
-            return
-        self.held_by = cmd.command
-        self.status = {"land": "landing", "hold": "holding", "rtl": "returning"}[cmd.command]
+            self.command_ack = {"id": cmd.id, "ok": False, "error": str(exc)[:200]}
+        else:
+            self.held_by = cmd.command
+            self.status = {"land": "landing", "hold": "holding", "rtl": "returning"}[cmd.command]
+            self.command_ack = {"id": cmd.id, "ok": True}
+        self._next_state = 0.0  # the ground station waits for this answer: the next tick says it
 
     def _on_mission_message(self, key: str, msg) -> None:
         if msg.robot == self.id:
@@ -416,8 +420,10 @@ class Agent:
             pos, ap_status = None, {"error": str(exc)[:200]}
         with self._wake:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
-        if self.status == "goal_refused" and self.refusal:
+        if self.status in ("goal_refused", "autopilot_error") and self.refusal:
             info["error"] = self.refusal[:256]
+        if self.command_ack is not None:
+            info["command"] = self.command_ack
         mission = self.mission.goals.mission if self.mission else self._last_order[1] or None
         cost = None  # our claim in flight: only for the goal of the mission the state names
         f = self._flight
@@ -546,6 +552,7 @@ class Agent:
             self.status = "flying"
         except Exception as exc:
             log.error("autopilot refused the goal: %s", exc)
+            self.refusal = f"autopilot refused goal {self.goal_id}: {exc}"
             self.status = "autopilot_error"
 
     # ------------------------------------------------------------------ the mission
@@ -680,6 +687,10 @@ class Agent:
             live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),
                          live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
             queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
+            if any(True for _ in live.get(wire.alive_key(fleet, self.id), timeout=0.3)):
+                from fleet.errors import FleetError
+
+                raise FleetError(f"agent {self.id} is already running (its liveliness token is on the network)")
             alive = live.declare_token(wire.alive_key(fleet, self.id))
             ready = None
             try:
@@ -747,6 +758,7 @@ def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,
             autopilot.start()
         except Exception as exc:
             log.error("the autopilot link did not start: %s", exc)
+            agent.refusal = f"the autopilot link did not start: {exc}"
             agent.status = "autopilot_error"
 
     threading.Thread(target=start_vehicle, name="autopilot-start", daemon=True).start()

@@ -173,6 +173,27 @@ def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
         assert received.get("claim", 0) <= 2 * (n + 1) and received.get("done", 0) == 0, (rid, received, res_rounds)
 
 
+def test_a_second_agent_with_a_running_id_refuses_to_start(tmp_path):
+    """A second `fleet agent start --id r0`: its listen port is taken (one line), and without a
+    listen port of its own (it connects out to r1) the running agent's liveliness token says it."""
+    import yaml
+
+    with launch(tmp_path, [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], round_timeout=2.0) as fl:
+        runs = []
+        for drop_listen in (False, True):
+            data = yaml.safe_load(fl.config_path.read_text())
+            if drop_listen:
+                data["robots"][0].pop("listen")
+            second = tmp_path / f"second-{drop_listen}.yaml"
+            second.write_text(yaml.safe_dump(data))
+            runs.append(subprocess.run([sys.executable, "-m", "fleet.cli", "agent", "start", "--config", str(second),
+                                        "--id", "r0"], capture_output=True, text=True, timeout=60))
+        assert fl.procs["r0"].poll() is None  # the running one is untouched
+    for proc, want in zip(runs, ("is in use", "agent r0 is already running"), strict=True):
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+        assert want in proc.stderr, proc.stderr
+
+
 def test_killed_agent_others_finish_and_the_ground_station_reports_it(tmp_path, model):
     n, round_timeout = 5, 1.0
     rng = np.random.default_rng(1)
