@@ -91,7 +91,7 @@ class FleetConfig:
     rounds: int | None = None  # L; None = the model's (dgnn) or DEFAULT_ROUNDS
     method: str = "dgnn"  # the assignment method the agents run (fleet.methods.ROBOT_REGISTRY)
     exchanges_max: int | None = None  # cap on a mission's message exchanges, method and resolution together
-    msg_bytes: int | None = None  # cap on one robot's message in one exchange (None: unlimited)
+    msg_bytes: int | None = 1400  # cap on one robot's message in one exchange (None: unlimited)
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     state_period: float = 0.25  # s between state messages
@@ -277,10 +277,13 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     caps = {}
     for key in ("exchanges_max", "msg_bytes"):
         v = data.get(key)
-        low = 0 if key == "exchanges_max" else 1
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < low):
-            raise ConfigError(f"{where}: {key} must be a positive integer (or left out: no cap)")
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            raise ConfigError(f"{where}: {key} must be a whole number >= 0 (msg_bytes 0 or null: no cap)")
         caps[key] = v
+    # One Wi-Fi / UDP frame per robot and exchange unless the config says otherwise (as fleet assign).
+    from fleet.methods._common import DEFAULT_MSG_BYTES
+
+    caps["msg_bytes"] = DEFAULT_MSG_BYTES if "msg_bytes" not in data else (caps["msg_bytes"] or None)
     fence = data.get("geofence")
     fmin = fmax = None
     if fence is not None:
