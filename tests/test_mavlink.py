@@ -235,6 +235,7 @@ def test_lost_autopilot_link_is_reported_and_the_failsafe_recorded(rig, autopilo
     assert status["failsafe_reason"] == "autopilot link lost" and status["failsafe_action"] == "land"
     assert status["failsafe_sent"] is True
     wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "the setpoint stream to stop")
+    assert ap.position_enu() is None, "a vehicle not heard for link_timeout is not where it was last heard"
     ap.go_to([1.0, 1.0, 3.0])  # kept, not refused: flown when the link is back
     assert "goal kept" in ap.status()["detail"] and ap.status()["state"] == "link_lost"
     if autopilot == "ardupilot":

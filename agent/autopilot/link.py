@@ -178,8 +178,10 @@ class MavlinkAutopilot(Autopilot):
     # ------------------------------------------------------------ the interface
 
     def position_enu(self) -> np.ndarray | None:
+        """Where the vehicle is now; None when no position came for ``link_timeout`` (a vehicle lost or
+        rebooting is not where it was last heard: an agent must not join a mission with that)."""
         with self._lock:
-            return self.telemetry.position_enu()
+            return self.telemetry.position_enu(max_age=self.config.link_timeout)
 
     def go_to(self, goal_enu: np.ndarray) -> None:
         """Fly to the goal; while the link is starting or lost, the goal is kept and flown once it is up."""

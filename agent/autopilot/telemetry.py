@@ -142,11 +142,19 @@ class Telemetry:
             self._frame_cache = (origin, VehicleFrame(self.fleet, origin))
         return self._frame_cache[1]
 
-    def position_enu(self) -> np.ndarray | None:
+    def position_enu(self, max_age: float | None = None) -> np.ndarray | None:
+        """The last position in the fleet frame: LOCAL_NED when known, else GLOBAL_POSITION_INT. With
+        ``max_age``, only a position heard within that many seconds (else None: where it is now is unknown)."""
+        now = time.monotonic()
+        heard = self.connection.heard
+
+        def fresh(msg_id: int) -> bool:
+            return max_age is None or now - heard.get(msg_id, -math.inf) <= max_age
+
         frame = self.frame()
-        if self.local_ned is not None and frame is not None:
+        if self.local_ned is not None and frame is not None and fresh(MSG_LOCAL_POSITION_NED):
             return frame.local_ned_to_fleet_enu(self.local_ned)
-        if self.global_pos is not None:
+        if self.global_pos is not None and fresh(MSG_GLOBAL_POSITION_INT):
             return self.fleet.geodetic_to_enu(self.global_pos)
         return None
 
