@@ -8,7 +8,7 @@ import pytest
 
 from fleet.instances import Instances, generate, hops, hungarian
 from fleet.methods import get_method, robot_method
-from fleet.methods.auction import AuctionMethod, AuctionRobot, epsilons
+from fleet.methods.auction import AuctionMethod, AuctionRobot, auction_bytes, epsilons
 from fleet.methods.per_robot import MessageError, check_message, contexts, run_exchanges, run_robots
 
 
@@ -161,8 +161,28 @@ def test_message_is_O_M_and_fits_1400_bytes(m):
     msg = robots[1].outgoing()
     assert set(msg) == {"prices", "bidders", "changed"}
     assert packed_size(msg) <= 1400
+    assert packed_size(msg) <= auction_bytes(m)  # the bound the budget check uses holds
     check_message(AuctionRobot, msg, m, m)
     robots[0].check(msg)
+
+
+def test_a_byte_budget_below_the_message_is_a_clear_error(shipped):
+    from fleet.methods.auction import DGNNAuctionMethod, DGNNAuctionRobot
+
+    path, weights = shipped
+    inst, _ = generate(1, 150, density=1.0, seed=1)
+    with pytest.raises(ValueError, match="msg_bytes >= 1385"):
+        AuctionMethod(msg_bytes=1000).assign(inst, 10)
+    assert AuctionMethod(msg_bytes=1400).assign(inst, 3).assignment.shape == (1, 150)
+    ctx = contexts(inst.adjacency[0], 150, 10, msg_bytes=1000)[0]
+    with pytest.raises(ValueError, match="msg_bytes"):
+        AuctionRobot(ctx, inst.costs[0, 0])
+    # dgnn-auction's auction stage also carries the (empty) DGNN-GA fields: 1,400 B hold M <= 140 goals.
+    with pytest.raises(ValueError, match="msg_bytes >= 1477"):
+        DGNNAuctionMethod(checkpoint=path, msg_bytes=1400).assign(inst, 10)
+    with pytest.raises(ValueError, match="msg_bytes"):
+        DGNNAuctionRobot(contexts(inst.adjacency[0], 150, 10, msg_bytes=1400)[0], inst.costs[0, 0], weights=weights)
+    assert auction_bytes(140, 32, 8) <= 1400
 
 
 def test_bad_input_is_a_clear_error():

@@ -72,6 +72,7 @@ import numpy as np
 
 from fleet.instances import Instances, hops
 from fleet.methods import Choice, Method
+from fleet.methods._common import check_budget, message_bytes
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, settled
 
 DELTA = 0.01  # final relative ε: E % <= 100 δ at convergence
@@ -152,6 +153,26 @@ def gap_bound(costs: np.ndarray, prices: np.ndarray, bidders: np.ndarray, goal: 
     return slack.sum(axis=1) + unheld
 
 
+def auction_bytes(goals: int, features: int | None = None, kept: int = 0) -> int:
+    """Bytes of the auction's message for M goals at most (`message_bytes`, the `changed` stamp at its
+    largest); `features`: dgnn-auction's, whose messages also carry the DGNN-GA fields (`kept` goals
+    of `features` each in its first stage, empty in the auction stage): the larger of its two stages."""
+    changed = 2**31 - 1
+    tables = {"prices": np.zeros(goals, dtype=np.float32), "bidders": np.zeros(goals, dtype=np.int32)}
+    if features is None:
+        return message_bytes({**tables, "changed": changed})
+    auction = message_bytes({**_empty_dgnn(features), **tables, "changed": changed})
+    first = message_bytes({"goals": np.zeros(kept, dtype=np.int32), "emb": np.zeros((kept, features), dtype=np.float32),
+                           "lc": np.zeros(kept, dtype=np.float32), **_EMPTY_AUCTION, "changed": changed})
+    return max(auction, first)
+
+
+def _check_fits(msg_bytes: int | None, need: int, name: str, goals: int) -> None:
+    if msg_bytes is not None and need > msg_bytes:
+        raise ValueError(f"{name} needs msg_bytes >= {need} for {goals} goals (its price and bidder tables "
+                         f"travel whole: max-consensus cannot skip entries), got {msg_bytes}")
+
+
 def _check_options(delta: float, phases: int, scaling: float, epsilon: float | None) -> None:
     if not (np.isfinite(delta) and delta > 0):
         raise ValueError(f"delta must be > 0, got {delta}")
@@ -178,6 +199,7 @@ class AuctionRobot(RobotMethod):
         _check_options(delta, phases, scaling, epsilon)
         if anchor is not None and not 0 <= anchor < ctx.goals:
             raise ValueError(f"anchor must be a goal index in [0, {ctx.goals}), got {anchor}")
+        _check_fits(check_budget(ctx.msg_bytes), auction_bytes(ctx.goals), "auction", ctx.goals)
         self.eps = epsilons(self.costs, delta, int(phases), scaling, epsilon, ctx.robots)
         self.phase = 0
         m = ctx.goals
@@ -288,13 +310,17 @@ class AuctionMethod(Method):
 
     name = "auction"
     fixed_point = True
+    # Not `budgeted`: it does not adapt to a byte budget (its tables travel whole); a budget given
+    # here, or to the robots (RobotContext.msg_bytes), below its message is a clear error.
 
     def __init__(self, delta: float = DELTA, phases: int = PHASES, scaling: float = SCALING,
-                 epsilon: float | None = None):
+                 epsilon: float | None = None, msg_bytes: int | None = None):
         _check_options(delta, phases, scaling, epsilon)
         self.delta, self.phases, self.scaling, self.epsilon = delta, int(phases), scaling, epsilon
+        self.msg_bytes = check_budget(msg_bytes)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> AuctionChoice:
+        _check_fits(self.msg_bytes, auction_bytes(inst.goals), "auction", inst.goals)
         return self.run(inst.costs, inst.adjacency, rounds)
 
     def run(self, costs: np.ndarray, adjacency: np.ndarray, rounds: int, anchor: np.ndarray | None = None,
@@ -425,6 +451,8 @@ class DGNNAuctionRobot(RobotMethod):
         self.options = options
         weights = Weights.load() if weights is None else weights
         self.features = weights.config.features
+        need = auction_bytes(ctx.goals, self.features, min(weights.config.edges_per_robot, ctx.goals))
+        _check_fits(check_budget(ctx.msg_bytes), need, "dgnn-auction", ctx.goals)
         self.model_rounds = weights.config.rounds
         self.dgnn = None
         self.auction = None
@@ -491,12 +519,18 @@ class DGNNAuctionMethod(Method):
     name = "dgnn-auction"
     fixed_point = True
 
-    def __init__(self, checkpoint=None, threads: int | None = None, **options):
+    def __init__(self, checkpoint=None, threads: int | None = None, msg_bytes: int | None = None, **options):
         self.checkpoint, self.threads = checkpoint, threads
+        self.msg_bytes = check_budget(msg_bytes)
         self.auction = AuctionMethod(**options)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> AuctionChoice:
         from fleet.methods.dgnn import DGNNMethod  # torch: only when the warm start runs
+        from fleet.modelfile import read_model_file
+
+        cfg = read_model_file(self.checkpoint).config
+        need = auction_bytes(inst.goals, cfg.features, min(cfg.edges_per_robot, inst.goals))
+        _check_fits(self.msg_bytes, need, "dgnn-auction", inst.goals)
 
         dgnn = DGNNMethod(self.checkpoint, self.threads)
         model_rounds = dgnn.model_rounds()
