@@ -8,7 +8,9 @@ tables), and the goal it holds (the one whose bidder it is). Robots minimise cos
   with second-best w = min_{j != j*} c_ij + p_j, and raises p_j* to w - c_ij* + ε_i: the price at
   which it would be indifferent, plus ε_i. It becomes b_j*. The price is rounded up to float32 (what
   the message carries), so every bid still raises the price by at least ε_i.
-- **Exchange** (one message): a robot sends (prices, bidders), O(M), and takes goal by goal the
+- **Exchange** (one message): a robot sends `prices` <f4 [M] and `bidders` <i4 [M] (plus the
+  `changed` stamp): 8 M bytes of data, 1,385 B with the 100 B envelope at M = 150 (`auction_bytes`;
+  it does not adapt to a smaller byte budget, which is a clear error). It takes goal by goal the
   greatest (price, then lowest bidder id) over itself and the neighbours' messages, all from the
   same snapshot. "No bidder" is N, so it loses every tie. A robot whose goal now has another bidder
   was outbid: it bids again in the same step. So after every exchange every robot holds a goal.
@@ -53,8 +55,11 @@ c_ig - c_ij) in 2; DGNN-GA's decisions (77 % right) give prices no better than a
 of the variants tried (these one-shot prices, relaxations, lifts during the auction, first bids only).
 
 Round budget: `rounds` is the auction's exchange budget (dgnn-auction: L of DGNN-GA plus the
-auction's). The auction needs far more than DGNN-GA's L = 5: see bench/bench_auction.py for the
-exchanges to converge (use e.g. `fleet assign --method auction --rounds 2000`).
+auction's). The auction needs far more than DGNN-GA's L = 5 (bench/bench_auction.py, hidden-style
+instances, connected graphs: median / 90th percentile exchanges over 1,000 per cell and maximum over
+100: 38 / 66 / 112 at N = 10, D = 90 %; 85 / 165 / 364 at N = 20; 296 / 580 / 1,229 at N = 50), so
+give it e.g. `fleet assign --method auction --rounds 2000` for up to 50 robots; a budget that runs
+out leaves the conflicts of the moment to the shared resolution.
 
 The batched form (`AuctionMethod`) runs the same computation for a batch, by flooding: robot i's
 table after exchange r is the best of the bids made at exchange t by robots o with
