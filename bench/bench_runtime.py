@@ -1,20 +1,21 @@
-"""Runtime benchmark of the agents on this machine, figures printed beside the issue's targets.
+"""Runtime benchmark of the agents on this machine, figures printed beside issue 13's targets.
 
-    python bench/bench_runtime.py [--robots 10] [--missions 30] [--json out.json]
+    python bench/bench_runtime.py                      # N = 10, 20, 50; dgnn, dhba, auction
+    python bench/bench_runtime.py --sizes 10 --methods dgnn --missions 10   # quicker
 
-1. A bare Zenoh round: N processes with the agents' Zenoh settings publish a message of a round
-   message's size and wait for the other N-1, no compute (`--worker bare`, started by this script).
-2. The agents: N `fleet agent start` processes (everyone hears everyone, as in the bare round),
-   `--missions` goal sets one after the other. Their own timings give the DGNN-GA round time and
-   the whole assignment (goal set arrival at the first agent to the last agent's decision).
-3. Footprint: resident memory of each agent, and the time from starting one more agent (the
-   others running) to its ready token.
-Both rounds are measured in the same run, so the same background load weighs on both.
+Measured side by side in one run, so the same background load weighs on every figure:
+1. A bare Zenoh round per N: N processes with the agents' Zenoh settings each publish a message
+   of a DGNN-GA round's size and wait for the other N-1, no compute (`--worker bare`).
+2. The agents, per N and method: N `fleet agent start` processes on static positions, `--missions`
+   goal sets one after the other. At N = 10 everyone hears everyone (as the bare round); at
+   N >= 20 a radio disk graph of density 20 % (the agents' `range` rule), where neighbour-scoped
+   traffic shows. From the agents' own timings and counters: the method's round (an exchange),
+   the whole assignment (goal set sent -> every decision at the ground station), CPU per agent
+   per mission (/proc), resident memory, and the exchange messages each agent received per
+   exchange beside its degree.
 
-On two cores ten processes are CPU-bound: a round lasts about (CPU of all ten) / 2. The bare
-round costs each process ~0.7 ms of CPU (Zenoh and a small Python callback); an agent adds the
-validation of nine messages and RobotDGNN.step, so the figures below show that ratio of CPU more
-than any network latency. The CPU per process is printed too.
+On two cores N processes are CPU-bound: a round lasts about (CPU of all N) / 2, so the CPU per
+agent per mission is the figure that scales.
 """
 
 from __future__ import annotations
@@ -36,15 +37,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-TARGET_ROUND_RATIO = 1.5
-TARGET_ASSIGNMENT_MS = 50.0
-TARGET_RSS_MB = 150.0
-TARGET_READY_S = 2.0
-PAYLOAD = 1506  # bytes of a round message with K = 10, F = 32
+TARGETS = {"cpu_ms_n10": 6.0, "round_ratio": 1.5, "assign_ms_n10": 50.0, "assign_ms_n50": 1000.0, "rss_mb_n50": 80.0}
+PAYLOAD = 1281  # bytes of a DGNN-GA round message (K = 8, F = 32) on the wire
+ROUNDS = {"auction": 200, "dgnn-auction": 200}  # budgets; both stop at their fixed point
+DENSITY = 0.2  # of the graphs at N >= 20
 
 
 def bare_worker(config: str, robot_id: str, rounds: int, out: str) -> None:
     """One process of the bare round: same session settings and wake-up pattern as an agent."""
+    import resource
+
     import zenoh
 
     from agent import config as fleet_config
@@ -71,29 +73,28 @@ def bare_worker(config: str, robot_id: str, rounds: int, out: str) -> None:
 
     times = []
     payload = os.urandom(PAYLOAD)
-    import resource
     with zenoh.open(zenoh_config(cfg, robot_id)) as s:
         sub = s.declare_subscriber("bench/round/*/*", on_sample)
         live = s.liveliness()
         lsub = live.declare_subscriber("bench/*/*", on_live, history=True)
         tok = live.declare_token(f"bench/alive/{robot_id}")
         with cond:
-            cond.wait_for(lambda: others <= alive, 30)
+            cond.wait_for(lambda: others <= alive, 60)
         tok2 = live.declare_token(f"bench/ready/{robot_id}")
         with cond:
-            cond.wait_for(lambda: others <= ready, 30)
+            cond.wait_for(lambda: others <= ready, 60)
         cpu0 = resource.getrusage(resource.RUSAGE_SELF)
         for r in range(rounds):
             t0 = time.monotonic()
             s.put(f"bench/round/{r}/{robot_id}", payload, congestion_control=zenoh.CongestionControl.BLOCK,
                   priority=zenoh.Priority.REAL_TIME, express=True)
             with cond:
-                cond.wait_for(lambda r=r: others <= inbox[r], 2.0)
+                cond.wait_for(lambda r=r: others <= inbox[r], 5.0)
             times.append(1000 * (time.monotonic() - t0))
             inbox.pop(r - 2, None)
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu_ms = 1000 * (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / rounds
-        time.sleep(0.5)  # the slowest still needs our last message
+        time.sleep(1.0)  # the slowest still needs our last message
         for d in (tok2, tok, lsub, sub):
             d.undeclare()
     Path(out).write_text(json.dumps({"times": times, "cpu_ms_per_round": cpu_ms}))
@@ -112,79 +113,100 @@ def rss_mb(pid: int) -> float:
 
 
 def pct(values, q):
-    return float(np.percentile(values, q)) if values else float("nan")
+    return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
-def run(n: int, missions: int, bare_rounds: int, model: str | None, workdir: Path) -> dict:
-    from groundstation.launch import agent_env, launch, random_model, write_fleet_config
+def layout(n: int, seed: int = 0):
+    """Static positions and the neighbour rule: everyone at N = 10, a 20 % disk graph above."""
+    from fleet.instances import disk_graph, range_for_density
 
-    rng = np.random.default_rng(0)
-    side = np.sqrt(4.0 * 2 * n)
-    positions = np.c_[rng.uniform(0, side, (n, 2)), np.zeros(n)]
-    result: dict = {"robots": n}
+    rng = np.random.default_rng(seed)
+    side = np.sqrt(8.0 * n)
+    pos = rng.uniform(0, side, (n, 2))
+    if n <= 10:
+        return side, pos, {"mode": "all"}, np.ones((n, n), dtype=bool)
+    comm = float(range_for_density(pos[None], np.array([DENSITY]))[0])
+    return side, pos, {"mode": "range", "range": comm}, disk_graph(pos[None], np.array([comm]))[0]
 
-    # 1. bare Zenoh rounds
-    bare_dir = workdir / "bare"
-    config = write_fleet_config(bare_dir, positions.tolist(), fleet="bench")
-    outs = [bare_dir / f"r{i}.json" for i in range(n)]
+
+def bare_round(n: int, rounds: int, workdir: Path) -> dict:
+    from groundstation.launch import agent_env, write_fleet_config
+
+    _, pos, _, _ = layout(n)
+    config = write_fleet_config(workdir, np.c_[pos, np.zeros(n)].tolist(), fleet="bench")
+    outs = [workdir / f"r{i}.json" for i in range(n)]
     procs = [subprocess.Popen([sys.executable, __file__, "--worker", "bare", "--config", str(config), "--id", f"r{i}",
-                               "--rounds", str(bare_rounds), "--out", str(outs[i])], env=agent_env())
+                               "--rounds", str(rounds), "--out", str(outs[i])], env=agent_env())
              for i in range(n)]
     for p in procs:
-        p.wait(120)
+        p.wait(300)
     got = [json.loads(o.read_text()) for o in outs if o.exists()]
-    bare = [t for g in got for t in g["times"][1:]]  # round 0 follows the barrier
-    result["bare_cpu_ms_per_round"] = statistics.median(g["cpu_ms_per_round"] for g in got)
-    result["bare_round_ms"] = {"median": statistics.median(bare), "p90": pct(bare, 90), "count": len(bare)}
+    times = [t for g in got for t in g["times"][1:]]  # round 0 follows the barrier
+    return {"round_ms": statistics.median(times), "round_p90_ms": pct(times, 90),
+            "cpu_ms_per_round": statistics.median(g["cpu_ms_per_round"] for g in got)}
 
-    # 2. agents
-    if model is None:
-        model = str(workdir / "model.npz")
-        random_model(model)
+
+def agents(n: int, method: str, missions: int, workdir: Path) -> dict:
+    from groundstation.launch import launch
+
+    side, pos, neighbours, adjacency = layout(n)
+    rng = np.random.default_rng(1)
     ids = [f"r{i}" for i in range(n)]
-    with launch(workdir / "agents", positions.tolist(), model=model, fleet="bench", start=ids[:-1],
-                round_timeout=1.0) as fl:
-        # 3a. the last agent starts while the others run: time to its ready token
+    rounds = ROUNDS.get(method)
+    with launch(workdir, np.c_[pos, np.zeros(n)].tolist(), fleet="bench", method=method, rounds=rounds,
+                neighbours=neighbours, round_timeout=2.0, barrier_timeout=5.0, ready_timeout=120.0) as fl:
         with fl.ground_station() as gs:
+            gs.wait_ready(timeout=120)
             t0 = time.monotonic()
-            fl.start(ids[-1])
-            gs.wait(lambda: ids[-1] in gs.ready, 30)
-            result["ready_s"] = time.monotonic() - t0
-            gs.wait_ready(timeout=30)
-            rounds, assign, totals = [], [], []
+            rounds_ms, assign, exchanges = [], [], []
             cpu0 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
             for k in range(missions):
-                goals = np.c_[rng.uniform(0, side, (n, 2)), np.zeros(n)]
+                goals = np.c_[rng.uniform(0, side, (n, 2)), np.full(n, 5.0)]
                 g = gs.publish_goals([f"g{j}" for j in range(n)], goals)
-                rep = gs.collect(g, set(ids), 10.0)
+                rep = gs.collect(g, set(ids), 30.0)
                 if rep["decided"] != n:
-                    print(f"mission {k}: only {rep['decided']} decisions", file=sys.stderr)
+                    print(f"  N={n} {method} mission {k}: only {rep['decided']} decisions", file=sys.stderr)
                     continue
-                done = gs.done[g.mission]
-                for d in done.values():
-                    rounds.extend(d.timings["rounds_ms"][1:])  # round 0 follows the barrier, as above
-                    totals.append(d.timings["total_ms"])
+                for d in gs.done[g.mission].values():
+                    rounds_ms.extend(d.timings["rounds_ms"][1:])  # exchange 0 follows the barrier
+                    exchanges.append(len(d.timings["rounds_ms"]))
                 assign.append(rep["assignment_ms"])
-                time.sleep(0.05)
+                time.sleep(0.1)
             cpu1 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
-            # 3b. memory after the missions
             rss = [rss_mb(p.pid) for p in fl.procs.values()]
-    result["agent_cpu_ms_per_mission"] = 1000 * statistics.median(cpu1[r] - cpu0[r] for r in cpu0) / missions
-    result["dgnn_round_ms"] = {"median": statistics.median(rounds), "p90": pct(rounds, 90), "count": len(rounds)}
-    result["round_ratio"] = result["dgnn_round_ms"]["median"] / result["bare_round_ms"]["median"]
-    result["assignment_ms"] = {"median": statistics.median(assign), "p90": pct(assign, 90), "count": len(assign),
-                               "per_agent_median": statistics.median(totals)}
-    result["rss_mb"] = {"max": max(rss), "median": statistics.median(rss)}
-    result["load_average"] = os.getloadavg()
-    return result
+            elapsed = time.monotonic() - t0
+        # What each agent received per exchange of the method, beside its degree.
+        with fl.ground_station(watch_state=True, listen=()) as obs:
+            obs.wait(lambda: set(ids) <= set(obs.states), 20.0)
+            time.sleep(0.6)
+            states = dict(obs.states)
+    from fleet.methods import robot_method
+
+    degree = adjacency.sum(1) - 1
+    per_exchange, excess = [], []
+    # Round messages of a mission: every exchange but (dgnn) the one that rides on the joins.
+    sent = max(1.0, statistics.mean(exchanges) - (1 if robot_method(method).early_message else 0)) if exchanges else 1
+    for i, r in enumerate(ids):
+        got = states[r].info["counters"].get("received", {}).get("round", 0) if r in states else 0
+        per = got / (sent * len(assign)) if assign else float("nan")
+        per_exchange.append(per)
+        excess.append(per - (degree[i] + 1))
+    return {"round_ms": statistics.median(rounds_ms) if rounds_ms else float("nan"),
+            "assign_ms": statistics.median(assign) if assign else float("nan"), "assign_p90_ms": pct(assign, 90),
+            "missions": len(assign), "cpu_ms_per_mission": 1000 * statistics.median(
+                cpu1[r] - cpu0[r] for r in cpu0) / max(len(assign), 1),
+            "rss_mb_max": max(rss), "exchanges": statistics.median(exchanges) if exchanges else float("nan"),
+            "received_per_exchange_max": max(per_exchange), "degree_mean": float(degree.mean()),
+            "degree_max": int(degree.max()), "received_over_degree_plus_1_max": max(excess),
+            "seconds": elapsed}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--robots", type=int, default=10)
-    ap.add_argument("--missions", type=int, default=30)
+    ap.add_argument("--sizes", default="10,20,50")
+    ap.add_argument("--methods", default="dgnn,dhba,auction")
+    ap.add_argument("--missions", type=int, default=20)
     ap.add_argument("--bare-rounds", type=int, default=100)
-    ap.add_argument("--model", help="model file (default: the shipped model, else random weights)")
     ap.add_argument("--json", help="write the figures here too")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
@@ -195,35 +217,48 @@ def main() -> None:
     if args.worker == "bare":
         bare_worker(args.config, args.id, args.rounds, args.out)
         return
-    model = args.model
-    if model is None:
-        from fleet.modelfile import default_model_path
-
-        model = str(default_model_path()) if default_model_path().exists() else None
+    sizes = [int(v) for v in args.sizes.split(",")]
+    methods = args.methods.split(",")
+    results: dict = {"bare": {}, "agents": {}}
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
-        r = run(args.robots, args.missions, args.bare_rounds, model, Path(tmp))
-    n = r["robots"]
-    rows = [
-        (f"bare Zenoh round, {n} processes (median)", f"{r['bare_round_ms']['median']:.2f} ms", "reference"),
-        (f"DGNN-GA round, {n} agents (median)", f"{r['dgnn_round_ms']['median']:.2f} ms",
-         f"<= {TARGET_ROUND_RATIO} x bare"),
-        ("  ratio DGNN-GA / bare", f"{r['round_ratio']:.2f}", f"<= {TARGET_ROUND_RATIO}"),
-        (f"whole assignment N={n}, L=5, arrival -> every decision (median)",
-         f"{r['assignment_ms']['median']:.1f} ms", f"<= {TARGET_ASSIGNMENT_MS:.0f} ms"),
-        ("  p90", f"{r['assignment_ms']['p90']:.1f} ms", ""),
-        ("agent resident memory (max)", f"{r['rss_mb']['max']:.0f} MB", f"<= {TARGET_RSS_MB:.0f} MB"),
-        ("agent ready after start", f"{r['ready_s']:.2f} s", f"<= {TARGET_READY_S:.0f} s"),
-    ]
-    width = max(len(a) for a, _, _ in rows)
-    print(f"{'measure':<{width}}  {'value':>10}  target")
-    for a, b, c in rows:
-        print(f"{a:<{width}}  {b:>10}  {c}")
-    print(f"(load average during the run: {', '.join(f'{v:.1f}' for v in r['load_average'])}; 2 cores)")
-    print(f"CPU per process: bare round {r['bare_cpu_ms_per_round']:.2f} ms; agent, whole mission "
-          f"{r['agent_cpu_ms_per_mission']:.1f} ms (includes the other agents' 45 round, ~9 x R claim, "
-          "9 join and 9 decision messages it receives): with 10 processes on 2 cores every round is CPU-bound")
+        for n in sizes:
+            results["bare"][n] = bare_round(n, args.bare_rounds if n <= 20 else args.bare_rounds // 2,
+                                            Path(tmp) / f"bare{n}")
+            for method in methods:
+                missions = args.missions if n <= 20 else max(3, args.missions // 2)
+                r = results["agents"][f"{n}/{method}"] = agents(n, method, missions, Path(tmp) / f"{method}{n}")
+                print(f"  N={n} {method}: {r['missions']} missions in {r['seconds']:.0f} s", file=sys.stderr)
+    results["load_average"] = os.getloadavg()
+
+    def row(label, value, target=""):
+        print(f"  {label:<64} {value:>12}   {target}")
+
+    print("Runtime on loopback, 2 cores, side by side in one run (issue 13's targets)")
+    for n in sizes:
+        bare = results["bare"][n]
+        print(f"N = {n} ({'everyone hears everyone' if n <= 10 else f'disk graph, density {DENSITY:.0%}'})")
+        row("bare Zenoh round (median; others' messages only, no compute)", f"{bare['round_ms']:.2f} ms",
+            "reference")
+        for method in methods:
+            a = results["agents"][f"{n}/{method}"]
+            ratio = a["round_ms"] / bare["round_ms"]
+            row(f"{method}: round (median)", f"{a['round_ms']:.2f} ms",
+                f"÷ bare = {ratio:.2f}" + (f"  (target <= {TARGETS['round_ratio']})" if method == "dgnn" and n == 10
+                                          else ""))
+            target = {10: f"<= {TARGETS['assign_ms_n10']:.0f} ms", 50: f"<= {TARGETS['assign_ms_n50']:.0f} ms"}
+            row(f"{method}: whole assignment, {a['exchanges']:.0f} exchanges (median / p90)",
+                f"{a['assign_ms']:.0f} / {a['assign_p90_ms']:.0f} ms", target.get(n, "") if method == "dgnn" else "")
+            row(f"{method}: agent CPU per mission (median)", f"{a['cpu_ms_per_mission']:.1f} ms",
+                f"<= {TARGETS['cpu_ms_n10']:.0f} ms" if (n, method) == (10, "dgnn") else "")
+            row(f"{method}: exchange messages received per agent per exchange (max)",
+                f"{a['received_per_exchange_max']:.1f}",
+                f"degree mean {a['degree_mean']:.1f}, max {a['degree_max']}; worst minus (degree + 1): "
+                f"{a['received_over_degree_plus_1_max']:+.1f}" + (" (target <= 0)" if n == 50 else ""))
+            row(f"{method}: agent resident memory (max)", f"{a['rss_mb_max']:.0f} MB",
+                f"<= {TARGETS['rss_mb_n50']:.0f} MB" if n == 50 else "")
+    print(f"(load average at the end: {', '.join(f'{v:.1f}' for v in results['load_average'])}; 2 cores)")
     if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=2))
+        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
 
 
 if __name__ == "__main__":

@@ -282,7 +282,7 @@ def generate_varied(batch: int, robots: int, goals: int | None = None, cost: str
         parts = [generate_varied(min(64, batch - s), robots, goals, cost, density, int(rng.integers(2**63)),
                                  clustered, clusters, min_sep) for s in range(0, batch, 64)]
         return (Instances(*(np.concatenate([getattr(p[0], f) for p in parts])
-                            for f in ("costs", "adjacency", "robot_pos", "goal_pos"))),
+                            for f in ("costs", "adjacency", "robot_pos", "goal_pos")), cost),
                 np.concatenate([p[1] for p in parts]))
     side = 2.0 * float(np.sqrt(robots)) + 4.0
     pts = rng.uniform(0.0, side, size=(batch, robots + goals, 2))
@@ -313,4 +313,4 @@ def generate_varied(batch: int, robots: int, goals: int | None = None, cost: str
         costs = ((robot_pos[:, :, None] - goal_pos[:, None, :]) ** 2).sum(-1)
     else:
         costs = rng.uniform(0.0, 1.0, size=(batch, robots, goals))
-    return Instances(costs, adjacency, robot_pos, goal_pos), comm_range
+    return Instances(costs, adjacency, robot_pos, goal_pos, cost), comm_range
