@@ -2,6 +2,10 @@
 the paper's, CBAA/DHBA rounds to convergence against their bounds, and the cost of a step vs N.
 
     python bench/bench_sim.py [--workers 2] [--runs 100] [--out bench-out/sim] [--skip-grid] [--checkpoint M.npz]
+                              [--msg-bytes 1400|none]
+
+E % is printed against L and against X, the mean message exchanges in all (method + resolution at
+the start; LH and D-CAPT: two a time step until the run settles), every method under one byte budget.
 """
 
 from __future__ import annotations
@@ -21,18 +25,19 @@ STEP_COST_ROBOTS = (5, 10, 20, 50, 100, 200)
 STEP_COST_MAX_SECONDS = 1.0  # per step: larger N are left out for a method past this
 
 
-def run_full_grid(workers: int, runs: int, out: Path, checkpoints: list[Path]) -> list[dict]:
+def run_full_grid(workers: int, runs: int, out: Path, checkpoints: list[Path], msg_bytes: int | None) -> list[dict]:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from fleet.commands_sim import _checkpoints_by_rounds, write_outputs
 
     by_rounds = _checkpoints_by_rounds(checkpoints)
-    methods, skip, missing = sim.available_methods(sim.ALL_METHODS, sim.DEFAULT_ROUNDS, by_rounds)
+    methods, skip, missing = sim.available_methods(sim.ALL_METHODS, sim.DEFAULT_ROUNDS, by_rounds, msg_bytes)
     print(f"methods available: {', '.join(methods)}")
     for name, reason in missing.items():
         print(f"  not run: {name}: {reason}")
-    grid = sim.Grid(methods=tuple(methods), runs=runs, skip=skip, checkpoints=tuple(sorted(by_rounds.items())))
+    grid = sim.Grid(methods=tuple(methods), runs=runs, skip=skip, checkpoints=tuple(sorted(by_rounds.items())),
+                    msg_bytes=msg_bytes)
     t0 = time.perf_counter()
     with Progress(TextColumn("full grid"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=Console(stderr=True)) as bar:
@@ -42,8 +47,9 @@ def run_full_grid(workers: int, runs: int, out: Path, checkpoints: list[Path]) -
     out.mkdir(parents=True, exist_ok=True)
     write_outputs(out, rows, grid)
     verdict = "within" if seconds <= GRID_TARGET_SECONDS else "OVER"
+    budget = "unlimited" if msg_bytes is None else f"{msg_bytes} B"
     print(f"\nfull grid: {len(rows)} settings x {runs} runs (N {list(grid.robots)}, L {list(grid.rounds)}, "
-          f"{len(grid.densities)} densities) in {seconds:.0f} s on {workers} workers; target <= "
+          f"{len(grid.densities)} densities, messages {budget}) in {seconds:.0f} s on {workers} workers; target <= "
           f"{GRID_TARGET_SECONDS:.0f} s: {verdict}")
     print(f"outputs in {out}\n")
     print(sim.format_table2(rows))
@@ -55,10 +61,12 @@ def run_full_grid(workers: int, runs: int, out: Path, checkpoints: list[Path]) -
 
 
 def print_mean_table(rows: list[dict]) -> None:
-    """Fig. 6 in numbers: mean E % per method at the sparsest, a middle and the densest D_com."""
+    """Fig. 6 in numbers: mean E % per method at the sparsest, a middle and the densest D_com, each
+    with the mean exchanges in all it took (X)."""
     densities = sorted({r["density"] for r in rows})
     shown = [densities[0], densities[len(densities) // 2], densities[-1]]
-    print("Fig. 6 in numbers: mean E % (columns: D_com " + " / ".join(f"{d:.1f}" for d in shown) + ")")
+    print("Fig. 6 in numbers: mean E % [mean exchanges X] (columns: D_com " + " / ".join(f"{d:.1f}" for d in shown)
+          + ")")
     for method in [m for m in sim.ALL_METHODS if any(r["method"] == m for r in rows)]:
         for robots in sorted({r["robots"] for r in rows}):
             for rounds in sorted({r["rounds"] for r in rows if r["method"] == method}, key=lambda x: -1 if x is None
@@ -66,7 +74,8 @@ def print_mean_table(rows: list[dict]) -> None:
                 cells = {r["density"]: r for r in rows
                          if r["method"] == method and r["robots"] == robots and r["rounds"] == rounds}
                 label = "per step" if rounds is None else f"L={rounds}"
-                values = " / ".join(f"{cells[d]['mean']:7.1f}" if d in cells else "      -" for d in shown)
+                values = " / ".join(f"{cells[d]['mean']:7.1f} [{cells[d]['exchanges']:5.1f}]" if d in cells
+                                    else "      -        " for d in shown)
                 extra = " / ".join(f"{cells[d]['unmet_at_end']:.2f}" if d in cells else "-" for d in shown)
                 print(f"  {sim.LABELS[method]:<10} N={robots:<3} {label:<9} {values}   "
                       f"(robots with conflicts unmet at T: {extra})")
@@ -139,10 +148,14 @@ def main() -> None:
     parser.add_argument("--skip-grid", action="store_true", help="only convergence and step cost")
     parser.add_argument("--checkpoint", type=Path, action="append", default=[],
                         help="DGNN-GA model file instead of the shipped one, one per L (repeatable)")
+    parser.add_argument("--msg-bytes", default="1400", help="cap on one robot's message, bytes (none: unlimited)")
     args = parser.parse_args()
+    from fleet.methods._common import parse_msg_bytes
+
+    msg_bytes = parse_msg_bytes(args.msg_bytes)
     t0 = time.perf_counter()
     if not args.skip_grid:
-        run_full_grid(args.workers, args.runs, args.out, args.checkpoint)
+        run_full_grid(args.workers, args.runs, args.out, args.checkpoint, msg_bytes)
         print()
     convergence(args.runs)
     print()

@@ -88,6 +88,21 @@ def assign(
                    f" -> {out}")
 
 
+def dgnn_message_bytes(path: Path | None, robots: int) -> int:
+    """Bytes of a DGNN-GA robot's message (msgpack + envelope, as the wire counts it) with this
+    model at N = M = `robots`: its kept goals x width, the same every exchange."""
+    from fleet.instances import generate as gen
+    from fleet.methods._common import message_bytes
+    from fleet.methods.dgnn_robot import DGNNRobot
+    from fleet.methods.per_robot import contexts
+    from fleet.robot import Weights
+
+    weights = Weights.load(path)
+    inst, _ = gen(1, max(robots, 2), density=1.0, seed=0)
+    ctx = contexts(inst.adjacency[0], inst.goals, weights.config.rounds)[0]
+    return message_bytes(DGNNRobot(ctx, inst.costs[0, 0], weights).outgoing())
+
+
 def cli_msg_bytes(text: str) -> int | None:
     """--msg-bytes as the commands take it (a clear error, never a traceback)."""
     from fleet.methods._common import parse_msg_bytes
@@ -212,9 +227,12 @@ def evaluate(
     seed: int = typer.Option(2024, help="seed of the test sets"),
     limit: bool = typer.Option(True, help="also compute the information limit (exact assignment within L hops)"),
     out: Path | None = typer.Option(None, "--out", help="folder for the PNG plot and results.json"),
+    msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes; "
+                                  "a model whose message does not fit is refused; 0 or 'none': unlimited"),
     as_json: bool = typer.Option(False, "--json", help="print the cells as JSON"),
 ) -> None:
-    """Evaluate DGNN-GA models as the paper does: F1 per team size and density, E %, conflict-free share."""
+    """Evaluate DGNN-GA models as the paper does: F1 per team size and density, E %, conflict-free share.
+    E % is after the resolution: X is the mean message exchanges in all (L + resolution rounds)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -235,32 +253,43 @@ def evaluate(
         bin_list = tuple(zip(edges[:-1], edges[1:], strict=True))
     if cost not in ("uniform", "sqdist"):
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
+    budget = cli_msg_bytes(msg_bytes)
     models = {p.stem: p for p in checkpoint} if checkpoint else {"default": None}
-    for p in models.values():
+    sent = {}
+    for name, p in models.items():
         if p is not None:
             read_model_file(p)  # a clear error before minutes of test-set generation
+        sent[name] = dgnn_message_bytes(p, max(sizes))
+        if budget is not None and sent[name] > budget:
+            raise FleetError(f"model {name} sends {sent[name]} B a message at N = {max(sizes)}, "
+                             f"over --msg-bytes {budget}")
     sets = make_test_sets(sizes, bin_list, graphs, cost, seed)
     err = Console(stderr=True)
     with err.status("evaluating") as status:
         cells = evaluate_models(models, sets, with_limit=limit, progress=lambda s: status.update(s))
     summary = summarize(cells)
+    # Bytes of one robot's message per model (at the largest N), beside the budget it was held to.
+    budgets = {"msg_bytes": budget, "message_bytes": sent}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary},
-                                                     indent=1))
+        (out / "results.json").write_text(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary}
+                                                     | budgets, indent=1))
         plot_cells(cells, out / f"f1_{cost}.png", f"DGNN-GA test F1 ({cost} costs)")
     if as_json:
-        typer.echo(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary}))
+        typer.echo(json.dumps({"cells": [c.to_dict() for c in cells], "summary": summary} | budgets))
         return
     console = Console()
     for model, per in summary.items():
         table = Table(title=f"{model}: {cost} costs, {graphs} graphs per cell")
-        for col in ("N", "density %", "F1 %", "limit F1 %", "decoded F1 %", "E %", "limit E %", "conflict-free %"):
+        for col in ("N", "density %", "F1 %", "limit F1 %", "decoded F1 %", "E %", "X", "limit E %", "limit X",
+                    "conflict-free %"):
             table.add_column(col, justify="right")
         for c in (c for c in cells if c.model == model):
             table.add_row(str(c.robots), f"{100 * c.density:.0f}", f"{100 * c.f1:.1f}",
                           "-" if c.limit_f1 is None else f"{100 * c.limit_f1:.1f}", f"{100 * c.decoded_f1:.1f}",
-                          f"{c.gap_percent:.1f}", "-" if c.limit_gap_percent is None else f"{c.limit_gap_percent:.1f}",
+                          f"{c.gap_percent:.1f}", "-" if c.exchanges is None else f"{c.exchanges:.1f}",
+                          "-" if c.limit_gap_percent is None else f"{c.limit_gap_percent:.1f}",
+                          "-" if c.limit_exchanges is None else f"{c.limit_exchanges:.1f}",
                           f"{100 * c.conflict_free:.0f}")
         console.print(table)
         t1 = Table(title=f"{model}: Table I (min F1 over densities) beside the paper's N_T = 10 column")

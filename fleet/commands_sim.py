@@ -15,7 +15,7 @@ from fleet.errors import FleetError
 
 CSV_COLUMNS = ("method", "schedule", "robots", "rounds", "density", "density_measured", "comm_range", "runs",
                "mean", "q1", "median", "q3", "min", "max", "start_conflicts", "met_switches", "improve_switches",
-               "unmet_at_end", "arrived", "rounds_used", "converged", "seconds")
+               "unmet_at_end", "arrived", "rounds_used", "converged", "exchanges", "msg_bytes", "seconds")
 
 
 def register(app: typer.Typer) -> None:
@@ -56,24 +56,28 @@ def sim(
     workers: int = typer.Option(min(2, os.cpu_count() or 1), help="processes (spawned) to spread the runs over"),
     checkpoint: list[Path] | None = typer.Option(None, help="DGNN-GA model file(s) to use instead of the shipped "
                                                  "ones, one per L (repeat the option)"),
+    msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
+                                  "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
 ) -> None:
     """Drive the robots for T seconds with each method and score the paths driven (E %, eq. 16)."""
     from fleet import sim as fsim
+    from fleet.commands_learning import cli_msg_bytes
 
+    budget = cli_msg_bytes(msg_bytes)
     motion = fsim.Motion(duration=duration, dt=dt, speed=speed)
     rounds_list = _ints(rounds, "--rounds") if rounds else (fsim.QUICK_ROUNDS if quick else fsim.DEFAULT_ROUNDS)
     if min(rounds_list) < 0:
         raise FleetError(f"--rounds must be >= 0, got {list(rounds_list)}")
     checkpoints = _checkpoints_by_rounds(checkpoint or [])
     if methods is None:
-        chosen, skip, missing = fsim.available_methods(fsim.ALL_METHODS, rounds_list, checkpoints)
+        chosen, skip, missing = fsim.available_methods(fsim.ALL_METHODS, rounds_list, checkpoints, budget)
     else:
         wanted = [m.strip() for m in methods.split(",") if m.strip()]
         unknown = [m for m in wanted if m not in fsim.ALL_METHODS]
         if unknown or not wanted:
             raise FleetError(f"unknown method(s) {', '.join(unknown) or repr(methods)}; "
                              f"choose from {', '.join(fsim.ALL_METHODS)}")
-        chosen, skip, missing = fsim.available_methods(wanted, rounds_list, checkpoints)
+        chosen, skip, missing = fsim.available_methods(wanted, rounds_list, checkpoints, budget)
         if missing:  # asked for by name: do not quietly leave it out
             raise FleetError("; ".join(f"{k} cannot run: {v}" for k, v in missing.items()))
     grid = fsim.Grid(
@@ -83,7 +87,7 @@ def sim(
         densities=(_floats(densities, "--densities") if densities
                    else (fsim.QUICK_DENSITIES if quick else fsim.DEFAULT_DENSITIES)),
         runs=runs if runs is not None else (fsim.QUICK_RUNS if quick else 100),
-        seed=seed, motion=motion, skip=skip, checkpoints=tuple(sorted(checkpoints.items())))
+        seed=seed, motion=motion, skip=skip, checkpoints=tuple(sorted(checkpoints.items())), msg_bytes=budget)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -112,7 +116,7 @@ def sim(
         typer.echo(json.dumps({
             "methods": list(grid.methods), "unavailable": missing, "robots": list(grid.robots),
             "rounds": list(grid.rounds), "densities": list(grid.densities), "runs": grid.runs, "seed": seed,
-            "duration": duration, "dt": dt, "speed": speed, "seconds": round(seconds, 2),
+            "duration": duration, "dt": dt, "speed": speed, "msg_bytes": budget, "seconds": round(seconds, 2),
             "settings": fsim.summary_rows(rows),
             "table2": {m: {str(n): c for n, c in v.items()} for m, v in fsim.table2(rows).items()},
             "random_bound": {k: {str(n): x for n, x in v.items()} for k, v in fsim.random_bound(rows).items()},
@@ -203,4 +207,42 @@ def plot_fig6(out: Path, rows: list[dict], grid) -> list[Path]:
     path = out / "fig6.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return [path]
+    return [path, plot_fig6_exchanges(out, rows, grid)]
+
+
+def plot_fig6_exchanges(out: Path, rows: list[dict], grid) -> Path:
+    """Mean E % against the mean message exchanges used in all (method + resolution), one panel
+    per N, one point per setting (L, D_com): methods compared at what they really exchange."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fleet import sim as fsim
+
+    robots_list = sorted({r["robots"] for r in rows})
+    methods = [m for m in fsim.ALL_METHODS if any(r["method"] == m for r in rows)]
+    fig, axes = plt.subplots(1, len(robots_list), squeeze=False, figsize=(3.8 * len(robots_list), 3.2))
+    for j, robots in enumerate(robots_list):
+        ax = axes[0, j]
+        for method in methods:
+            cells = sorted((r for r in rows if r["method"] == method and r["robots"] == robots),
+                           key=lambda r: (r["exchanges"], r["mean"]))
+            if cells:
+                ax.plot([c["exchanges"] for c in cells], [c["mean"] for c in cells], "o", markersize=3,
+                        label=fsim.LABELS[method])
+        ax.set_xscale("symlog", linthresh=10)
+        ax.set_yscale("symlog", linthresh=10)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(f"N = {robots}", fontsize=9)
+        ax.set_xlabel("mean exchanges in all")
+        if j == 0:
+            ax.set_ylabel("mean E (%)")
+    axes[0, 0].legend(fontsize=7)
+    budget = "unlimited" if grid.msg_bytes is None else f"{grid.msg_bytes} B a message"
+    fig.suptitle(f"E % against the exchanges used (each point one (L, D_com); {budget})", fontsize=10)
+    fig.tight_layout()
+    path = out / "fig6_exchanges.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

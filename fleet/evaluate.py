@@ -90,13 +90,16 @@ class Cell:
     conflict_free: float
     limit_f1: float | None = None
     limit_gap_percent: float | None = None
+    # Mean message exchanges in all: the L rounds plus the resolution's (E % is at these, not at L).
+    exchanges: float | None = None
+    limit_exchanges: float | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndarray | None,
-                     limit: np.ndarray | None) -> Cell:
+                     limit: np.ndarray | None, rounds: int | None = None) -> Cell:
     inst = ts.inst
     label = ts.label
     decoded = one_hot(choice, inst.goals)
@@ -105,10 +108,14 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
                 f1_score(scores > 0.5, label) if scores is not None else f1_score(decoded, label),
                 f1_score(decoded, label), float(gap_percent(inst.costs, res.assignment, ts.optimal).mean()),
                 float((res.conflicts == 0).mean()))
+    if rounds is not None:
+        cell.exchanges = float(rounds + res.rounds.mean())
     if limit is not None:
         cell.limit_f1 = f1_score(one_hot(limit, inst.goals), label)
         lres = resolve(limit, inst.costs, inst.adjacency)
         cell.limit_gap_percent = float(gap_percent(inst.costs, lres.assignment, ts.optimal).mean())
+        if rounds is not None:
+            cell.limit_exchanges = float(rounds + lres.rounds.mean())
     return cell
 
 
@@ -131,7 +138,7 @@ def evaluate_models(models: dict[str, Path | None], sets: Sequence[TestSet], wit
                 if (si, rounds) not in limits:
                     limits[(si, rounds)] = information_limit(ts.inst, rounds)
                 limit = limits[(si, rounds)]
-            cells.append(evaluate_choices(name, ts, choice.assignment, choice.scores, limit))
+            cells.append(evaluate_choices(name, ts, choice.assignment, choice.scores, limit, rounds))
     return cells
 
 

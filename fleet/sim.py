@@ -42,6 +42,7 @@ import scipy.sparse.csgraph
 
 from fleet.errors import FleetError
 from fleet.instances import Instances, disk_graph, generate, hungarian
+from fleet.methods._common import DEFAULT_MSG_BYTES
 from fleet.metrics import complete_on_the_way
 from fleet.resolve import count_conflicts, resolve_step
 
@@ -114,6 +115,7 @@ class Outcome:
     unmet_at_end: np.ndarray  # int [B]: robots still sharing a goal at T (settled as if they met)
     trace: dict[str, np.ndarray] | None = None  # with record=True: times, pos, goal, links
     step_seconds: float = 0.0  # wall time per time step of the motion loop (all B runs together)
+    steps_active: np.ndarray | None = None  # int [B]: time steps before the run settled (LH, D-CAPT: rounds)
 
     @property
     def gap(self) -> np.ndarray:
@@ -257,6 +259,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
     start_conflicts = count_conflicts(choice)
     step_length = motion.speed * motion.dt
     active = np.ones(b, dtype=bool)  # runs in which something can still change
+    steps_active = np.zeros(b, dtype=np.int64)
     trace = {"pos": [pos.copy()], "goal": [choice.copy()], "links": []} if record else None
     every_run = reference or record
 
@@ -265,6 +268,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         rows = np.arange(b) if every_run else np.flatnonzero(active)
         if rows.size == 0:
             break  # every run has settled: all robots on distinct goals, nothing moves again
+        steps_active += active
         p, c, ranges = pos[rows], choice[rows], comm_range[rows]
         adjacency = costs = None
         if improve is not None or every_run:
@@ -342,15 +346,16 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         trace = {"times": np.arange(len(trace["pos"])) * motion.dt, "pos": np.stack(trace["pos"], 1),
                  "goal": np.stack(trace["goal"], 1), "links": np.stack(trace["links"], 1)}
     return Outcome(cost, optimal, goal, driven, left, arrival, start_conflicts, met_switches,
-                   improve_switches, unmet, trace, step_seconds)
+                   improve_switches, unmet, trace, step_seconds, steps_active)
 
 
 # ----------------------------------------------------------------------------- methods
 
 
-def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | None = None) -> str | None:
+def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | None = None,
+                       msg_bytes: int | None = None) -> str | None:
     """Why a method cannot run in this tree with L = `rounds` (None: it can). `checkpoint`: a
-    DGNN-GA model file to use instead of the shipped one.
+    DGNN-GA model file to use instead of the shipped one; `msg_bytes`: its byte budget.
 
     The methods are written in parallel and DGNN-GA needs a model file per L, so this tries the
     real thing on a tiny instance rather than guessing from file names.
@@ -363,6 +368,10 @@ def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | N
                 return f"{module} is not there yet ({exc})"
             if not hasattr(mod, attr):
                 return f"{module} has no {attr}()"
+        try:
+            moving_round(name, 3, msg_bytes)
+        except ValueError as exc:
+            return str(exc)
         return None
     from fleet.methods import REGISTRY
 
@@ -370,7 +379,7 @@ def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | N
         return f"unknown method {name!r}"
     try:
         inst, _ = generate(1, 3, density=1.0, seed=0)
-        _method(name, checkpoint).assign(inst, 1 if rounds is None else int(rounds), seed=0)
+        _method(name, checkpoint, msg_bytes).assign(inst, 1 if rounds is None else int(rounds), seed=0)
     except ModuleNotFoundError as exc:
         return f"its module is not there yet ({exc})"
     except FleetError as exc:  # e.g. no model file for this L
@@ -381,14 +390,15 @@ def method_unavailable(name: str, rounds: int | None = None, checkpoint: str | N
 
 
 def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] = DEFAULT_ROUNDS,
-                      checkpoints: dict[int, str] | None = None
+                      checkpoints: dict[int, str] | None = None, msg_bytes: int | None = None
                       ) -> tuple[list[str], frozenset[tuple[str, int]], dict[str, str]]:
     """The methods that run for at least one L, the (method, L) pairs that do not, and why.
-    `checkpoints`: DGNN-GA model files by L, used instead of the shipped models."""
+    `checkpoints`: DGNN-GA model files by L, used instead of the shipped models; `msg_bytes`: the
+    byte budget they must run with."""
     ok, skip, missing = [], set(), {}
     for name in names:
         if name in MOVING_METHODS:  # no L: one round per time step
-            reason = method_unavailable(name)
+            reason = method_unavailable(name, msg_bytes=msg_bytes)
             if reason is None:
                 ok.append(name)
             else:
@@ -396,7 +406,7 @@ def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] 
             continue
         reasons = {}
         for r in rounds:
-            reason = method_unavailable(name, r, (checkpoints or {}).get(r) if name == "dgnn" else None)
+            reason = method_unavailable(name, r, (checkpoints or {}).get(r) if name == "dgnn" else None, msg_bytes)
             if reason is not None:
                 reasons[r] = reason
                 skip.add((name, r))
@@ -408,30 +418,47 @@ def available_methods(names: Iterable[str] = ALL_METHODS, rounds: Iterable[int] 
 
 
 @functools.cache
-def _method(name: str, checkpoint: str | None = None):
+def _method(name: str, checkpoint: str | None = None, msg_bytes: int | None = None):
     from fleet.methods import get_method
 
     # Loaded once per process (DGNN-GA reads its model file).
-    return get_method(name) if checkpoint is None else get_method(name, checkpoint=checkpoint)
+    options = {} if checkpoint is None else {"checkpoint": checkpoint}
+    return get_method(name, msg_bytes=msg_bytes, **options)
+
+
+def moving_round(method: str, goals: int, msg_bytes: int | None = None) -> ImproveRound:
+    """The per-step round of LH or D-CAPT under a byte budget (their cost rows cut to fit)."""
+    from fleet.methods._common import row_capacity
+
+    module = importlib.import_module(MOVING_METHODS[method])
+    cap = row_capacity(msg_bytes, goals, module._BASE)
+    return module.improve_round if cap is None else functools.partial(module.improve_round, cap=cap)
 
 
 def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int | None, seed: int,
-               motion: Motion = Motion(), checkpoint: str | None = None,
+               motion: Motion = Motion(), checkpoint: str | None = None, msg_bytes: int | None = None,
                **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
     """One method on a batch of instances: its start, then the motion. Also returns what the
-    method reported at the start (rounds used, converged)."""
+    method reported at the start (rounds used, converged) and the message exchanges of each run:
+    the method's and the start resolution's, or for LH and D-CAPT their two a time step (request
+    and reply) until the run settled. `msg_bytes` caps one robot's message in one exchange."""
     b, n, m = inst.costs.shape
     rng = np.random.default_rng(seed)
     if method in MOVING_METHODS:
-        improve = importlib.import_module(MOVING_METHODS[method]).improve_round
+        improve = moving_round(method, m, msg_bytes)
         initial = importlib.import_module(INITIAL_ASSIGNMENT).initial_assignment(b, n, m, rng)
         outcome = simulate(inst.robot_pos, inst.goal_pos, comm_range, initial, motion, improve=improve,
                            **sim_options)
-        info = {"rounds_used": np.full(b, motion.steps), "converged": np.zeros(b, dtype=bool)}
+        from fleet.methods import get_method
+
+        per_round = get_method(method).exchanges_per_round
+        info = {"rounds_used": np.full(b, motion.steps), "converged": np.zeros(b, dtype=bool),
+                "exchanges": per_round * outcome.steps_active}
         return outcome, info
-    result = _method(method, checkpoint).assign(inst, int(rounds), seed=seed, resolve_conflicts=True)
+    result = _method(method, checkpoint, msg_bytes).assign(inst, int(rounds), seed=seed, resolve_conflicts=True)
     outcome = simulate(inst.robot_pos, inst.goal_pos, comm_range, result.assignment, motion, **sim_options)
-    return outcome, {"rounds_used": result.choice.rounds_used, "converged": result.choice.converged}
+    return outcome, {"rounds_used": result.choice.rounds_used, "converged": result.choice.converged,
+                     "exchanges": result.exchanges}
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -448,6 +475,7 @@ class Grid:
     motion: Motion = Motion()
     skip: frozenset[tuple[str, int]] = frozenset()  # (method, L) that cannot run here
     checkpoints: tuple[tuple[int, str], ...] = ()  # (L, DGNN-GA model file) instead of the shipped ones
+    msg_bytes: int | None = DEFAULT_MSG_BYTES  # cap on one robot's message in one exchange (None: unlimited)
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -460,6 +488,12 @@ class Grid:
             raise FleetError(f"--rounds must be >= 0, got {list(self.rounds)}")
         if not self.densities or not all(0.0 <= d <= 1.0 for d in self.densities):
             raise FleetError(f"--densities must lie in [0, 1], got {list(self.densities)}")
+        from fleet.methods._common import check_budget
+
+        try:
+            check_budget(self.msg_bytes)
+        except ValueError as exc:
+            raise FleetError(str(exc)) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -475,6 +509,7 @@ class Task:
     seed: int
     motion: Motion
     checkpoints: tuple[tuple[int, str], ...] = ()
+    msg_bytes: int | None = DEFAULT_MSG_BYTES
 
 
 def instance_seed(seed: int, robots: int) -> int:
@@ -500,7 +535,7 @@ def run_task(task: Task) -> list[dict]:
         checkpoint = dict(task.checkpoints).get(rounds) if task.method == "dgnn" else None
         outcome, info = run_method(inst, comm_range, task.method, rounds,
                                    method_seed(task.seed, task.robots, task.density_index, task.method), task.motion,
-                                   checkpoint=checkpoint)
+                                   checkpoint=checkpoint, msg_bytes=task.msg_bytes)
         gap = outcome.gap
         q1, median, q3 = np.percentile(gap, [25, 50, 75])
         rows.append({
@@ -515,6 +550,7 @@ def run_task(task: Task) -> list[dict]:
             "unmet_at_end": float(outcome.unmet_at_end.mean()),
             "arrived": float(np.isfinite(outcome.arrival).mean()),
             "rounds_used": float(np.mean(info["rounds_used"])), "converged": float(np.mean(info["converged"])),
+            "exchanges": float(np.mean(info["exchanges"])), "msg_bytes": task.msg_bytes,
             "gaps": gap,
         })
     seconds = time.perf_counter() - t0
@@ -532,7 +568,7 @@ def tasks_for(grid: Grid) -> list[Task]:
         for robots in grid.robots:
             for k, density in enumerate(grid.densities):
                 tasks.append(Task(method, robots, float(density), k, rounds, grid.runs, grid.seed, grid.motion,
-                                  grid.checkpoints))
+                                  grid.checkpoints, grid.msg_bytes))
     return tasks
 
 
@@ -580,10 +616,12 @@ def table2(rows: list[dict]) -> dict[str, dict[int, dict]]:
     out: dict[str, dict[int, dict]] = {}
     for row in rows:
         cell = out.setdefault(row["method"], {}).setdefault(row["robots"], {"min": None, "max": None})
+        where = {"q3": row["q3"], "rounds": row["rounds"], "density": row["density"],
+                 "exchanges": row.get("exchanges")}
         if cell["min"] is None or row["q3"] < cell["min"]["q3"]:
-            cell["min"] = {"q3": row["q3"], "rounds": row["rounds"], "density": row["density"]}
+            cell["min"] = where
         if cell["max"] is None or row["q3"] > cell["max"]["q3"]:
-            cell["max"] = {"q3": row["q3"], "rounds": row["rounds"], "density": row["density"]}
+            cell["max"] = where
     return out
 
 
@@ -592,10 +630,16 @@ def _where(cell: dict) -> str:
     return f"{rounds},D{cell['density']:.1f}"
 
 
+def _exchanges(cell: dict) -> str:
+    return "-" if cell.get("exchanges") is None else f"{cell['exchanges']:.1f}"
+
+
 def format_table2(rows: list[dict]) -> str:
     t = table2(rows)
-    lines = ["Table II: third quartile q of E % (min / max over the settings (L, D_com)), ours vs the paper",
-             f"{'method':<10}{'N':>4}  {'ours min':>9} {'at':<10} {'ours max':>9} {'at':<10}  paper min / max"]
+    lines = ["Table II: third quartile q of E % (min / max over the settings (L, D_com)), ours vs the paper;",
+             "X: mean message exchanges in all at that setting (method + resolution; LH, D-CAPT: 2 a time step)",
+             f"{'method':<10}{'N':>4}  {'ours min':>9} {'at':<10} {'X':>6} {'ours max':>9} {'at':<10} {'X':>6}"
+             f"  paper min / max"]
     for method in [m for m in ALL_METHODS if m in t]:
         for robots in sorted(t[method]):
             cell = t[method][robots]
@@ -607,7 +651,8 @@ def format_table2(rows: list[dict]) -> str:
             else:
                 ref = "-"
             lines.append(f"{LABELS[method]:<10}{robots:>4}  {cell['min']['q3']:>9.1f} {_where(cell['min']):<10} "
-                         f"{cell['max']['q3']:>9.1f} {_where(cell['max']):<10}  {ref}")
+                         f"{_exchanges(cell['min']):>6} {cell['max']['q3']:>9.1f} {_where(cell['max']):<10} "
+                         f"{_exchanges(cell['max']):>6}  {ref}")
     lines.append("The paper's DHBA, LH and D-CAPT columns: the extracted text has two columns left for three "
                  "methods, unattributed:")
     for name, values in PAPER_TABLE2_UNATTRIBUTED.items():

@@ -237,14 +237,15 @@ def _rows():
     rows = []
     for method, q3s in (("cbaa", [100.0, 50.0, 200.0]), ("random", [300.0, 150.0, 120.0])):
         for q3, density in zip(q3s, (0.1, 0.5, 1.0), strict=True):
-            rows.append({"method": method, "robots": 5, "rounds": 1, "density": density, "q3": q3, "mean": q3 + 1})
+            rows.append({"method": method, "robots": 5, "rounds": 1, "density": density, "q3": q3, "mean": q3 + 1,
+                         "exchanges": 2 + density})
     return rows
 
 
 def test_table2_takes_min_and_max_of_the_third_quartile():
     t = sim.table2(_rows())
-    assert t["cbaa"][5]["min"] == {"q3": 50.0, "rounds": 1, "density": 0.5}
-    assert t["cbaa"][5]["max"]["q3"] == 200.0
+    assert t["cbaa"][5]["min"] == {"q3": 50.0, "rounds": 1, "density": 0.5, "exchanges": 2.5}
+    assert t["cbaa"][5]["max"]["q3"] == 200.0 and t["cbaa"][5]["max"]["exchanges"] == 3.0
     text = sim.format_table2(_rows())
     assert "77 / 144" in text and "column 3" in text
     bound = sim.random_bound(_rows())
