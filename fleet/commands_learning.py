@@ -20,12 +20,15 @@ def register(app: typer.Typer) -> None:
 
 
 def assign(
-    method: str = typer.Option(..., "--method", "-m", help="dgnn, hungarian, cbaa, dhba, lh, dcapt or random"),
+    method: str = typer.Option(..., "--method", "-m", help="dgnn, dhba, cbaa, lh, dcapt, auction, dgnn-auction "
+                                                           "(what the fleet can fly), hungarian or random"),
     rounds: int = typer.Option(5, "--rounds", "-L", help="communication rounds L (one-hop, synchronous)"),
     inp: Path = typer.Option(..., "--in", help="instance file (.npz with costs, adjacency)"),
     out: Path = typer.Option(..., "--out", help="where to write assignment [B, N] (and scores for dgnn)"),
-    checkpoint: Path | None = typer.Option(None, help="dgnn model file (default: the shipped model)"),
-    seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random)"),
+    checkpoint: Path | None = typer.Option(None, help="dgnn / dgnn-auction model file (default: the shipped model "
+                                                      "of the instances' cost family)"),
+    seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
+                                     "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
     exchanges_max: int | None = typer.Option(None, "--exchanges-max",
                                              help="cap on message exchanges in all (method + resolution)"),
@@ -45,7 +48,7 @@ def assign(
     budget = cli_msg_bytes(msg_bytes)
     inst = load(inp)
     options = {}
-    if method == "dgnn" and checkpoint is not None:
+    if method in ("dgnn", "dgnn-auction") and checkpoint is not None:
         options["checkpoint"] = checkpoint
     try:
         m = get_method(method, msg_bytes=budget, **options)
