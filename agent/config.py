@@ -89,7 +89,7 @@ class FleetConfig:
     ground_station: str = "ground-station"
     ground_station_listen: tuple[str, ...] = ()
     rounds: int | None = None  # L; None = the model's (dgnn) or DEFAULT_ROUNDS
-    method: str = "dgnn"  # the assignment method the agents run (fleet.methods.ROBOT_REGISTRY)
+    method: str = "dhba"  # the assignment method the agents run (fleet.methods.ROBOT_REGISTRY, DEFAULT_METHOD)
     exchanges_max: int | None = None  # cap on a mission's message exchanges, method and resolution together
     msg_bytes: int | None = 1400  # cap on one robot's message in one exchange (None: unlimited)
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
@@ -268,9 +268,9 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     rounds = data.get("rounds")
     if rounds is not None and (isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1):
         raise ConfigError(f"{where}: rounds must be a positive integer (or left out: the model's L)")
-    method = data.get("method", "dgnn")
-    from fleet.methods import ROBOT_REGISTRY
+    from fleet.methods import DEFAULT_METHOD, ROBOT_REGISTRY
 
+    method = data.get("method", DEFAULT_METHOD)
     if method not in ROBOT_REGISTRY:
         raise ConfigError(f"{where}: method {method!r} is not one the fleet runs; choose one of "
                           + ", ".join(ROBOT_REGISTRY))

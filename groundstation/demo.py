@@ -69,7 +69,7 @@ class DemoOptions:
     checkpoint: Path | None = None
     save_instance: Path | None = None
     workdir: Path | None = None
-    method: str = "dgnn"
+    method: str = "dhba"  # fleet.methods.DEFAULT_METHOD
 
     def check(self) -> None:
         """A user mistake is one clear line, before anything starts."""
@@ -562,7 +562,8 @@ def register(app: typer.Typer) -> None:
 def demo(
     robots: int = typer.Option(5, "--robots", "-n", help="drones (simulated vehicles and agents)"),
     rounds: int = typer.Option(5, "--rounds", "-L", help="the method's rounds L (dgnn: the model's)"),
-    method: str = typer.Option("dgnn", "--method", "-m", help="the assignment method the agents run"),
+    method: str = typer.Option("dhba", "--method", "-m", help="the assignment method the agents run: the fleet's "
+                               "default (see the README), or dgnn, cbaa, lh, dcapt, auction, dgnn-auction"),
     seed: int | None = typer.Option(None, help="seed of the positions and goals (default: random, printed)"),
     comm_range: float | None = typer.Option(
         None, "--comm-range", help=f"radio range in m (default: the range of a graph with {DEFAULT_DENSITY:.0%} "

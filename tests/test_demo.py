@@ -60,8 +60,8 @@ def decided(workdir: Path) -> bool:
 
 def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
     inst_path = tmp_path / "demo.npz"
-    result = run_demo("--robots", "5", "--rounds", str(L), "--seed", "7", "--speed", "10", "--checkpoint", str(model),
-                      "--save-instance", str(inst_path))
+    result = run_demo("--robots", "5", "--method", "dgnn", "--rounds", str(L), "--seed", "7", "--speed", "10",
+                      "--checkpoint", str(model), "--save-instance", str(inst_path))
     n = 5
     assert result["round_timeouts"] == 0, "a round went on without a neighbour: the result is not comparable"
     assert result["costs_match"], "the saved costs are not the ones the agents computed"
@@ -114,7 +114,7 @@ def test_demo_flies_ardupilot(tmp_path, model):
     (["--robots", "1"], "--robots"),
     (["--autopilot", "foo"], "--autopilot"),
     (["--save-instance", "out.txt"], ".npz"),
-    (["--rounds", "3"], "L = 5"),
+    (["--method", "dgnn", "--rounds", "3"], "L = 5"),
 ])
 def test_bad_option_is_one_clear_line(tmp_path, model, args, message):
     proc = subprocess.run(FLEET + ["demo", "--checkpoint", str(model), *args], capture_output=True, text=True,
