@@ -69,12 +69,12 @@ def evaluate(path: Path, sets, rounds: int = 5):
 
 
 def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int, graphs_200: int,
-                      results: dict) -> None:
+                      results: dict, sizes=SQ_SIZES + ZERO_SHOT) -> None:
     print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
           f"{large_graphs}, N = 200: {graphs_200})", flush=True)
     print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  limit E %  conflict-free %  target")
     cells = []
-    for n in SQ_SIZES + ZERO_SHOT:
+    for n in sizes:
         for di, dens in enumerate(SQ_DENSITIES):
             t0 = time.perf_counter()
             count = graphs_200 if n == 200 else large_graphs if n in ZERO_SHOT else graphs
@@ -91,9 +91,14 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
     results[f"sqdist_{gen_name}"] = cells
     small = [c["ratio"] for c in cells if c["robots"] in SQ_SIZES]
     large = [c["ratio"] for c in cells if c["robots"] in ZERO_SHOT]
-    row(f"[{gen_name}] worst F1 / limit, N = 5-50 (12 cells)", f"{min(small):.2f}", ">= 0.9", min(small) >= 0.9)
-    row(f"[{gen_name}] worst F1 / limit, zero-shot N = 100, 200", f"{min(large):.2f}", ">= 0.8", min(large) >= 0.8)
+    if small:
+        row(f"[{gen_name}] worst F1 / limit, N = 5-50 ({len(small)} cells)", f"{min(small):.2f}", ">= 0.9",
+            min(small) >= 0.9)
+    if large:
+        row(f"[{gen_name}] worst F1 / limit, zero-shot N = 100, 200", f"{min(large):.2f}", ">= 0.8", min(large) >= 0.8)
     for n, target in GAP_TARGETS.items():
+        if n not in sizes:
+            continue
         c = next(c for c in cells if c["robots"] == n and c["density_bin"] == SQ_DENSITIES[1])
         row(f"[{gen_name}] E % at N = {n}, D = 50 % (limit {c['limit_gap_percent']:.1f} %)",
             f"{c['gap_percent']:.1f} %", f"<= {target:.0f} %", c["gap_percent"] <= target)
@@ -155,6 +160,7 @@ def main() -> None:
                     help="graphs per cell at N = 200 (default: --graphs; quick 20; each takes ~0.5 s here)")
     ap.add_argument("--generators", default="generate,generate_varied")
     ap.add_argument("--parts", default="sqdist,uniform,speed,training")
+    ap.add_argument("--sizes", default=None, help="squared-distance team sizes (default 5,10,20,50,100,200)")
     ap.add_argument("--json", type=Path, default=None, help="also write all figures to this file")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
@@ -172,7 +178,8 @@ def main() -> None:
     t_all = time.perf_counter()
     for gen_name in args.generators.split(","):
         if "sqdist" in parts:
-            squared_distances(gen_name, model, graphs, large, graphs_200, results)
+            sizes = tuple(int(v) for v in args.sizes.split(",")) if args.sizes else SQ_SIZES + ZERO_SHOT
+            squared_distances(gen_name, model, graphs, large, graphs_200, results, sizes)
         if "uniform" in parts:
             uniform_costs(gen_name, uniform_model, graphs, results)
     if "speed" in parts:
@@ -182,11 +189,16 @@ def main() -> None:
         row("round message on the wire (K x (F + 2) x 4 + 100 B)", f"{size} B", "<= 1400 B", size <= 1400)
         results.update(robot_round_ms_n200=ms, message_bytes=size)
     if "training" in parts:
-        print("\n4. Training time of each shipped model (wall, data + epochs, 1 torch thread, shared 2-core machine)")
+        from fleet.train import total_training_seconds
+
+        print("\n4. Training time of each shipped model (wall, data + epochs, 1 torch thread, shared 2-core machine;"
+              " a warm-started model adds the time of the model it started from)")
         for name, path in shipped_models().items():
             meta = read_model_file(path).meta
-            minutes = (meta.get("train_seconds", 0) + meta.get("data_seconds", 0)) / 60
-            row(f"{name}: {meta.get('command', '')[:40]}", f"{minutes:.1f} min", "<= 30 min", minutes <= 30)
+            minutes = total_training_seconds(meta) / 60
+            how = f"{(meta.get('train_seconds', 0) + meta.get('data_seconds', 0)) / 60:.1f} min" + (
+                f" + {meta['init']['total_seconds'] / 60:.1f} min warm start" if "init" in meta else "")
+            row(f"{name} ({how})", f"{minutes:.1f} min", "<= 30 min", minutes <= 30)
             results.setdefault("training_minutes", {})[name] = minutes
     print(f"\n(benchmark wall time {(time.perf_counter() - t_all) / 60:.1f} min)")
     if args.json:

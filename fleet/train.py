@@ -186,8 +186,9 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
         model_cfg = dataclasses.replace(model_cfg, cost_scale=round(scale, 3))
     data_seconds = time.perf_counter() - t_data
     model = DGNNGA(model_cfg)
+    init_note = {}
     if cfg.init is not None:
-        init_weights(model, cfg.init)
+        init_note = {"init": init_weights(model, cfg.init)}
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     batches_per_epoch = sum(math.ceil(len(d) / cfg.batch) for d in train_sets)
     total_steps = max(1, batches_per_epoch * cfg.epochs)
@@ -245,24 +246,34 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, out: Path, resume: bool = Fa
                 for n, d in zip(cfg.robots, train_sets, strict=True)}
     meta = {"train_config": cfg.to_dict(), "epochs_done": len(history), "train_seconds": round(train_seconds, 1),
             "data_seconds": round(data_seconds, 1), "final": history[-1] if history else {}, **train_f1,
-            **(note or {})}
+            **init_note, **(note or {})}
     to_model_file(model, meta).save(out)
     return meta
 
 
-def init_weights(model: DGNNGA, path: str | Path) -> None:
+def total_training_seconds(meta: dict) -> float:
+    """Data + training time of a model file, plus that of the model it was warm-started from."""
+    own = float(meta.get("train_seconds", 0)) + float(meta.get("data_seconds", 0))
+    return own + float(meta.get("init", {}).get("total_seconds", 0))
+
+
+def init_weights(model: DGNNGA, path: str | Path) -> dict:
     """Warm start: copy every parameter of a model file whose name and shape match (a model for
-    L + 1 rounds gives all but its last layer); the encoder and decoder must match."""
+    L + 1 rounds gives all but its last layer); the encoder and decoder must match. Returns what
+    the model file's meta records of it (its command and total training time)."""
     from fleet.modelfile import read_model_file
 
     state = model.state_dict()
-    given = read_model_file(path).weights
+    source = read_model_file(path)
+    given = source.weights
     taken = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in given.items()
              if k in state and tuple(state[k].shape) == v.shape}
     if not any(k.startswith("enc.") for k in taken) or not any(k.startswith("dec.") for k in taken):
         raise FleetError(f"{path} does not fit this model configuration (encoder or decoder shapes differ)")
     state.update(taken)
     model.load_state_dict(state)
+    return {"path": str(path), "command": source.meta.get("command"),
+            "total_seconds": round(total_training_seconds(source.meta), 1)}
 
 
 def parse_sizes(text: str | Sequence[int]) -> tuple[int, ...]:

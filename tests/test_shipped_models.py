@@ -24,10 +24,13 @@ PINNED = {
     "default-L3": ("sqdist", 3, 0.6155, 40.92),
     "default-L4": ("sqdist", 4, 0.7017, 30.71),
     "default": ("sqdist", 5, 0.7579, 21.86),
-    "uniform": ("uniform", 5, 0.7612, 25.63),
+    "uniform": ("uniform", 5, 0.7601, 26.17),
 }
-F1_TOL = 0.004  # 3,000 robots: a model retrained with another seed, or another L, moves more than this
-GAP_TOL = 0.4  # E % points (or 8 % of the value, whichever is larger)
+# The computation is deterministic: the tolerances only absorb float32 summation order (a score at
+# the 0.5 threshold, a near tie flipping one robot's choice). The previous uniform model, fine-tuned
+# into the current one, differs by 0.0011 in F1 and 0.54 in E %: it fails on E %.
+F1_TOL = 0.0015
+GAP_TOL = 0.15  # E % points
 
 
 def fixed_test_set(family: str) -> Instances:
@@ -61,7 +64,7 @@ def test_shipped_model_scores_what_it_scored_when_shipped(name):
     assert (model_family(model), model.config.rounds) == (family, rounds)
     assert model.config.message_bytes() <= 1400
     got_f1, got_gap = score(path, family, rounds)
-    assert abs(got_f1 - f1) <= F1_TOL and abs(got_gap - gap) <= max(GAP_TOL, 0.08 * gap), (
+    assert abs(got_f1 - f1) <= F1_TOL and abs(got_gap - gap) <= GAP_TOL, (
         f"{name}: F1 {got_f1:.4f} (pinned {f1}), E % {got_gap:.2f} (pinned {gap})")
 
 
