@@ -246,7 +246,7 @@ class SimVehicle:
         self._takeoff_z: float | None = None  # target z (NED) of a takeoff in progress
         self._rtl_phase = "climb"
         self._speed_limit = c.speed
-        self._setpoint_times: deque[float] = deque(maxlen=4096)
+        self._setpoint_times: deque[float] = deque(maxlen=16384)  # 13 min at 20 Hz: long bench windows
         self._setpoints_received = 0
         self._last_setpoint_ned: np.ndarray | None = None
         self._commands_from: set = set()
