@@ -26,10 +26,13 @@ robots:
 ground_station:
   id: ground-station  # also the common name of its certificate (access control)
   listen: tcp/127.0.0.1:7450
-# Who hears whom in the DGNN-GA rounds: all (everyone reachable), range (disk graph over the
+# Who hears whom in a mission's exchanges: all (everyone reachable), range (disk graph over the
 # positions the robots join a mission with, metres), or list (links: {r0: [r1, r2], ...}).
 neighbours: {mode: range, range: 30}
-# rounds: 5            # L; left out = the model's own L (they must agree)
+method: dhba           # what the agents run: dhba (default), dgnn, cbaa, lh, dcapt, auction, dgnn-auction
+# rounds: 5            # L; left out: 5, or dgnn's model's own L (they must agree)
+# msg_bytes: 1400      # cap on one robot's message per exchange (one Wi-Fi / UDP frame); 0: no cap
+# exchanges_max: 12    # cap on the method's and the resolution's exchanges together
 round_timeout: 0.5     # s a round waits for a neighbour before going on without it
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
 state_period: 0.25     # s between state messages
