@@ -70,11 +70,14 @@ def assign(
               "exchanges": result.exchanges.astype(np.int64)}
     if result.choice.scores is not None:
         arrays["scores"] = result.choice.scores.astype(np.float32)
+    if out.suffix != ".npz":  # numpy would add it; the path printed must be the one written
+        out = out.with_name(out.name + ".npz")
+    if not out.parent.is_dir():
+        raise FleetError(f"cannot write {out}: no folder {out.parent} (create it first)")
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(out, **arrays)
     except OSError as exc:
-        raise FleetError(f"cannot write {out}: {exc}") from None
+        raise FleetError(f"cannot write {out}: {exc.strerror or exc}") from None
     gap = gap_percent(inst.costs, result.assignment, hungarian(inst.costs))
     summary = {
         "method": method, "rounds": rounds, "instances": inst.batch, "robots": inst.robots,

@@ -135,6 +135,11 @@ def load(path: str | Path) -> Instances:
         raise InstanceError(f"no such instance file: {path}")
     if path.stat().st_size == 0:
         raise InstanceError(f"instance file is empty: {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    if head != b"PK\x03\x04":  # not a zip archive: numpy would suggest unpickling it, never do that
+        raise InstanceError(f"{path} is not an .npz instance file (not a zip archive of arrays; "
+                            "`fleet generate` writes one)")
     try:
         with np.load(path, allow_pickle=False) as data:
             files = set(data.files)

@@ -64,6 +64,20 @@ def test_user_mistakes_are_one_clear_line(args, needle, tmp_path):
     assert needle in run.stderr and "Traceback" not in run.stderr
 
 
+def test_assign_names_its_mistakes_and_the_file_it_writes(tmp_path):
+    """Issue 11 item 12: a non-npz file is named as such (never numpy's hint to unpickle it), a
+    missing output folder is an error, and the path printed is the path written."""
+    (tmp_path / "notes.npz").write_text("hello")
+    run = fleet("assign", "--method", "dhba", "--in", str(tmp_path / "notes.npz"), "--out", str(tmp_path / "y.npz"))
+    assert run.returncode == 2 and "not an .npz instance file" in run.stderr and "pickle" not in run.stderr
+    assert fleet("generate", "--out", str(tmp_path / "x.npz"), "--robots", "4", "--count", "2").returncode == 0
+    run = fleet("assign", "--method", "dhba", "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "no" / "y"))
+    assert run.returncode == 2 and "no folder" in run.stderr and not (tmp_path / "no").exists()
+    run = fleet("assign", "--method", "dhba", "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "y"), "--json")
+    written = json.loads(run.stdout)["out"]
+    assert written == str(tmp_path / "y.npz") and (tmp_path / "y.npz").is_file()
+
+
 def test_information_limit_is_exact_with_full_communication_and_local_without():
     rng = np.random.default_rng(0)
     costs = rng.uniform(size=(3, 6, 6))
