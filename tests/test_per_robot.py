@@ -330,13 +330,18 @@ def run_scheduled(method, adjacency, rounds, resolution_rounds, costs):
     return method.assign(Instances(costs, adjacency), rounds, seed=3, resolution_rounds=resolution_rounds).assignment
 
 
-@pytest.mark.parametrize("name", decentralized())
-def test_final_output_ignores_costs_beyond_the_exchanges_used(name):
+def locality_cases():
+    out = [(name, None) for name in decentralized()]
+    return out + [(name, budget(name, "tight")) for name in budgeted()]
+
+
+@pytest.mark.parametrize(("name", "msg_bytes"), locality_cases())
+def test_final_output_ignores_costs_beyond_the_exchanges_used(name, msg_bytes):
     """After resolution, at its total exchanges X (method + resolution), a robot's goal does not
-    depend on the costs of robots more than X hops away. The schedule is that of the base run:
-    its method rounds, then X minus their exchanges of resolution."""
+    depend on the costs of robots more than X hops away, with or without a byte budget. The
+    schedule is that of the base run: its method rounds, then X minus their exchanges of resolution."""
     fixed = options(name)[2]
-    method = batched_method(name)
+    method = batched_method(name, msg_bytes)
     rounds = 1 if fixed is None else fixed
     inst, _ = generate(10, 14, density=0.15, seed=31)
     h = hops(inst.adjacency)

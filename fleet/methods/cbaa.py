@@ -34,7 +34,11 @@ enough on a lossless graph; an entry that did not fit stays news until it is sen
 point is reached only once every robot has delivered all its news, and there the tables are the
 unbudgeted CBAA's consensus (conflict-free on a connected graph); the budget only delays the
 rare rounds with more news than fits (typically a handful of bids change per round, while
-~77 entries fit in 1,400 B). The fixed point then also counts a change of what is still to send.
+73 entries fit in 1,400 B). The fixed point then also counts a change of what is still to send.
+Measured (30 instances a cell, N = 20 and 50, D = 20 / 50 / 90 %): at 1,400 B the choices and the
+exchanges to the fixed point equal the unlimited ones in every instance (the news always fits);
+at 400 B (10 entries) the same fixed point takes 1 to 1.6 exchanges more; at one entry a message
+(250 B) still the same fixed point, in 2.5 to 7 times the exchanges.
 The batched form under a budget keeps every robot's table explicitly (`choose_tables`); with no
 budget it equals the bid log above, and the per-robot form (`CBAARobot`) equals both.
 """

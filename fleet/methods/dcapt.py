@@ -26,6 +26,12 @@ A robot's goal after the call depends on the costs of robots up to two hops away
 proposal depends on the partner's neighbours), so l calls reach 2l hops; the tests hold it to that.
 Only goals the robots hold are traded, and the round index plays no part (the result is a
 deterministic function of the assignment, the costs and the graph).
+
+Under a per-message byte budget (`msg_bytes`) a state whose whole cost row does not fit carries
+the cost of the robot's own goal and of its cheapest other goals, as many as fit (12 B each: goal
+and cost). A robot evaluates a pair only if it knows all four costs, so swaps still lower the
+total; an improving swap to a goal outside both robots' cheapest is missed. `DCAPTRobot` is the
+per-robot form the agents run, tested equal to the batched rounds here.
 """
 
 from __future__ import annotations

@@ -22,6 +22,11 @@ clique would, but cliques cover far fewer robots per round); in exchange, a memb
 depends on the costs of the other members, up to two hops away: one call of
 `improve_round` (the paper's "one communication round" of LH: neighbours exchange their goals,
 one of them solves and answers) reaches two hops, l calls 2l hops, and the tests hold it to that.
+
+Under a per-message byte budget (`msg_bytes`) a request whose whole cost row does not fit carries
+the cost of the member's own goal and of its cheapest other goals (as D-CAPT's state does); the
+leader never gives a member a goal whose cost it does not know, so no group's cost ever rises.
+`LHRobot` is the per-robot form the agents run, tested equal to the batched rounds here.
 """
 
 from __future__ import annotations
