@@ -122,10 +122,24 @@ def test_fleet_assign_uses_the_model_of_the_instances_cost_family(tmp_path):
     assert np.abs(scores - expected_scores(inst, 5, "sqdist")).max() > 1e-3  # the two models differ here
 
 
-@pytest.mark.parametrize("family", [None, "euros"])
-def test_missing_or_unknown_family_falls_back_to_sqdist_with_a_notice(tmp_path, family):
+def test_an_unknown_family_falls_back_to_sqdist_with_a_notice(tmp_path):
     inst, _ = generate(4, 8, cost="uniform", density=0.5, seed=12)
-    inst.cost_family = family
+    inst.cost_family = "euros"
     run, scores = run_assign(tmp_path, inst, 3)
     np.testing.assert_allclose(scores, expected_scores(inst, 3, "sqdist"), atol=1e-6)
-    assert "cost_family" in run.stderr and "sqdist" in run.stderr
+    assert "unknown cost_family 'euros'" in run.stderr and "sqdist" in run.stderr
+
+
+def test_a_missing_family_falls_back_to_sqdist_with_one_notice(monkeypatch, capsys):
+    import fleet.modelfile
+
+    monkeypatch.setattr(fleet.modelfile, "_NOTICED", set())
+    inst, _ = generate(3, 6, cost="uniform", density=0.5, seed=13)
+    inst.cost_family = None
+    method = DGNNMethod()
+    scores = method.choose(inst, 4, np.random.default_rng(0)).scores
+    again = method.choose(inst, 4, np.random.default_rng(0)).scores
+    np.testing.assert_array_equal(scores, expected_scores(inst, 4, "sqdist"))
+    np.testing.assert_array_equal(scores, again)
+    err = capsys.readouterr().err
+    assert err.count("no cost_family") == 1 and "sqdist" in err
