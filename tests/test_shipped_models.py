@@ -143,3 +143,14 @@ def test_a_missing_family_falls_back_to_sqdist_with_one_notice(monkeypatch, caps
     np.testing.assert_array_equal(scores, again)
     err = capsys.readouterr().err
     assert err.count("no cost_family") == 1 and "sqdist" in err
+
+
+def test_fleet_eval_uses_the_model_of_the_test_sets_family():
+    from fleet.evaluate import evaluate_models, make_test_sets
+
+    sets = make_test_sets((6,), ((0.4, 0.6),), 20, "uniform", seed=5)
+    default, = evaluate_models({"default": None}, sets, with_limit=False)
+    uniform, = evaluate_models({"u": shipped_models()["uniform"]}, sets, with_limit=False)
+    sqdist, = evaluate_models({"s": shipped_models()["default"]}, sets, with_limit=False)
+    assert (default.f1, default.gap_percent) == (uniform.f1, uniform.gap_percent)
+    assert (default.f1, default.gap_percent) != (sqdist.f1, sqdist.gap_percent)
