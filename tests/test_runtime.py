@@ -157,7 +157,7 @@ def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
     ids = [f"r{i}" for i in range(n)]
     links = {ids[i]: [ids[(i + 1) % n]] for i in range(n)}  # both ways: a ring, degree 2
     rng = np.random.default_rng(5)
-    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), round_timeout=2.0,
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), round_timeout=2.0, method="dgnn",
                 neighbours={"mode": "list", "links": links}) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
@@ -235,7 +235,7 @@ def muting_zenoh(tmp_path):
 def test_blocked_neighbour_rounds_time_out_and_go_on(tmp_path, model):
     n, round_timeout = 4, 0.3
     rng = np.random.default_rng(2)
-    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model,
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), model=model, method="dgnn",
                 round_timeout=round_timeout, robot_zenoh={"r1": muting_zenoh(tmp_path)}) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
