@@ -42,7 +42,7 @@ def test_sim_counts_two_exchanges_a_step_for_the_moving_methods(method):
 def test_sim_takes_the_byte_budget():
     inst, comm_range = generate(8, 20, density=0.5, seed=5)
     free, _ = sim.run_method(inst, comm_range, "dhba", 3, seed=1, motion=MOTION)
-    tight, _ = sim.run_method(inst, comm_range, "dhba", 3, seed=1, motion=MOTION, msg_bytes=340)
+    tight, _ = sim.run_method(inst, comm_range, "dhba", 3, seed=1, motion=MOTION, msg_bytes=380)
     assert (free.gap != tight.gap).any()
     moving_free, _ = sim.run_method(inst, comm_range, "lh", None, seed=1, motion=MOTION)
     moving_tight, _ = sim.run_method(inst, comm_range, "lh", None, seed=1, motion=MOTION, msg_bytes=300)

@@ -142,7 +142,7 @@ def budgeted():
 
 # A budget that binds at N = 10 and 20 for every budgeted method (its own smallest where larger),
 # and a looser one.
-TIGHT = {"dhba": 340}
+TIGHT = {"dhba": 380}
 BUDGETS = ("tight", 700)
 
 
@@ -429,15 +429,15 @@ def test_fleet_assign_takes_a_byte_budget(tmp_path):
         return run, out
 
     results = {}
-    for text in ("none", "0", "340"):
+    for text in ("none", "0", "380"):
         run, out = assign(text)
         assert run.exit_code == 0, run.output
         summary = json.loads(run.output.strip().splitlines()[-1])
         assert summary["msg_bytes"] == (None if text in ("none", "0") else int(text))
         results[text] = np.load(out)["assignment"]
     np.testing.assert_array_equal(results["none"], results["0"])
-    np.testing.assert_array_equal(results["340"], batched_method("dhba", 340).assign(inst, 3).assignment)
-    assert (results["340"] != results["none"]).any()
+    np.testing.assert_array_equal(results["380"], batched_method("dhba", 380).assign(inst, 3).assignment)
+    assert (results["380"] != results["none"]).any()
     for bad in ("abc", "-5", "100"):
         run, _ = assign(bad)
         # A FleetError: the command line prints it as one line (fleet.cli.main), never a traceback.

@@ -22,18 +22,24 @@ sends instead, the strongest cheap design we found, rests on two observations:
   exchanges a robot so forwards L budgets' worth, not the same budget L times.
 Each exchange a robot water-fills the budget over its news: every row is brought to the same
 prefix length k (a row it knows less of sends all it has), k as large as fits, the bytes left give
-one more entry to the rows first heard (its own row first, then one hop away, ...). A whole row
-goes in goal order without goal indices (8 B an entry instead of 12). The assignment a robot then
-solves puts its unknown entries of row r at the row's largest known cost plus the spread of all
-known costs: a robot the solver sends to a goal outside its known cheapest ones pays more than
-anything known, so robots are placed on goals they are known to reach cheaply (the optimistic
-alternative, unknown = the row's largest known cost, was 3 to 10 times worse in E %). A robot
-that still has news to send has not reached the fixed point. The cost: news lost on a link is
-not sent again (the agents' links lose few; a neighbour may still get it from another robot).
-Measured (100 instances, E % after resolution at N = 50, unlimited vs 1,400 B): L = 5: 1.2 vs
-31.8 at D = 20 %, 0.0 vs 14.3 at 50 %, 0.0 vs 0.5 at 90 %; re-sending the water-filled rows every
-exchange instead of news only gave 67.9 / 30.2 / 5.4. Unlimited (None) is the exact full-row
-method above. The per-robot form (`DHBARobot`, what the agents run) and the batched one are the
+one more entry to the rows first heard (its own row first, then one hop away, ...); weighting the
+rows by their distance instead was worse in every cell tried. Costs travel as float32 (8 B an
+entry with its goal, 4 B in a whole row, which goes in goal order without goal indices): half
+again as many entries as float64 for a rounding far below any cost difference that matters; a
+robot keeps its own row exact, and every robot sorts a row as it travels, so prefixes agree. The
+assignment a robot then solves puts its unknown entries of row r at the row's largest known cost
+plus the spread of all known costs: a robot the solver sends to a goal outside its known cheapest
+ones pays more than anything known, so robots are placed on goals they are known to reach cheaply
+(unknown = the row's largest known cost, or twice or four times it, were 2 to 10 times worse in
+E %). A robot that still has news to send has not reached the fixed point. The cost: news lost on
+a link is not sent again (a neighbour may still get it from another robot).
+Measured (E % after the resolution, L = 5, 50 instances a cell as in bench/bench_budget.py,
+D = 20 / 50 / 90 %): N = 50: unlimited 3.8 / 0.0 / 0.0, under 1,400 B 7.9 / 4.9 / 0.1 (news in
+float64: 29.0 / 18.1 / 0.2); N = 100: unlimited 0.4 / 0.0 / 0.0, under 1,400 B 99.6 / 64.9 / 9.8
+(float64: 123.5 / 87.5 / 12.0): at 100 robots one frame a round is not enough for DHBA. N = 20 is
+unchanged by the budget. Re-sending the water-filled rows every exchange instead of news was far
+worse (N = 50, 100 instances: 67.9 / 30.2 / 5.4). Unlimited (None) is the exact full-row method
+above. The per-robot form (`DHBARobot`, what the agents run) and the batched one are the
 same computation; tests hold them equal.
 """
 
@@ -76,8 +82,14 @@ def solve_known(costs: np.ndarray, known: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- under a byte budget
 
 # Bytes of a DHBA message beyond its entries: the fields' headers (rows, start, count, goals, costs, changed).
-_BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0}, ("changed",))
-_ROW, _ENTRY, _FULL_ENTRY = 12, 12, 8  # per row sent (id, start, count); per entry of a partial / full row
+_BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0, "costs4": 0}, ("changed",))
+# Per row sent (id, start, count); per entry of a partial row (goal <i4, cost <f4), of a whole row (<f4).
+_ROW, _ENTRY, _FULL_ENTRY = 12, 8, 4
+
+
+def rounded(costs: np.ndarray) -> np.ndarray:
+    """Costs as they travel under a budget: float32 (a robot keeps its own row exact)."""
+    return np.asarray(costs, dtype=np.float32).astype(np.float64)
 
 
 def piece_bytes(sent: np.ndarray, new: np.ndarray, goals: int) -> np.ndarray:
@@ -169,14 +181,17 @@ def choose_budgeted(costs: np.ndarray, adjacency: np.ndarray, rounds: int, msg_b
     any_change = changes[:, :rounds].any(axis=2)
     last = np.where(any_change.any(axis=1), rounds - np.argmax(any_change[:, ::-1], axis=1), 0)
     converged = ~changes[:, rounds].any(axis=1)  # no change at one exchange: none ever again
-    order = np.argsort(costs, axis=2, kind="stable")
+    travelled = rounded(costs)
+    order = np.argsort(travelled, axis=2, kind="stable")  # every robot sorts the row as it travels
     rank = np.argsort(order, axis=2, kind="stable")  # rank[b, r, j]: place of goal j in row r's order
     choice = np.full((b, n), -1, dtype=np.int64)
     for bi in range(b):
         for i in range(n):
             members = np.flatnonzero(count[bi, i] > 0)
             known = rank[bi, members] < count[bi, i, members, None]
-            choice[bi, i] = own_goal(costs[bi, members], known, members, i)
+            values = travelled[bi, members]
+            values[members == i] = costs[bi, i]  # its own row exact
+            choice[bi, i] = own_goal(values, known, members, i)
     return choice, last, converged, None, known_exchanges(changes[:, :rounds], adjacency)
 
 
@@ -219,12 +234,13 @@ class DHBARobot(RobotMethod):
 
     Message: `rows` (ids, in the order first heard), `start` and `count` (entries [start, count) of
     each row's cost order are sent), `goals` (goal indices of the entries sent, row after row, except
-    for a whole row) and `costs` (the entries, row after row: a whole row in goal order).
+    for a whole row) and the entries, row after row (a whole row in goal order): in `costs` (<f8)
+    unlimited, in `costs4` (<f4, half the bytes) under a budget; the other one is empty.
     """
 
     name = "dhba"
     fields = {"rows": Field("<i4", ("N",)), "start": Field("<i4", ("N",)), "count": Field("<i4", ("N",)),
-              "goals": Field("<i4", ("E",)), "costs": Field("<f8", ("E",))}
+              "goals": Field("<i4", ("E",)), "costs": Field("<f8", ("E",)), "costs4": Field("<f4", ("E",))}
     fixed_point = True
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray):
@@ -240,7 +256,8 @@ class DHBARobot(RobotMethod):
         self.sent = np.zeros(n, dtype=np.int64)  # under a budget: prefix of each row already sent
         self.first = np.full(n, np.iinfo(np.int32).max, dtype=np.int64)
         me = ctx.robot
-        self.order[me] = np.argsort(self.costs, kind="stable")
+        # Sorted as the row travels (float32 under a budget), so that every robot agrees on its prefixes.
+        self.order[me] = np.argsort(self.costs if self.msg_bytes is None else rounded(self.costs), kind="stable")
         self.value[me] = self.costs[self.order[me]]
         self.count[me], self.first[me] = m, 0
 
@@ -264,14 +281,20 @@ class DHBARobot(RobotMethod):
             else:
                 goals.append(self.order[r, start[r]:end[r]])
                 costs.append(self.value[r, start[r]:end[r]])
+        entries = np.concatenate(costs) if costs else np.zeros(0)
+        wide = self.msg_bytes is None
         return {"rows": np.asarray(rows, dtype="<i4"), "start": start[rows].astype("<i4"),
                 "count": end[rows].astype("<i4"),
                 "goals": np.concatenate(goals).astype("<i4") if goals else np.zeros(0, dtype="<i4"),
-                "costs": np.concatenate(costs).astype("<f8") if costs else np.zeros(0)}
+                "costs": entries.astype("<f8") if wide else np.zeros(0),
+                "costs4": np.zeros(0, dtype="<f4") if wide else entries.astype("<f4")}
 
     def check(self, msg: Message) -> None:
         n, m = self.ctx.robots, self.ctx.goals
-        rows, start, count, goals, costs = msg["rows"], msg["start"], msg["count"], msg["goals"], msg["costs"]
+        rows, start, count, goals = msg["rows"], msg["start"], msg["count"], msg["goals"]
+        if msg["costs"].size and msg["costs4"].size:
+            raise MessageError("shape", "entries go in costs or in costs4, not both")
+        costs = msg["costs"] if msg["costs"].size else msg["costs4"]
         if not rows.shape == start.shape == count.shape:
             raise MessageError("shape", "rows, start and count must have one entry per row sent")
         if rows.size and (rows.min() < 0 or rows.max() >= n or np.unique(rows).size != rows.size):
@@ -292,14 +315,15 @@ class DHBARobot(RobotMethod):
         _, self.sent = self._plan()
         for _, msg in sorted(received.items()):
             at_goal = at_cost = 0
+            entries = msg["costs"] if msg["costs"].size else msg["costs4"].astype(np.float64)
             for r, a, c in zip(msg["rows"].tolist(), msg["start"].tolist(), msg["count"].tolist(), strict=True):
                 if a == 0 and c >= m:
-                    row = msg["costs"][at_cost:at_cost + m]
+                    row = entries[at_cost:at_cost + m]
                     order = np.argsort(row, kind="stable")
                     values = row[order]
                 else:
                     order = msg["goals"][at_goal:at_goal + c - a]
-                    values = msg["costs"][at_cost:at_cost + c - a]
+                    values = entries[at_cost:at_cost + c - a]
                     at_goal += c - a
                     # Positions a.. of the row's order: usable once the prefix before them is known
                     # (always, on a lossless link: the sender sent them to us before).
@@ -315,6 +339,7 @@ class DHBARobot(RobotMethod):
         if self.msg_bytes is None:
             return grew
         return grew or bool((self.count > self.sent).any())  # news still to send: not a fixed point
+
     def decision(self) -> int:
         members = np.flatnonzero(self.count > 0)
         m = self.ctx.goals
