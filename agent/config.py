@@ -225,7 +225,10 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
             if hp is not None and hp[1] == 0:
                 raise ConfigError(f"{where}: robots[{i}] ({rid}) listens on {v}: port 0 is a random port, "
                                   "which the others cannot connect to")
-        robots.append(RobotEntry(rid, i, listen, dict(autopilot),
+        autopilot = dict(autopilot)
+        if isinstance(autopilot.get("signing_key"), str):  # relative to this file, as every path in it
+            autopilot["signing_key"] = str(_path(base, autopilot["signing_key"], "signing_key"))
+        robots.append(RobotEntry(rid, i, listen, autopilot,
                                  _zenoh_path(base, item.get("zenoh"), f"robots[{i}].zenoh")))
     ids = [r.id for r in robots]
     dup = sorted({r for r in ids if ids.count(r) > 1})

@@ -418,6 +418,8 @@ class Agent:
                          if v is None or isinstance(v, bool | int | float | str)}
         except Exception as exc:
             pos, ap_status = None, {"error": str(exc)[:200]}
+        if self.status == "waiting_link" and ap_status.get("state") not in ("link_lost", "connecting"):
+            self.status = "flying"  # the link is back and flies the goal it kept
         with self._wake:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
         if self.status in ("goal_refused", "autopilot_error") and self.refusal:
@@ -549,7 +551,9 @@ class Agent:
         self.refusal = None
         try:
             self.autopilot.go_to(goal_pos)
-            self.status = "flying"
+            # A link that is down or starting keeps the goal and flies it when the vehicle is back.
+            waiting = (self.autopilot.status() or {}).get("state") in ("link_lost", "connecting")
+            self.status = "waiting_link" if waiting else "flying"
         except Exception as exc:
             log.error("autopilot refused the goal: %s", exc)
             self.refusal = f"autopilot refused goal {self.goal_id}: {exc}"
@@ -753,13 +757,23 @@ def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,
 
     def start_vehicle() -> None:
         # A real vehicle takes seconds to tens of seconds (heartbeat, EKF): the agent is on the
-        # network meanwhile and sits missions out until the vehicle reports a position.
-        try:
-            autopilot.start()
-        except Exception as exc:
-            log.error("the autopilot link did not start: %s", exc)
-            agent.refusal = f"the autopilot link did not start: {exc}"
-            agent.status = "autopilot_error"
+        # network meanwhile and sits missions out until the vehicle reports a position. A link that
+        # fails to start is tried again, backing off to 30 s: the vehicle may still be booting.
+        wait = 2.0
+        while not agent._stop.is_set():
+            try:
+                autopilot.start()
+            except Exception as exc:
+                log.error("the autopilot link did not start: %s (trying again in %.0f s)", exc, wait)
+                agent.refusal = f"the autopilot link did not start: {exc}"
+                agent.status = "autopilot_error"
+                if agent._stop.wait(wait):
+                    return
+                wait = min(30.0, 2 * wait)
+                continue
+            if agent.status == "autopilot_error":
+                agent.status, agent.refusal = "idle", None
+            return
 
     threading.Thread(target=start_vehicle, name="autopilot-start", daemon=True).start()
     try:

@@ -29,7 +29,8 @@ from fleet.errors import FleetError
 from fleet.mission import sq_distances
 
 # What a robot does once it has decided (its state then names the mission): flying, or why not.
-AFTER_DECISION = ("flying", "goal_refused", "autopilot_error", "no_goal", "holding", "landing", "returning")
+AFTER_DECISION = ("flying", "waiting_link", "goal_refused", "autopilot_error", "no_goal", "holding", "landing",
+                  "returning")
 REFUSED = ("goal_refused", "autopilot_error")
 COMMAND_STATUS = {"land": "landing", "hold": "holding", "rtl": "returning"}  # the agent's status once done
 RESEND_S = 0.25  # a command not yet confirmed is sent again (a put can be lost; agents treat it as idempotent)
