@@ -599,7 +599,9 @@ class Agent:
 
     def _run(self, m: MissionProtocol) -> None:
         if m.phase == "sat_out":
-            self.status = "sat_out"
+            self.status, self.refusal = ("goal_refused", m.refusal) if m.refusal else ("sat_out", None)
+            if m.refusal:
+                self._hold_here()
             return
         while m.result is None:
             deadline = m.deadline()
@@ -656,6 +658,8 @@ class Agent:
                  m.goals.mission, done.goal_id, m.plan.method, choice, done.exchanges, t["resolve_rounds"],
                  t["total_ms"])
         self._fly_or_hold(m.goals, done.goal)
+        if m.refusal:  # it took no part: held, and the state says why
+            self.status, self.refusal = "goal_refused", m.refusal
 
     def _fly_or_hold(self, goals: wire.GoalSet, goal: int) -> None:
         """Fly to the goal decided, or hold where we are when no goal is left for this robot."""
@@ -663,6 +667,9 @@ class Agent:
             self._fly(goals.positions[goal])
             return
         self.status = "no_goal"
+        self._hold_here()
+
+    def _hold_here(self) -> None:
         try:
             self.autopilot.hold()
         except Exception as exc:  # a refusing autopilot must not stop the agent

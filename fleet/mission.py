@@ -176,6 +176,7 @@ class MissionProtocol:
         self.choice = -1
         self.method_exchanges = 0
         self.result: wire.Done | None = None
+        self.refusal: str | None = None  # why this robot took no part, when it could not
 
     # ------------------------------------------------------------------ events in
 
@@ -187,11 +188,20 @@ class MissionProtocol:
             return [wire.Join(self.fleet, self.goals.mission, self.me, None, True),
                     Note("warning", f"sitting out mission {self.goals.mission}: no position")]
         self.position = tuple(float(v) for v in np.asarray(position, dtype=np.float64).reshape(-1)[:3])
-        self.costs = sq_distances(self.position, self.goals.positions)
+        with np.errstate(over="ignore", invalid="ignore"):
+            self.costs = sq_distances(self.position, self.goals.positions)
+        if not np.isfinite(self.costs).all():  # a coordinate so large that its squared distance is not a number
+            self.phase = "sat_out"
+            self.refusal = "goal set refused: a goal's cost is not finite (coordinates out of range)"
+            return [wire.Join(self.fleet, self.goals.mission, self.me, None, True), Note("warning", self.refusal)]
         round0 = None
         if self.cls.early_message:
             # The method's exchange 0 needs nothing of the graph: it rides on the join.
-            self.robot = self._make_robot(self._context(provisional=True))
+            try:
+                self.robot = self._make_robot(self._context(provisional=True))
+            except ValueError as exc:
+                self.phase, self.refusal = "sat_out", f"goal set refused by {self.plan.method}: {exc}"
+                return [wire.Join(self.fleet, self.goals.mission, self.me, None, True), Note("warning", self.refusal)]
             round0 = self._exchange("round", 0, self.robot.outgoing())
         join = wire.Join(self.fleet, self.goals.mission, self.me, self.position, False, round0)
         self.joins[self.me] = join
@@ -292,12 +302,16 @@ class MissionProtocol:
         self.hear = frozenset(self.neighbours)
         self.index = {r: i for i, r in enumerate(self.participants)}
         self.barrier_ms = 1000 * (now - self.phase_started)
-        ctx = self._context()
         sent = self.robot is not None  # exchange 0 went out with the join
-        if sent:
-            self.robot.ctx = ctx  # the provisional context of exchange 0 becomes the mission's
-        else:
-            self.robot = self._make_robot(ctx)
+        try:
+            ctx = self._context()
+            if sent:
+                self.robot.ctx = ctx  # the provisional context of exchange 0 becomes the mission's
+            else:
+                self.robot = self._make_robot(ctx)
+        except ValueError as exc:  # e.g. a one-to-one start with fewer goals than robots
+            self._refuse(now, out, f"{self.plan.method} cannot run this mission: {exc}")
+            return
         self._start_phase("round", now, out, first_sent=sent)
 
     def _start_phase(self, phase: str, now: float, out: list, first_sent: bool = False) -> None:
@@ -326,7 +340,12 @@ class MissionProtocol:
             self._missed.update((phase, e, n) for n in missing)
             out.append(Note("warning", f"mission {self.goals.mission} {phase} {e}: went on without "
                                        + ", ".join(missing)))
-        robot.step(received)
+        try:
+            robot.step(received)
+        except Exception as exc:  # a message that passed every check and still breaks the method
+            self.invalid["method_error"] += 1
+            self._refuse(now, out, f"{self.plan.method} failed at {phase} {e}: {type(exc).__name__}: {exc}"[:200])
+            return
         if phase == "round":
             self.rounds_ms.append(round(1000 * (now - self._exchange_started), 3))
         if robot.done():
@@ -352,6 +371,16 @@ class MissionProtocol:
             return
         self._decide(now, out)
 
+    def _refuse(self, now: float, out: list, reason: str) -> None:
+        """This robot cannot take part after all: it decides no goal, says why, and holds. Its
+        neighbours stop waiting for it when its round timeout passes."""
+        self.refusal = reason
+        out.append(Note("warning", f"mission {self.goals.mission}: {reason}"))
+        ctx = RobotContext(self.index[self.me], len(self.participants), len(self.goals.ids),
+                           tuple(self.index[k] for k in self.neighbours), self.hops, 0)
+        self.resolution = ResolutionRobot(ctx, self.costs, -1)
+        self._decide(now, out)
+
     def _decide(self, now: float, out: list) -> None:
         self.phase = "decided"
         self._deadline = None
@@ -361,7 +390,8 @@ class MissionProtocol:
         timings = {"arrived": self.arrived + self.wall_offset, "decided": now + self.wall_offset,
                    "total_ms": round(1000 * (now - self.arrived), 3), "barrier_ms": round(self.barrier_ms, 3),
                    "rounds_ms": self.rounds_ms[:256], "resolve_rounds": res_rounds,
-                   "exchanges_sent": self.robot.exchange + self.resolution.exchange, "timeouts": self.timeouts,
+                   "exchanges_sent": (self.robot.exchange if self.robot else 0) + self.resolution.exchange,
+                   "timeouts": self.timeouts,
                    "neighbours": len(self.neighbours), "participants": len(self.participants)}
         self.result = wire.Done(self.fleet, self.goals.mission, self.me, goal,
                                 self.goals.ids[goal] if goal >= 0 else None, cost, self.choice, self.position,

@@ -285,3 +285,27 @@ def test_every_method_message_is_documented(method):
     assert row is not None, f"docs/protocol.md has no row for {method}"
     for field in robot_method(method).fields:
         assert f"`{field}`" in row, (method, field)
+
+
+def test_a_goal_set_no_robot_can_price_is_refused_not_fatal(weights):
+    """Issue 10: a finite coordinate of 1e155 makes a squared distance infinite. Every robot sits
+    the mission out with the reason, whatever the method; nothing raises."""
+    for method in METHODS:
+        goals = wire.GoalSet("t", "m1", 1.0, ("a", "b"), np.array([[0.0, 0.0, 5.0], [1e155, 0.0, 5.0]]))
+        plan = Plan(("r0", "r1"), method, ROUNDS.get(method, 5), lambda *a: True, 1.0, 1.0, {"weights": weights})
+        p = MissionProtocol("r0", goals, plan, ["r0", "r1"], 0.0)
+        out = p.start((0.0, 0.0, 0.0), 0.0)
+        assert p.phase == "sat_out" and "not finite" in p.refusal, method
+        assert isinstance(out[0], wire.Join) and out[0].sit_out
+
+
+def test_a_method_that_cannot_run_the_mission_decides_no_goal_and_says_why(weights):
+    """LH needs a one-to-one start: with fewer goals than robots every robot refuses in one line
+    and decides no goal instead of raising."""
+    inst = instances(seed=28)
+    net = Network(inst, 0, "lh", weights)
+    net.goals = wire.GoalSet("t", "m1", 1.0, ("g0", "g1"), net.goals.positions[:2])
+    net.protocols = {r: MissionProtocol(r, net.goals, net.plan, net.ids, 0.0) for r in net.ids}
+    net.run()
+    assert set(net.assignment().tolist()) == {-1}
+    assert all(p.refusal and "lh cannot run this mission" in p.refusal for p in net.protocols.values())

@@ -194,6 +194,31 @@ def test_a_second_agent_with_a_running_id_refuses_to_start(tmp_path):
         assert want in proc.stderr, proc.stderr
 
 
+@pytest.mark.parametrize("method", ["dhba", "dgnn"])
+def test_a_goal_set_no_robot_can_price_kills_nobody(tmp_path, method):
+    """Issue 10: a goal at x = 1e155 passes the wire's checks (it is finite) but its squared
+    distance is not. Sent straight onto the fleet's key (past the ground station's checks), every
+    agent refuses it with the reason and lives on; the next goal set is flown as usual."""
+    n = 3
+    with launch(tmp_path, [[0, 0, 0], [4, 0, 0], [8, 0, 0]], round_timeout=2.0, method=method) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            bad = wire.GoalSet(fl.cfg.fleet, "mbad", time.time(), ("a", "b", "c"),
+                               np.array([[1.0, 1.0, 5.0], [1e155, 0.0, 5.0], [3.0, 3.0, 5.0]]))
+            gs.session.put(wire.goals_key(fl.cfg.fleet), wire.encode(bad))
+            seen = {}
+
+            def refused() -> bool:
+                seen.update(states(fl, 0.3))
+                return all(s.status == "goal_refused" and s.mission == "mbad" for s in seen.values())
+
+            wait_until(refused, 20, "every agent refusing the goal set")
+            assert all("not finite" in s.info.get("error", "") for s in seen.values()), seen
+            g, rep = run_mission(gs, positions3(np.array([[1.0, 1.0], [5.0, 1.0], [9.0, 1.0]])), fl.cfg.robot_ids)
+    assert rep["decided"] == n and not rep["conflicts"]
+    assert all(p.poll() is None or p.returncode == 0 for p in fl.procs.values())
+
+
 def test_killed_agent_others_finish_and_the_ground_station_reports_it(tmp_path, model):
     n, round_timeout = 5, 1.0
     rng = np.random.default_rng(1)
