@@ -37,7 +37,7 @@ REGISTRY: dict[str, str] = {
 }
 
 # What a fleet flies unless its config says otherwise: the method with the lowest E % at the fleet's
-# defaults (L = 5 rounds, 1,400 B per message) on instances no model was trained on, 15 % against
+# defaults (L = 5 rounds, 1,400 B per message) on instances no model was trained on, 10 % against
 # DGNN-GA's 49 % over N = 10-50 and D = 20-90 % (bench/bench_methods.py; the README has the table).
 DEFAULT_METHOD = "dhba"
 
