@@ -93,8 +93,12 @@ def test_bad_files_are_clear_errors(tmp_path):
     with pytest.raises(InstanceError, match="empty"):
         load(tmp_path / "empty.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
-    with pytest.raises(InstanceError, match="not a readable"):
+    with pytest.raises(InstanceError, match="not an .npz instance file") as e:
         load(tmp_path / "junk.npz")
+    assert "pickle" not in str(e.value)  # never numpy's hint to load it unsafely
+    (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 and then garbage")
+    with pytest.raises(InstanceError, match="not a readable"):
+        load(tmp_path / "broken.npz")
     np.savez(tmp_path / "nocosts.npz", adjacency=np.ones((1, 2, 2), dtype=bool))
     with pytest.raises(InstanceError, match="missing"):
         load(tmp_path / "nocosts.npz")
