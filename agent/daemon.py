@@ -698,7 +698,8 @@ class Agent:
             live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),
                          live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
             queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
-            if any(True for _ in live.get(wire.alive_key(fleet, self.id), timeout=0.3)):
+            # Only a token counts: a query that times out under load answers with an error reply.
+            if any(reply.ok is not None for reply in live.get(wire.alive_key(fleet, self.id), timeout=0.3)):
                 from fleet.errors import FleetError
 
                 raise FleetError(f"agent {self.id} is already running (its liveliness token is on the network)")
