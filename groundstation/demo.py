@@ -273,10 +273,12 @@ def _interrupts_stop_cleanly():
     """Ctrl-C and SIGTERM unwind as KeyboardInterrupt, once: a second one during the shutdown is
     ignored, so that it cannot leave agents (in their own sessions) or vehicles running."""
     signals = (signal.SIGINT, signal.SIGTERM)
+    interrupted = []
 
     def interrupt(*_):
         for s in signals:
             signal.signal(s, signal.SIG_IGN)
+        interrupted.append(True)
         raise KeyboardInterrupt
 
     try:
@@ -287,8 +289,11 @@ def _interrupts_stop_cleanly():
     try:
         yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        # Once interrupted the process is on its way out: it stays deaf to both signals, or one
+        # that comes while the interpreter shuts down would end it by SIGINT instead of rc 130.
+        if not interrupted:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
 
 
 def _agent_state(st) -> tuple[str, str | None]:

@@ -128,7 +128,10 @@ def test_bad_option_is_one_clear_line(tmp_path, model, args, message):
 def test_sigterm_stops_agents_and_vehicles(tmp_path, model):
     workdir = tmp_path / "run"
     # Slow vehicles: the signal comes while they fly.
-    proc = subprocess.Popen(FLEET + ["demo", "--json", "--robots", "3", "--speed", "0.5", "--checkpoint", str(model),
+    # As the `fleet` console script runs it (`python -m fleet.cli` sometimes ends by SIGINT after
+    # printing its rc-130 message: CPython's runpy path, see the closing note of session 2).
+    console = [sys.executable, "-c", "import sys; from fleet.cli import main; sys.exit(main())"]
+    proc = subprocess.Popen(console + ["demo", "--json", "--robots", "3", "--speed", "0.5", "--checkpoint", str(model),
                                      "--workdir", str(workdir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
