@@ -706,7 +706,8 @@ def step_cost(robots: Iterable[int], method: str = "hungarian", runs: int = 20, 
     for n in robots:
         inst, _ = generate(runs, n, density=1.0, seed=seed)
         ranges = np.full(runs, comm_range)
-        inst = Instances(inst.costs, disk_graph(inst.robot_pos, ranges), inst.robot_pos, inst.goal_pos)
+        inst = Instances(inst.costs, disk_graph(inst.robot_pos, ranges), inst.robot_pos, inst.goal_pos,
+                         inst.cost_family)
         improve = None
         if method in MOVING_METHODS:
             improve = importlib.import_module(MOVING_METHODS[method]).improve_round
