@@ -224,6 +224,15 @@ def generate(batch: int, robots: int, goals: int | None = None, cost: str = "sqd
 
     Returns the instances and the communication range used for each.
     """
+    goals, lo, hi = _check_generator(robots, goals, cost, density)
+    rng = np.random.default_rng(seed)
+    side = float(np.sqrt(AREA_PER_POINT * (robots + goals)))
+    pts = sample_points(rng, batch, robots + goals, side, dim, min_sep)
+    return _instances_from_points(rng, pts, robots, lo, hi, cost)
+
+
+def _check_generator(robots: int, goals: int | None, cost: str, density) -> tuple[int, float, float]:
+    """A generator's arguments checked: (goals, lowest and highest density)."""
     goals = robots if goals is None else goals
     if robots < 2:
         raise InstanceError(f"need at least 2 robots, got {robots}")
@@ -234,17 +243,21 @@ def generate(batch: int, robots: int, goals: int | None = None, cost: str = "sqd
     lo, hi = (density, density) if np.isscalar(density) else density
     if not (0.0 <= lo <= hi <= 1.0):
         raise InstanceError(f"density must lie in [0, 1], got {density}")
-    rng = np.random.default_rng(seed)
-    side = float(np.sqrt(AREA_PER_POINT * (robots + goals)))
-    pts = sample_points(rng, batch, robots + goals, side, dim, min_sep)
+    return goals, lo, hi
+
+
+def _instances_from_points(rng: np.random.Generator, pts: np.ndarray, robots: int, lo: float, hi: float,
+                           cost: str) -> tuple[Instances, np.ndarray]:
+    """Robots are the first `robots` points, goals the rest; a disk graph at a density drawn from
+    [lo, hi] per instance; the costs of the family."""
+    batch = pts.shape[0]
     robot_pos, goal_pos = pts[:, :robots], pts[:, robots:]
-    target = rng.uniform(lo, hi, size=batch)
-    comm_range = range_for_density(robot_pos, target)
+    comm_range = range_for_density(robot_pos, rng.uniform(lo, hi, size=batch))
     adjacency = disk_graph(robot_pos, comm_range)
     if cost == "sqdist":
         costs = ((robot_pos[:, :, None] - goal_pos[:, None, :]) ** 2).sum(-1)
     else:
-        costs = rng.uniform(0.0, 1.0, size=(batch, robots, goals))
+        costs = rng.uniform(0.0, 1.0, size=(batch, robots, pts.shape[1] - robots))
     return Instances(costs, adjacency, robot_pos, goal_pos, cost), comm_range
 
 
@@ -274,14 +287,9 @@ def generate_varied(batch: int, robots: int, goals: int | None = None, cost: str
     Gaussian clusters (sigma a tenth of the arena) instead of uniformly. Models are evaluated on it
     without ever being trained on it. Same contract as `generate`.
     """
-    goals = robots if goals is None else goals
-    if robots < 2 or goals < robots:
-        raise InstanceError(f"need at least 2 robots and as many goals, got {robots} and {goals}")
-    if cost not in COST_FAMILIES:
-        raise InstanceError(f"unknown cost family {cost!r}; choose one of {COST_FAMILIES}")
-    lo, hi = (density, density) if np.isscalar(density) else density
-    if not (0.0 <= lo <= hi <= 1.0) or not 0.0 <= clustered <= 1.0:
-        raise InstanceError(f"density and clustered must lie in [0, 1], got {density}, {clustered}")
+    goals, lo, hi = _check_generator(robots, goals, cost, density)
+    if not 0.0 <= clustered <= 1.0:
+        raise InstanceError(f"clustered must lie in [0, 1], got {clustered}")
     rng = np.random.default_rng(seed)
     if batch > 64:  # bounded memory: the separation check holds [B, N + M, N + M] distances
         parts = [generate_varied(min(64, batch - s), robots, goals, cost, density, int(rng.integers(2**63)),
@@ -311,11 +319,4 @@ def generate_varied(batch: int, robots: int, goals: int | None = None, cost: str
         draw(bad)
     else:
         raise InstanceError(f"could not place {robots + goals} points {min_sep} m apart in a {side:.1f} m arena")
-    robot_pos, goal_pos = pts[:, :robots], pts[:, robots:]
-    comm_range = range_for_density(robot_pos, rng.uniform(lo, hi, size=batch))
-    adjacency = disk_graph(robot_pos, comm_range)
-    if cost == "sqdist":
-        costs = ((robot_pos[:, :, None] - goal_pos[:, None, :]) ** 2).sum(-1)
-    else:
-        costs = rng.uniform(0.0, 1.0, size=(batch, robots, goals))
-    return Instances(costs, adjacency, robot_pos, goal_pos, cost), comm_range
+    return _instances_from_points(rng, pts, robots, lo, hi, cost)
