@@ -38,6 +38,8 @@ def start(
     log_level: str = typer.Option("info", help="debug, info, warning or error"),
     exit_after: str | None = typer.Option(None, hidden=True,
                                           help="fault drill: leave right after publishing PHASE:EXCHANGE"),
+    drop_rate: float = typer.Option(0.0, hidden=True,
+                                    help="fault drill: lose this share of incoming mission messages (0..1)"),
 ) -> None:
     """Run this robot's agent: join every mission the ground station starts, until SIGTERM."""
     from agent import config as fleet_config
@@ -48,6 +50,8 @@ def start(
     level = getattr(logging, log_level.upper(), None)
     if not isinstance(level, int):
         raise FleetError(f"unknown log level {log_level!r}")
+    if not 0.0 <= drop_rate < 1.0:
+        raise FleetError(f"--drop-rate must be in [0, 1), got {drop_rate}")
     cfg = fleet_config.load(config)
     rid = _robot_id(cfg, robot_id)
     logging.basicConfig(level=level, stream=sys.stderr,
@@ -58,7 +62,7 @@ def start(
     import zenoh
 
     try:
-        serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after))
+        serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after), drop_rate)
     except zenoh.ZError as exc:  # the session did not open: a port in use, an address of another machine
         raise listen_error(cfg, rid, exc) from None
 

@@ -30,6 +30,7 @@ import collections
 import dataclasses
 import logging
 import math
+import random
 import signal
 import threading
 import time
@@ -97,11 +98,14 @@ class Counters:
 
 class Agent:
     def __init__(self, cfg: FleetConfig, robot_id: str, autopilot, plan: Plan,
-                 exit_after: tuple[str, int] | None = None):
-        """`exit_after` (phase, exchange): a fault drill, the agent leaves the fleet right after
-        publishing that exchange of its next mission, as a drone lost mid-mission would."""
+                 exit_after: tuple[str, int] | None = None, drop_rate: float = 0.0):
+        """Fault drills: `exit_after` (phase, exchange), the agent leaves the fleet right after
+        publishing that exchange of its next mission, as a drone lost mid-mission would;
+        `drop_rate`, the share of incoming mission messages it loses, as a lossy radio would."""
         self.cfg = cfg
         self.exit_after = exit_after
+        self.drop_rate = drop_rate
+        self._loss = random.Random()
         self.id = robot_id
         self.index = cfg.index(robot_id)
         self.fleet_ids = set(cfg.robot_ids)
@@ -161,6 +165,9 @@ class Agent:
     def _on_mission(self, sample) -> None:
         """Joins, rounds, claims and decisions: decoded and filed here, on the zenoh thread."""
         key = str(sample.key_expr)
+        if self.drop_rate and self._loss.random() < self.drop_rate:
+            self.counters.dropped["drill"] += 1  # the fault drill's lossy radio
+            return
         try:
             k = wire.parse_key(key)
             self.counters.received[k.kind] += 1  # an int add under the GIL: what the observer test counts
@@ -758,9 +765,9 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
 
 
 def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,
-          exit_after: tuple[str, int] | None = None) -> None:
+          exit_after: tuple[str, int] | None = None, drop_rate: float = 0.0) -> None:
     """Run an agent until SIGTERM or SIGINT; the session is always closed on the way out."""
-    agent = Agent(cfg, robot_id, autopilot, plan, exit_after)
+    agent = Agent(cfg, robot_id, autopilot, plan, exit_after, drop_rate)
     previous = {s: signal.signal(s, agent.stop) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def start_vehicle() -> None:
