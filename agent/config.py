@@ -81,6 +81,20 @@ class Neighbours:
         return bool(np.linalg.norm(d) <= self.range)
 
 
+ARRIVED_POLICIES = ("keep", "replan")
+
+
+@dataclasses.dataclass(frozen=True)
+class Reassign:
+    """What the fleet does when robots come and go during a mission (fleet config `reassign`)."""
+
+    on_loss: bool = True  # survivors re-assign the goals when a robot is lost
+    on_join: bool = True  # a robot that joins or comes back during a mission takes part in a re-plan
+    arrived: str = "keep"  # robots at their goals: keep them (others re-plan around), or replan too
+    queue: bool = False  # a robot at its goal takes the next unserved goal (its goal counts as done)
+    delay: float = 0.05  # s: losses and joins this close together make one re-plan
+
+
 @dataclasses.dataclass(frozen=True)
 class FleetConfig:
     fleet: str
@@ -102,6 +116,7 @@ class FleetConfig:
     geofence_max: tuple[float, float, float] | None = None
     goal_separation: float = DEFAULT_GOAL_SEPARATION  # m: closer goals in one set are refused
     default_altitude: float | None = None  # m (fleet-frame z) for goals without z; None = z is required
+    reassign: Reassign = Reassign()
     path: Path | None = None
 
     @property
@@ -191,7 +206,7 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
               "round_timeout", "barrier_timeout", "state_period", "model", "zenoh", "certs", "geofence",
-              "goal_separation", "default_altitude",
+              "goal_separation", "default_altitude", "reassign",
               "schema"}
 
 
@@ -303,6 +318,7 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     separation = data.get("goal_separation", DEFAULT_GOAL_SEPARATION)
     if isinstance(separation, bool) or not isinstance(separation, int | float) or not 0 <= separation < math.inf:
         raise ConfigError(f"{where}: goal_separation must be a number of metres >= 0, got {separation!r}")
+    reassign = _reassign(data.get("reassign"), where)
     return FleetConfig(
         fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
         ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
@@ -312,7 +328,25 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         state_period=_number(data, "state_period", 0.25, where),
         model=_path(base, data.get("model"), "model"), zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),
         certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax,
-        goal_separation=float(separation), default_altitude=default_altitude, path=path)
+        goal_separation=float(separation), default_altitude=default_altitude, reassign=reassign, path=path)
+
+
+def _reassign(raw: Any, where: str) -> Reassign:
+    if raw is None:
+        return Reassign()
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: reassign must be a mapping (on_loss, on_join, arrived, queue, delay)")
+    known = {f.name for f in dataclasses.fields(Reassign)}
+    unknown = set(raw) - known
+    if unknown:
+        raise ConfigError(f"{where}: reassign has unknown keys {sorted(unknown)} (known: {sorted(known)})")
+    for key in ("on_loss", "on_join", "queue"):
+        if key in raw and not isinstance(raw[key], bool):
+            raise ConfigError(f"{where}: reassign.{key} must be true or false")
+    if raw.get("arrived", "keep") not in ARRIVED_POLICIES:
+        raise ConfigError(f"{where}: reassign.arrived must be one of {ARRIVED_POLICIES}, got {raw['arrived']!r}")
+    delay = _number(raw, "delay", 0.05, f"{where}: reassign", positive=False)
+    return Reassign(**{k: raw[k] for k in ("on_loss", "on_join", "arrived", "queue") if k in raw}, delay=delay)
 
 
 def load(path: str | Path) -> FleetConfig:

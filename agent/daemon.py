@@ -65,6 +65,12 @@ def addressed(neighbours: int, participants: int) -> bool:
 FLIGHT_PERIOD = 1.0
 
 
+# s a robot waits per rank (its place among the ready robots, fleet order) before it proposes a
+# re-plan itself: the first ready robot proposes after `reassign.delay`, the next only if no
+# proposal came from it by then (it may have been lost too), and so on.
+RANK_DELAY = 0.3
+
+
 class Superseded(Exception):
     """A newer goal set arrived: the running mission stops where it is."""
 
@@ -143,6 +149,17 @@ class Agent:
         # conflicts left after the resolution rounds are settled when the robots meet on the way.
         self._flight: tuple[str, wire.GoalSet, RobotResolver] | None = None
         self._peers: dict[str, tuple[float, wire.State]] = {}  # other robots' latest states (monotonic arrival)
+        # The mission being flown, as a proposal record (the ground station's goal set, the re-plan
+        # generation, the goals done), its participants, and the causes of a re-plan not yet served:
+        # (monotonic time seen, reason).
+        self._standing: wire.Replan | None = None
+        self._standing_participants: frozenset[str] = frozenset()
+        self._replans: dict[str, wire.Replan] = {}  # re-plan mission id -> its proposal (pending or running)
+        self._triggers: list[tuple[float, str]] = []
+        self.replan_info: dict | None = None  # state info `replan`: the re-plan this robot flies
+        self.vehicle_lost: str | None = None  # why this robot withdrew from the fleet (its vehicle)
+        self._ready_token = None
+        self._live = None
         self.session = None
 
     # ------------------------------------------------------------------ plumbing
@@ -228,17 +245,27 @@ class Agent:
                 group.add(robot)
                 if m is not None:
                     m.joined(robot)
+                if (group is self.ready_robots and robot != self.id and self._standing is not None
+                        and robot not in self._standing_participants and self.cfg.reassign.on_join):
+                    self._triggers.append((time.monotonic(), f"joined {robot}"))
             else:
                 group.discard(robot)
                 if m is not None:
                     m.left(robot)
                 if group is self.ready_robots and robot != self.id:
                     log.info("robot %s left (liveliness token gone)", robot)
+                    if robot in self._standing_participants and self.cfg.reassign.on_loss:
+                        self._triggers.append((time.monotonic(), f"lost {robot}"))
             self._wake.notify()
 
     def _on_query(self, query) -> None:
         # The reply is a snapshot encoded by the agent thread: no state is read half-updated.
         query.reply(wire.assignment_key(self.cfg.fleet, self.id), self.last_assignment)
+
+    def _on_current(self, query) -> None:
+        standing = self._standing  # replaced whole, never changed in place: a consistent snapshot
+        if standing is not None:
+            query.reply(wire.current_key(self.cfg.fleet, self.id), wire.encode(standing))
 
     def _on_reply(self, reply) -> None:
         try:
@@ -287,6 +314,8 @@ class Agent:
                             self._until = None
                     continue
             if now >= self._next_state:
+                self._check_vehicle()
+                self._check_queue()
                 self._settle_in_flight()
                 self._publish_state()
                 self._check_early(now)
@@ -310,6 +339,9 @@ class Agent:
         if isinstance(msg, wire.GoalSet):
             with self._wake:
                 self._on_goals(msg)
+        elif isinstance(msg, wire.Replan):
+            with self._wake:
+                self._on_replan(msg)
         elif isinstance(msg, wire.Command):
             self._on_command(msg)
         else:
@@ -326,7 +358,34 @@ class Agent:
             return
         self._last_order = goals.order
         self._pending = goals
+        # The mission it starts takes the robots ready now: every cause of a re-plan seen so far is served.
+        now = time.monotonic()
+        self._triggers = [t for t in self._triggers if t[0] > now]
 
+    def _on_replan(self, replan: wire.Replan) -> None:
+        """A robot's proposal to re-assign the standing goals (under the lock)."""
+        if replan.fleet != self.cfg.fleet or replan.robot not in self.fleet_ids:
+            self.counters.reject("unknown_sender", "replan", f"robot {replan.robot!r} is not in the fleet")
+            return
+        if replan.generation < 1:
+            self.counters.reject("range", "replan", "a proposal's generation is >= 1")
+            return
+        known = self._standing.base if self._standing is not None else None
+        if known is not None and known.mission == replan.base.mission and not (
+                known.ids == replan.base.ids and np.array_equal(known.positions, replan.base.positions)):
+            # Robots re-assign the ground station's goals; they cannot send the fleet anywhere new.
+            self.counters.reject("mismatch", "replan", f"{replan.robot} re-plans goals that differ from "
+                                                       f"mission {known.mission}")
+            return
+        goals = replan.goals()
+        if goals.order <= self._last_order:
+            self.counters.dropped["stale_replan"] += 1
+            return
+        log.info("re-plan %s by %s (%s): %d goals", goals.mission, replan.robot, replan.reason, len(goals.ids))
+        self._replans[goals.mission] = replan
+        while len(self._replans) > 16:
+            self._replans.pop(next(iter(self._replans)))
+        self._on_goals(goals)
     def _on_command(self, cmd: wire.Command) -> None:
         if cmd.robots is not None and self.id not in cmd.robots:
             return
@@ -395,6 +454,102 @@ class Agent:
             self._publish(wire.join_key(self.cfg.fleet, mission, self.id),
                           wire.Join(self.cfg.fleet, mission, self.id, None, True))
 
+    # ------------------------------------------------------------------ re-plans
+
+    def _rank(self) -> int:
+        """This robot's place among the ready robots (fleet order): who proposes a re-plan first."""
+        ready = sorted(self.ready_robots | {self.id}, key=self.cfg.index)
+        return ready.index(self.id)
+
+    def _replan_due_at(self) -> float | None:
+        """When this robot proposes a re-plan for the causes seen (under the lock); None: nothing to do."""
+        if not self._triggers or self._standing is None or self.vehicle_lost is not None:
+            return None
+        return self._triggers[0][0] + self.cfg.reassign.delay + RANK_DELAY * self._rank()
+
+    def _replan_due(self) -> bool:
+        due = self._replan_due_at()
+        return due is not None and time.monotonic() >= due
+
+    def _replan_wait(self) -> float:
+        with self._wake:
+            due = self._replan_due_at()
+        return 1.0 if due is None else min(1.0, max(0.0, due - time.monotonic()))
+
+    def _maybe_replan(self, done: tuple[str, ...] = (), reason: str | None = None) -> None:
+        """Propose a re-plan of the standing goals when its time has come (the agent thread, between
+        missions): the causes seen (losses, joins) or, with `done`, this robot's goal reached in queue mode."""
+        with self._wake:
+            standing = self._standing
+            if standing is None or self._pending is not None or self.mission is not None:
+                return
+            if reason is None:
+                if not self._replan_due():
+                    return
+                reason = ", ".join(dict.fromkeys(r for _, r in self._triggers))
+            self._triggers = []
+            generation = max(standing.generation, self._last_order[2] if len(self._last_order) > 2 else 0) + 1
+            replan = wire.Replan(self.cfg.fleet, self.id, standing.base, generation, reason[:64],
+                                 tuple(dict.fromkeys(standing.done + done)), time.time())
+            if len(replan.done) >= len(replan.base.ids):
+                return  # every goal is done: nothing left to assign
+            log.info("proposing re-plan %d of mission %s: %s", generation, standing.base.mission, reason)
+            self._on_replan(replan)
+        self._publish(wire.replan_key(self.cfg.fleet, self.id), replan)
+
+    def _arrived(self) -> bool:
+        try:
+            st = self.autopilot.status() or {}
+        except Exception:
+            return False
+        return bool(st.get("arrived")) or st.get("state") == "at_goal"
+
+    def _check_queue(self) -> None:
+        """Queue mode: a robot at its goal, with goals left unserved, counts its goal done and
+        proposes a re-plan, in which it takes one of them."""
+        if not self.cfg.reassign.queue or self.mission is not None or self._pending is not None:
+            return
+        standing, goals = self._standing, self._last_goals
+        if (standing is None or goals is None or self.goal_id is None or self.goal_id in standing.done
+                or len(goals.ids) <= len(self._standing_participants) or not self._arrived()):
+            return
+        self._maybe_replan(done=(self.goal_id,), reason=f"done {self.goal_id}")
+
+    def _check_vehicle(self) -> None:
+        """A robot whose vehicle cannot serve a goal (the autopilot's health verdict) withdraws its
+        ready token, so that the others re-assign its goal, and offers itself again once it recovers."""
+        health = getattr(self.autopilot, "health", None)
+        if health is None or self._live is None or self.status == "starting":
+            return
+        try:
+            verdict, reason = health()
+        except Exception as exc:
+            verdict, reason = "lost", f"autopilot health unknown: {exc}"
+        if verdict == "lost" and self.vehicle_lost is None:
+            self.vehicle_lost = reason or "vehicle lost"
+            log.error("vehicle lost (%s): leaving the fleet's missions, its goal goes to the others",
+                      self.vehicle_lost)
+            self._set_ready(False)
+            self.goal, self.goal_id, self._flight = None, None, None
+            self.status, self.refusal = "vehicle_lost", self.vehicle_lost
+        elif verdict == "ok" and self.vehicle_lost is not None:
+            log.info("vehicle back (was: %s): ready for missions again", self.vehicle_lost)
+            self.vehicle_lost = None
+            self.status, self.refusal = "idle", None
+            self._set_ready(True)
+
+    def _set_ready(self, ready: bool) -> None:
+        """Declare or withdraw this robot's ready token (agent thread, not under the lock)."""
+        token = self._ready_token
+        if ready and token is None:
+            self._ready_token = self._live.declare_token(wire.ready_key(self.cfg.fleet, self.id))
+        elif not ready and token is not None:
+            self._ready_token = None
+            try:
+                token.undeclare()
+            except Exception as exc:
+                log.error("withdrawing the ready token: %s", exc)
+
     def _catch_up(self, payload: bytes) -> None:
         """A reply of another agent's assignment queryable: adopt our own goal of the last mission."""
         try:
@@ -433,6 +588,10 @@ class Agent:
             info["error"] = self.refusal[:256]
         if self.command_ack is not None:
             info["command"] = self.command_ack
+        if self.replan_info is not None:
+            info["replan"] = self.replan_info
+        if self.status == "vehicle_lost" and self.vehicle_lost:
+            info["error"] = self.vehicle_lost[:256]
         mission = self.mission.goals.mission if self.mission else self._last_order[1] or None
         cost = None  # our claim in flight: only for the goal of the mission the state names
         f = self._flight
@@ -574,6 +733,11 @@ class Agent:
         except Exception as exc:
             log.error("no position from the autopilot: %s", exc)
             pos = None
+        if self.vehicle_lost is not None:
+            pos = None  # it sits out: no vehicle to fly a goal with
+        with self._wake:
+            goals = self._pending
+        keep = self._kept_goal(goals)
         with self._wake:
             goals, self._pending = self._pending, None
             now = time.monotonic()
@@ -583,7 +747,7 @@ class Agent:
             # The join goes out before anything of this mission is read. Every agent is subscribed
             # since it declared ready, so one still finishing an older mission kept the messages of
             # this one until now (`_early`).
-            out = m.start(pos, now)
+            out = m.start(pos, now, keep)
             for _key, msg in self._early.pop(goals.mission, []):
                 self._early_count -= 1
                 m.receive(msg, now)
@@ -603,6 +767,16 @@ class Agent:
                 self._finished.append(goals.mission)
                 if self.mission is m:
                     self.mission = None
+
+    def _kept_goal(self, goals: wire.GoalSet) -> str | None:
+        """The goal this robot keeps in a new mission under the `arrived: keep` policy: the one it is
+        at, when the new goal set has it (same id, same place)."""
+        last = self._last_goals
+        if (self.cfg.reassign.arrived != "keep" or self.goal is None or last is None or self.goal_id not in goals.ids
+                or not np.allclose(goals.positions[goals.ids.index(self.goal_id)], last.positions[self.goal])
+                or not self._arrived()):
+            return None
+        return self.goal_id
 
     def _run(self, m: MissionProtocol) -> None:
         if m.phase == "sat_out":
@@ -653,6 +827,17 @@ class Agent:
         t = self.last_timings = dict(done.timings)
         with self._wake:
             self._last_goals = m.goals
+            g = m.goals
+            replan = self._replans.get(g.mission) if g.base is not None else None
+            self._standing = replan or wire.Replan(g.fleet, self.cfg.ground_station, g, 0, "", ())
+            self._standing_participants = frozenset(m.participants)
+            self.replan_info = None if replan is None else {
+                "base": g.base, "generation": g.generation, "reason": g.reason, "proposer": g.proposer,
+                "proposed_at": replan.proposed_at, "decided_at": done.timings.get("decided")}
+            # Robots lost while this mission ran: their goals are re-assigned next.
+            for r in m.participants:
+                if r not in self.ready_robots and r != self.id and self.cfg.reassign.on_loss:
+                    self._triggers.append((time.monotonic(), f"lost {r}"))
             self._record_assignment(done.mission, self.id, done.goal, done.cost, m.goals)
             for robot, claim in m.final["resolve"].items():  # neighbours that decided before us
                 self._record_assignment(done.mission, robot, claim.fields["goal"], claim.fields["cost"], m.goals)
@@ -660,6 +845,10 @@ class Agent:
             self._absorb(m)
         self.goal, self.goal_id = (done.goal, done.goal_id) if done.goal >= 0 else (None, None)
         self._flight = (m.goals.mission, m.goals, m.resolution.resolver)
+        if self.vehicle_lost is not None:  # lost while it ran: its goal is the others' now
+            self.goal, self.goal_id, self._flight = None, None, None
+            self.status, self.refusal = "vehicle_lost", self.vehicle_lost
+            return
         choice = m.goals.ids[done.choice] if done.choice >= 0 else "none"
         log.info("mission %s: goal %s (%s choice %s) after %d exchanges (%d resolution rounds), %.1f ms",
                  m.goals.mission, done.goal_id, m.plan.method, choice, done.exchanges, t["resolve_rounds"],
@@ -693,6 +882,9 @@ class Agent:
             # Listen to every version of our fleet's keys so that a peer speaking another version
             # is counted as such instead of being invisible.
             subs = [session.declare_subscriber(f"fleet/*/{fleet}/gs/*", self._on_control),
+                    # Re-plans proposed by other robots (ours are handled at once).
+                    session.declare_subscriber(f"fleet/*/{fleet}/replan/*", self._on_control,
+                                               allowed_origin=zenoh.Locality.REMOTE),
                     # Our own publications need no decoding: remote ones only.
                     session.declare_subscriber(f"fleet/*/{fleet}/mission/**", self._on_mission,
                                                allowed_origin=zenoh.Locality.REMOTE),
@@ -701,10 +893,11 @@ class Agent:
                                                allowed_origin=zenoh.Locality.REMOTE),
                     session.declare_subscriber(wire.flight_key(fleet), self._on_state,
                                                allowed_origin=zenoh.Locality.REMOTE)]
-            live = session.liveliness()
+            live = self._live = session.liveliness()
             live_subs = [live.declare_subscriber(wire.prefix(fleet) + "/ready/*", self._on_liveliness, history=True),
                          live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
             queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
+            current = session.declare_queryable(wire.current_key(fleet, self.id), self._on_current)
             # Only a token counts: a query that times out under load answers with an error reply.
             if any(reply.ok is not None for reply in live.get(wire.alive_key(fleet, self.id), timeout=0.3)):
                 from fleet.errors import FleetError
@@ -717,7 +910,8 @@ class Agent:
                 # their subscriptions are known here) or after a grace period for missing ones.
                 grace = time.monotonic() + 1.0
                 self._pump(grace, lambda: self.fleet_ids <= self.alive_robots)
-                ready = live.declare_token(wire.ready_key(fleet, self.id))
+                if self.vehicle_lost is None:
+                    ready = self._ready_token = live.declare_token(wire.ready_key(fleet, self.id))
                 if self.status == "starting":
                     self.status = "idle"
                 log.info("robot %s ready (fleet %s, %d robots alive)", self.id, fleet, len(self.alive_robots))
@@ -728,11 +922,14 @@ class Agent:
                             self._start_mission()
                         except Superseded:
                             continue
-                    self._pump(time.monotonic() + 1.0, lambda: self._pending is not None)
+                    self._pump(time.monotonic() + self._replan_wait(),
+                               lambda: self._pending is not None or self._replan_due())
+                    self._maybe_replan()
             except Stopped:
                 log.info("robot %s stopping", self.id)
             finally:
-                for obj in ([ready] if ready else []) + [alive, queryable] + live_subs + subs:
+                ready = self._ready_token
+                for obj in ([ready] if ready else []) + [alive, queryable, current] + live_subs + subs:
                     try:
                         obj.undeclare()
                     except Exception:

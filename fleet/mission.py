@@ -47,6 +47,8 @@ from fleet.methods.per_robot import (
     shared_start,
 )
 
+# A kept goal's robot prices every other goal at this many times (1 + its dearest cost) more.
+KEEP_FACTOR = 1e3
 MAX_CANDIDATES = 4  # messages kept per sender and exchange (duplicates, or forgeries before the real one)
 
 Link = Callable[[str, str, tuple, tuple], bool]  # (robot a, robot b, position a, position b) -> they hear each other
@@ -180,8 +182,12 @@ class MissionProtocol:
 
     # ------------------------------------------------------------------ events in
 
-    def start(self, position, now: float) -> list:
-        """The robot's position (None: it has none, and sits the mission out) -> the join."""
+    def start(self, position, now: float, keep: str | None = None) -> list:
+        """The robot's position (None: it has none, and sits the mission out) -> the join.
+
+        `keep`: the id of a goal this robot is at and keeps (the fleet's policy for robots already
+        at their goals in a re-plan): its own costs make every other goal dearer than any
+        assignment, so every method leaves it there unless it must move."""
         self.phase_started = now
         if position is None or not np.isfinite(np.asarray(position, dtype=np.float64)).all():
             self.phase = "sat_out"
@@ -194,8 +200,13 @@ class MissionProtocol:
             self.phase = "sat_out"
             self.refusal = "goal set refused: a goal's cost is not finite (coordinates out of range)"
             return [wire.Join(self.fleet, self.goals.mission, self.me, None, True), Note("warning", self.refusal)]
+        self.raw_costs = self.costs.copy()
+        if keep is not None and keep in self.goals.ids:
+            kept = self.goals.ids.index(keep)
+            self.costs = self.costs + KEEP_FACTOR * (1.0 + float(self.costs.max()))
+            self.costs[kept] = 0.0
         round0 = None
-        if self.cls.early_message:
+        if self.cls.early_message and not self._tiered():
             # The method's exchange 0 needs nothing of the graph: it rides on the join.
             try:
                 self.robot = self._make_robot(self._context(provisional=True))
@@ -301,6 +312,8 @@ class MissionProtocol:
         self.hops = int(component_hops(self.adjacency)[me])
         self.hear = frozenset(self.neighbours)
         self.index = {r: i for i, r in enumerate(self.participants)}
+        if self._tiered():
+            self.costs = self.costs + self._priority_penalty(positions)
         self.barrier_ms = 1000 * (now - self.phase_started)
         sent = self.robot is not None  # exchange 0 went out with the join
         try:
@@ -384,7 +397,9 @@ class MissionProtocol:
     def _decide(self, now: float, out: list) -> None:
         self.phase = "decided"
         self._deadline = None
-        goal, cost = self.resolution.resolver.claim()
+        goal, _ = self.resolution.resolver.claim()
+        # What the goal costs to fly to (the method may have seen penalties for a kept goal or priorities).
+        cost = float(self.raw_costs[goal]) if goal >= 0 else float("inf")
         scores = self.robot.scores() if hasattr(self.robot, "scores") else np.zeros(0)
         res_rounds = self.resolution.exchanges_used()
         timings = {"arrived": self.arrived + self.wall_offset, "decided": now + self.wall_offset,
@@ -401,6 +416,27 @@ class MissionProtocol:
         out.append(Decided(self.result))
 
     # ------------------------------------------------------------------ helpers
+
+    def _tiered(self) -> bool:
+        """Goals of several priorities, more than the robots can serve: the method then sees a
+        penalty per priority step below the highest (decided at the barrier, so no early exchange)."""
+        p = self.goals.priorities
+        if p is None or len(np.unique(p)) < 2:
+            return False
+        n = len(self.participants) if self.participants else len(self.expected)
+        return len(self.goals.ids) > n or not self.participants
+
+    def _priority_penalty(self, positions: Mapping[str, object]) -> np.ndarray:
+        """Per goal, its priority rank below the highest (0, 1, ...) times a step larger than any
+        assignment's total cost, computed from the joined positions (the same at every robot): every
+        method that minimizes the total then serves the highest priorities first, lexicographically."""
+        goal_xy = self.goals.positions[:, :2]
+        worst = max(float(((goal_xy - np.asarray(positions[r], dtype=np.float64)[:2]) ** 2).sum(-1).max())
+                    for r in self.participants)
+        step = len(self.participants) * (worst + 1.0)
+        levels = np.unique(self.goals.priorities)[::-1]  # highest first
+        rank = np.searchsorted(-levels, -self.goals.priorities)
+        return rank * step
 
     def _context(self, provisional: bool = False) -> RobotContext:
         m = len(self.goals.ids)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import zlib
 from typing import Any
 
 import msgpack
@@ -26,6 +27,7 @@ ID_PATTERN = r"[A-Za-z0-9_-]{1,32}"
 MISSION_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 MAX_PAYLOAD = 1 << 20  # bytes: a goal set of a few thousand goals fits; anything larger is refused
 MAX_GOALS = 4096
+MAX_PRIORITY = 1000
 COMMANDS = ("land", "hold", "rtl")
 TENSOR_DTYPES = ("<f4", "<f8", "<i4")
 MAX_FIELDS = 16  # fields of one method message
@@ -82,6 +84,17 @@ def flight_key(fleet: str, robot: str = "*") -> str:
     what the agents subscribe to for settling conflicts in flight. A key of its own, so that the
     periodic states are not routed to every agent, least of all during a mission."""
     return f"{prefix(fleet)}/flight/{robot}"
+
+
+def replan_key(fleet: str, robot: str = "*") -> str:
+    """A robot's proposal to re-assign the standing mission's goals (a loss, a join, a goal done)."""
+    return f"{prefix(fleet)}/replan/{robot}"
+
+
+def current_key(fleet: str, robot: str = "*") -> str:
+    """Queryable: each agent serves the standing mission as a Replan (its goal set and generation),
+    for `fleet goals add/remove` to build on."""
+    return f"{prefix(fleet)}/current/{robot}"
 
 
 def assignment_key(fleet: str, robot: str = "*") -> str:
@@ -141,7 +154,7 @@ def message_key(msg, to: str | None = None) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Key:
-    kind: str  # goals, command, state, join, round, claim, done
+    kind: str  # goals, command, state, replan, join, round, claim, done
     fleet: str
     robot: str | None = None
     mission: str | None = None
@@ -149,7 +162,8 @@ class Key:
     to: str | None = None  # the robot an exchange is addressed to (None: broadcast)
 
 
-_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight)/([^/]+)|done/([^/]+)/([^/]+)"
+_KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight|replan|current)/([^/]+)"
+                  r"|done/([^/]+)/([^/]+)"
                   r"|(?:to/([^/]+)/)?mission/([^/]+)/(?:(join)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
 _CLAIM_KIND = {"round": "round", "resolve": "claim"}
 
@@ -171,7 +185,7 @@ def parse_key(key: str) -> Key:
     if gs is not None:
         return Key(gs, fleet)
     if state is not None:
-        return Key("state", fleet, _robot(state_robot))
+        return Key("replan" if state in ("replan", "current") else "state", fleet, _robot(state_robot))
     if done_mission is not None:
         mission, join, join_robot = done_mission, "done", done_robot
     if not _MISSION.fullmatch(mission):
@@ -221,17 +235,60 @@ def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int,
 
 @dataclasses.dataclass(frozen=True)
 class GoalSet:
-    """A mission: the goals to assign, published by the ground station."""
+    """A mission: the goals to assign, published by the ground station (or derived from one by a
+    Replan: then `base`, `generation` and `proposer` say which)."""
 
     fleet: str
     mission: str
     issued_at: float  # unix seconds at the ground station: a later goal set supersedes an earlier one
     ids: tuple[str, ...]
     positions: np.ndarray  # float64 [M, 3], fleet frame ENU metres
+    priorities: np.ndarray | None = None  # int64 [M]: higher first when goals outnumber robots
+    base: str | None = None  # a re-plan's ground-station mission
+    generation: int = 0
+    proposer: str = ""
+    reason: str = ""
 
     @property
-    def order(self) -> tuple[float, str]:
-        return (self.issued_at, self.mission)
+    def order(self) -> tuple[float, str, int, str]:
+        """Which of two goal sets is newer: the ground station's time, then a re-plan after its base
+        (a later generation first, ties broken by the proposer's id, the same at every robot)."""
+        return (self.issued_at, self.base or self.mission, self.generation, self.proposer)
+
+    @property
+    def base_mission(self) -> str:
+        return self.base or self.mission
+
+
+MAX_GENERATION = 1 << 20
+
+
+def replan_mission(base: str, generation: int, proposer: str) -> str:
+    """The id of a re-plan: every robot derives the same from the proposal (<= 64 characters)."""
+    return f"{base[:44]}-re{generation}-{zlib.crc32(proposer.encode()):08x}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Replan:
+    """A robot's proposal to re-assign the goals of a ground-station goal set among the robots ready
+    now: after a robot was lost or joined, or a goal was done (queue mode). It names no goal of its
+    own: the goals are the base's, less those `done`, so a robot cannot send the fleet anywhere new."""
+
+    fleet: str
+    robot: str  # the proposer
+    base: GoalSet  # the ground station's goal set, as it sent it
+    generation: int  # a later generation supersedes an earlier one
+    reason: str  # e.g. "lost r3", "joined r2", "done g1"
+    done: tuple[str, ...] = ()  # goal ids served and finished, left out from now on
+    proposed_at: float = 0.0  # unix s at the proposer (for the record: order is by generation)
+
+    def goals(self) -> GoalSet:
+        keep = [i for i, g in enumerate(self.base.ids) if g not in set(self.done)]
+        b = self.base
+        return GoalSet(self.fleet, replan_mission(b.mission, self.generation, self.robot), b.issued_at,
+                       tuple(b.ids[i] for i in keep), b.positions[keep],
+                       None if b.priorities is None else b.priorities[keep], b.mission, self.generation,
+                       self.robot, self.reason)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,8 +382,11 @@ def _position(p) -> list[float] | None:
 def encode(msg) -> bytes:
     """Message dataclass -> msgpack bytes."""
     if isinstance(msg, GoalSet):
-        d = _base("goals", msg.fleet) | {"mission": msg.mission, "issued_at": float(msg.issued_at),
-                                         "ids": list(msg.ids), "pos": pack_tensor(msg.positions, "<f8")}
+        d = _base("goals", msg.fleet) | _goal_fields(msg)
+    elif isinstance(msg, Replan):
+        d = _base("replan", msg.fleet) | {"robot": msg.robot, "base": _goal_fields(msg.base),
+                                          "generation": int(msg.generation), "reason": msg.reason,
+                                          "done": list(msg.done), "proposed_at": float(msg.proposed_at)}
     elif isinstance(msg, Command):
         d = _base("command", msg.fleet) | {"command": msg.command, "issued_at": float(msg.issued_at), "id": msg.id,
                                            "robots": None if msg.robots is None else list(msg.robots)}
@@ -352,6 +412,16 @@ def encode(msg) -> bytes:
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     return _pack(d)
+
+
+def _goal_fields(msg: GoalSet) -> dict:
+    if msg.base is not None:
+        raise TypeError("a re-plan's goal set travels as its Replan")
+    d = {"mission": msg.mission, "issued_at": float(msg.issued_at), "ids": list(msg.ids),
+         "pos": pack_tensor(msg.positions, "<f8")}
+    if msg.priorities is not None:
+        d["prio"] = [int(p) for p in msg.priorities]
+    return d
 
 
 _PHASE_KIND = {"round": "round", "resolve": "claim"}
@@ -484,7 +554,27 @@ def _goals(k: Key, d: dict) -> GoalSet:
     pos = unpack_tensor(_field(d, "pos", dict), "pos", "<f8", 2)
     if pos.shape != (len(ids), 3):
         raise WireError("shape", f"pos is {pos.shape}, expected ({len(ids)}, 3)")
-    return GoalSet(k.fleet, mission, _finite(d, "issued_at"), tuple(ids), pos.astype(np.float64))
+    prio = d.get("prio")
+    if prio is not None:
+        if (not isinstance(prio, list) or len(prio) != len(ids)
+                or not all(isinstance(p, int) and not isinstance(p, bool) and abs(p) <= MAX_PRIORITY for p in prio)):
+            raise WireError("schema", f"prio must be one integer in [-{MAX_PRIORITY}, {MAX_PRIORITY}] per goal")
+        prio = np.asarray(prio, dtype=np.int64)
+    return GoalSet(k.fleet, mission, _finite(d, "issued_at"), tuple(ids), pos.astype(np.float64), prio)
+
+
+def _replan(k: Key, d: dict) -> Replan:
+    base = _goals(k, _field(d, "base", dict))
+    reason = _field(d, "reason", str)
+    if len(reason) > 64:
+        raise WireError("schema", "reason too long")
+    done = _field(d, "done", list)
+    if not all(isinstance(g, str) for g in done) or not set(done) <= set(base.ids):
+        raise WireError("schema", "done must name goals of the base")
+    if len(set(done)) >= len(base.ids):
+        raise WireError("range", "a re-plan leaves at least one goal")
+    return Replan(k.fleet, k.robot, base, _int(d, "generation", 0, MAX_GENERATION), reason, tuple(dict.fromkeys(done)),
+                  _finite(d, "proposed_at"))
 
 
 def _command(k: Key, d: dict) -> Command:
@@ -576,7 +666,8 @@ def _done(k: Key, d: dict) -> Done:
                 _scalar_map(d.get("timings", {}), "timings"), method, _int(d, "exchanges", 0, 1 << 20))
 
 
-_DECODERS = {"goals": _goals, "command": _command, "state": _state, "join": _join, "round": _exchange,
+_DECODERS = {"goals": _goals, "replan": _replan, "command": _command, "state": _state, "join": _join,
+             "round": _exchange,
              "claim": _exchange, "done": _done}
 
 

@@ -347,7 +347,7 @@ def test_second_goal_set_supersedes_the_first(tmp_path, model):
     assert {d.participants for d in gs.done[second.mission].values()} == {tuple(fl.cfg.robot_ids)}
 
 
-def test_late_agent_joins_the_next_mission_and_a_restarted_one_catches_up(tmp_path, model):
+def test_late_agent_joins_the_next_mission_and_a_restarted_one_is_re_planned_in(tmp_path, model):
     n = 4
     rng = np.random.default_rng(5)
     ids = [f"r{i}" for i in range(n)]
@@ -363,14 +363,14 @@ def test_late_agent_joins_the_next_mission_and_a_restarted_one_catches_up(tmp_pa
             g2, rep2 = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids)
             assert rep2["decided"] == n and not rep2["conflicts"]
             assert all(d.participants == tuple(ids) for d in gs.done[g2.mission].values())
-            # r0 restarts: it learns its goal of the last mission from the others.
+            # r0 restarts: the others re-plan without it, then with it again (same places, same goals).
             goal_before = gs.done[g2.mission]["r0"].goal_id
             fl.kill("r0")
             gs.wait(lambda: "r0" not in gs.ready, 10)
             fl.start("r0")
             fl.wait_ready()
-        wait_until(lambda: states(fl, 0.3)["r0"].goal_id == goal_before, 10, "r0 to catch up")
-        assert "caught up with mission" in fl.log("r0")
+        wait_until(lambda: states(fl, 0.3)["r0"].goal_id == goal_before, 10, "r0 to take its goal again")
+        assert "(joined r0)" in fl.log("r0")
 
 
 def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):

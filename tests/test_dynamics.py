@@ -1,0 +1,87 @@
+"""A fleet that keeps its mission when robots come and go: re-plans over real Zenoh, agents as
+real processes (groundstation.launch), the ground station as `fleet goals send` runs it.
+
+A re-plan is a follow-up mission on the ground station's goals among the robots ready now; its
+id is derived from the base mission (`wire.replan_mission`), so the tests find it in the
+decisions the ground station hears.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from fleet import wire
+from fleet.mission import sq_distances
+from groundstation.launch import launch
+
+
+def positions3(p2, z=0.0):
+    return np.c_[p2, np.full(len(p2), z)]
+
+
+def replans_of(gs, base: str) -> dict[str, dict[str, wire.Done]]:
+    """The re-plans of `base` the ground station heard decisions of: mission id -> robot -> Done."""
+    with gs._cond:
+        return {mid: dict(d) for mid, d in gs.done.items() if mid.startswith(base[:44] + "-re") and d}
+
+
+def latest_replan(gs, base: str, robots: set[str], timeout: float) -> tuple[str, dict[str, wire.Done]]:
+    """Wait for a re-plan of `base` that every robot of `robots` decided, and only they took part in."""
+    found = {}
+
+    def complete() -> bool:
+        for mid, done in sorted(replans_of(gs, base).items(), key=lambda kv: -int(kv[0].split("-re")[-1].split("-")[0])):
+            if set(done) == robots and all(set(d.participants) == robots for d in done.values()):
+                found["it"] = (mid, done)
+                return True
+        return False
+
+    assert gs.wait(complete, timeout), f"no re-plan of {base} decided by {sorted(robots)}: {replans_of(gs, base)}"
+    return found["it"]
+
+
+def optimal_cost(robot_pos, goal_pos) -> float:
+    costs = np.stack([sq_distances(p, goal_pos) for p in robot_pos])
+    r, c = linear_sum_assignment(costs)
+    return float(costs[r, c].sum())
+
+
+@pytest.mark.parametrize("method", ["dhba", "dgnn"])
+def test_a_lost_robots_goal_is_reassigned_and_a_robot_back_takes_one(tmp_path, method):
+    """r1 dies after the decision: the three survivors re-plan the four goals at once (the
+    optimum of what they can serve, no goal twice). r1 comes back: a re-plan takes it in and all
+    four goals are served again."""
+    n = 4
+    rng = np.random.default_rng(3)
+    robots = positions3(rng.uniform(0, 12, (n, 2)))
+    goal_pos = positions3(rng.uniform(0, 12, (n, 2)), 5.0)
+    ids = [f"r{i}" for i in range(n)]
+    with launch(tmp_path, robots.tolist(), round_timeout=2.0, method=method) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g = gs.publish_goals([f"g{j}" for j in range(n)], goal_pos)
+            rep = gs.collect(g, set(ids), 20)
+            assert rep["decided"] == n and not rep["conflicts"]
+            t_kill = time.monotonic()
+            fl.kill("r1")
+            survivors = {"r0", "r2", "r3"}
+            mid, done = latest_replan(gs, g.mission, survivors, 15)
+            latency = time.monotonic() - t_kill
+            goals = [d.goal_id for d in done.values()]
+            assert None not in goals and len(set(goals)) == 3, goals
+            assert latency < 5.0
+            if method == "dhba":  # exact on what the robots know (all hear all): the optimum
+                flown = sum(float(sq_distances(robots[int(r[1:])], goal_pos)[d.goal]) for r, d in done.items())
+                assert flown == pytest.approx(optimal_cost(robots[[0, 2, 3]], goal_pos), rel=1e-9)
+            assert "lost r1" in fl.log("r0") or "lost r1" in fl.log("r2")
+
+            fl.start("r1")
+            fl.wait_ready()
+            mid2, done2 = latest_replan(gs, g.mission, set(ids), 15)
+            assert mid2 != mid
+            goals2 = [d.goal_id for d in done2.values()]
+            assert sorted(goals2) == [f"g{j}" for j in range(n)], goals2
