@@ -37,13 +37,15 @@ class Network:
 
     def __init__(self, inst, b, method, weights, *, rounds=None, round_timeout=1.0, barrier_timeout=2.0,
                  exchanges_max=None, lose=None, duplicate=False, shuffle_seed=None, dies=None, never_joins=(),
-                 mission="m1"):
+                 mission="m1", priorities=None, keeps=None):
         n, m = inst.costs.shape[1:]
         self.ids = [f"r{i}" for i in range(n)]
         index = {r: i for i, r in enumerate(self.ids)}
         adjacency = inst.adjacency[b]
         self.goals = wire.GoalSet("t", mission, 1.0, tuple(f"g{j}" for j in range(m)),
-                                  np.c_[inst.goal_pos[b], np.full(m, 5.0)])
+                                  np.c_[inst.goal_pos[b], np.full(m, 5.0)],
+                                  None if priorities is None else np.asarray(priorities, dtype=np.int64))
+        self.keeps = keeps or {}  # robot -> the goal id it is at and keeps
         self.positions = {r: (*inst.robot_pos[b, i], 0.0) for i, r in enumerate(self.ids)}
         self.plan = Plan(tuple(self.ids), method, rounds or ROUNDS.get(method, 5),
                          lambda a, c, pa, pc: bool(adjacency[index[a], index[c]]), barrier_timeout, round_timeout,
@@ -89,7 +91,7 @@ class Network:
     def run(self, limit=120.0):
         for r, p in self.protocols.items():
             if r not in self.never_joins:
-                self.handle(r, p.start(self.positions[r], self.now))
+                self.handle(r, p.start(self.positions[r], self.now, self.keeps.get(r)))
         live = [r for r in self.ids if r not in self.never_joins]
         while self.now < limit:
             while self.queue and self.queue[0][0] <= self.now:
@@ -309,3 +311,52 @@ def test_a_method_that_cannot_run_the_mission_decides_no_goal_and_says_why(weigh
     net.run()
     assert set(net.assignment().tolist()) == {-1}
     assert all(p.refusal and "lh cannot run this mission" in p.refusal for p in net.protocols.values())
+
+
+# ---------------------------------------------------------------------------- re-plans
+
+def _optimum_rows(costs):
+    from scipy.optimize import linear_sum_assignment
+
+    r, c = linear_sum_assignment(costs)
+    return dict(zip(r.tolist(), c.tolist(), strict=True))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_robot_at_its_goal_keeps_it_in_a_re_plan(method, weights):
+    """The `arrived: keep` policy: the robot at goal g keeps it whatever the others' costs, and the
+    others share the rest without it (no goal twice)."""
+    inst, _ = generate(1, 5, density=1.0, seed=21)
+    costs = inst.costs[0]
+    opt = _optimum_rows(costs)
+    # r2 keeps a goal the optimum gives to someone else: its neighbours must go around it.
+    kept = next(g for g in range(5) if opt[2] != g)
+    net = Network(inst, 0, method, weights, keeps={"r2": f"g{kept}"}).run()
+    a = net.assignment()
+    assert a[2] == kept
+    taken = a[a >= 0]
+    assert len(set(taken.tolist())) == len(taken), a
+
+
+@pytest.mark.parametrize("method", ["dhba", "cbaa", "auction", "dgnn"])
+def test_higher_priorities_are_served_first_when_goals_outnumber_robots(method, weights):
+    """5 robots, 8 goals: the 3 high-priority goals are served whatever they cost; the robots
+    left take the cheapest of the rest (exact methods), and no goal twice."""
+    n, m = 5, 8
+    inst, _ = generate(1, n, m, density=1.0, seed=22)
+    costs = inst.costs[0]
+    # The dearest goals of the optimum without priorities get the highest priority.
+    free = _optimum_rows(costs)
+    unserved = [g for g in range(m) if g not in free.values()]
+    high = unserved[:3]
+    prio = [2 if g in high else 0 for g in range(m)]
+    net = Network(inst, 0, method, weights, priorities=prio).run()
+    a = net.assignment()
+    taken = a[a >= 0].tolist()
+    assert len(set(taken)) == len(taken) == n, a
+    if method != "dgnn":  # the learned model sees the penalty as far goals: served first, not proven
+        assert set(high) <= set(taken), (high, a)
+    if method in ("dhba",):
+        penalty = np.where(np.asarray(prio) == 2, 0.0, 1e9)
+        best = _optimum_rows(costs + penalty[None])
+        assert sorted(a.tolist()) == sorted(best.values())
