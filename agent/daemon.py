@@ -264,8 +264,9 @@ class Agent:
 
     def _on_current(self, query) -> None:
         standing = self._standing  # replaced whole, never changed in place: a consistent snapshot
-        if standing is not None:
-            query.reply(wire.current_key(self.cfg.fleet, self.id), wire.encode(standing))
+        if standing is not None:  # as this robot's answer (the key names the sender)
+            query.reply(wire.current_key(self.cfg.fleet, self.id),
+                        wire.encode(dataclasses.replace(standing, robot=self.id)))
 
     def _on_reply(self, reply) -> None:
         try:

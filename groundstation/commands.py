@@ -7,6 +7,7 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from fleet.errors import FleetError
@@ -66,32 +67,126 @@ def send(
     Exit code 2: a mistake in the command, the goal file or the fleet config (nothing was sent).
     """
     from groundstation.goals import read_goals
-    from groundstation.station import GroundStation, check_enough_goals
+    from groundstation.station import check_enough_goals
 
+    _check_seconds(timeout, ready_timeout, follow)
+    cfg = _load(config)
+    goals_in = read_goals(file, cfg)
+    _note_defaulted(cfg, goals_in)
+    if dry_run:
+        notes = check_config(cfg)
+        check_enough_goals(len(goals_in.ids), len(cfg.robots))
+        typer.echo(f"{file}: {len(goals_in.ids)} valid goals for fleet {cfg.fleet!r} ({len(cfg.robots)} robots); "
+                   + "; ".join(notes))
+        return
+    _send(cfg, lambda gs: (goals_in.ids, goals_in.positions, goals_in.priorities), timeout, ready_timeout, as_json,
+          follow, goals_in.defaulted)
+
+
+@goals_app.command("add")
+def add(
+    file: Path = typer.Argument(..., help="goals to add: YAML, JSON or CSV with id, x, y[, z][, priority]"),
+    config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
+    timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
+    ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Add goals to the mission the fleet flies: the goals it has plus these, under a new mission id.
+
+    Robots at their goals keep them (the config's `reassign.arrived`), the others re-plan from
+    where they are: a goal changes hands only when that is cheaper. Exit codes as `goals send`."""
+    from groundstation.goals import GoalFileError, check_separation, read_goals
+
+    _check_seconds(timeout, ready_timeout, 0.0)
+    cfg = _load(config)
+    new = read_goals(file, cfg)
+    _note_defaulted(cfg, new)
+
+    def goal_set(gs):
+        ids, pos, prio = _current_goals(gs)
+        clash = sorted(set(ids) & set(new.ids))
+        if clash:
+            raise GoalFileError(f"{file}: goal id(s) {', '.join(clash[:5])} are already in the mission: "
+                                "use other ids (or `fleet goals remove` first)")
+        all_ids, all_pos = ids + new.ids, np.concatenate([pos, new.positions])
+        check_separation(all_ids, all_pos, cfg.goal_separation, str(file))
+        given = prio is not None or new.priorities is not None
+        p = (np.concatenate([prio if prio is not None else np.zeros(len(ids), np.int64),
+                             new.priorities if new.priorities is not None else np.zeros(len(new.ids), np.int64)])
+             if given else None)
+        return all_ids, all_pos, p
+
+    _send(cfg, goal_set, timeout, ready_timeout, as_json, 0.0, new.defaulted)
+
+
+@goals_app.command("remove")
+def remove(
+    goal_ids: list[str] = typer.Argument(..., help="ids of the goals to take out of the mission"),
+    config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
+    timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
+    ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
+    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+) -> None:
+    """Take goals out of the mission the fleet flies (the rest under a new mission id): robots whose
+    goal is gone take a goal left unserved, or hold. Exit codes as `goals send`."""
+    _check_seconds(timeout, ready_timeout, 0.0)
+    cfg = _load(config)
+
+    def goal_set(gs):
+        ids, pos, prio = _current_goals(gs)
+        unknown = sorted(set(goal_ids) - set(ids))
+        if unknown:
+            raise FleetError(f"no goal {', '.join(unknown[:5])} in the mission the fleet flies "
+                             f"(its goals: {', '.join(ids[:10])}{' ...' if len(ids) > 10 else ''})")
+        keep = [i for i, g in enumerate(ids) if g not in set(goal_ids)]
+        if not keep:
+            raise FleetError("that removes every goal of the mission: use `fleet hold --all` or `fleet land --all`")
+        return [ids[i] for i in keep], pos[keep], None if prio is None else prio[keep]
+
+    _send(cfg, goal_set, timeout, ready_timeout, as_json, 0.0, [])
+
+
+def _check_seconds(timeout, ready_timeout, follow) -> None:
     for name, value in (("--timeout", timeout), ("--ready-timeout", ready_timeout), ("--follow", follow)):
         if value is not None and (not math.isfinite(value) or value < 0):
             raise FleetError(f"{name} must be a number of seconds >= 0, got {value}")
-    cfg = _load(config)
-    goals_in = read_goals(file, cfg)
-    ids, pos = goals_in.ids, goals_in.positions
+
+
+def _note_defaulted(cfg, goals_in) -> None:
     if goals_in.defaulted:
         typer.echo(f"note: z = {cfg.default_altitude:g} m (the fleet config's default_altitude) for "
                    f"{len(goals_in.defaulted)} goal(s) without z: {', '.join(goals_in.defaulted[:10])}"
                    + (" ..." if len(goals_in.defaulted) > 10 else ""), err=True)
-    if dry_run:
-        notes = check_config(cfg)
-        check_enough_goals(len(ids), len(cfg.robots))
-        typer.echo(f"{file}: {len(ids)} valid goals for fleet {cfg.fleet!r} ({len(cfg.robots)} robots); "
-                   + "; ".join(notes))
-        return
+
+
+def _current_goals(gs):
+    """The goals of the mission the fleet flies now (its ground-station goal set less the goals
+    done), from the agents: (ids, positions, priorities or None)."""
+    current = gs.query_current()
+    if current is None:
+        typer.secho(f"error: no robot of fleet {gs.cfg.fleet!r} flies a mission: nothing to change "
+                    "(use `fleet goals send`)", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1)
+    b = current.base
+    keep = [i for i, g in enumerate(b.ids) if g not in set(current.done)]
+    return ([b.ids[i] for i in keep], b.positions[keep], None if b.priorities is None else b.priorities[keep])
+
+
+def _send(cfg, goal_set, timeout, ready_timeout, as_json, follow, defaulted) -> None:
+    """Publish the goal set `goal_set(gs)` gives, wait for the decisions and report (exit codes)."""
+    from groundstation.goals import check_message_size
+    from groundstation.station import GroundStation, check_enough_goals
+
     with GroundStation(cfg, watch_state=True) as gs:
         ready = gs.wait_ready(timeout=ready_timeout) & set(cfg.robot_ids)
         if not ready:  # not a mistake in the command: the fleet is not there (exit code 1)
             typer.secho(f"error: no agent of fleet {cfg.fleet!r} is running (waited {ready_timeout} s); "
                         "nothing was sent", err=True, fg=typer.colors.RED)
             raise typer.Exit(1)
+        ids, pos, priorities = goal_set(gs)
+        check_message_size(cfg.fleet, list(ids), pos)
         check_enough_goals(len(ids), len(ready))
-        goals = gs.publish_goals(ids, pos)
+        goals = gs.publish_goals(ids, pos, priorities=priorities)
         if timeout is None:
             timeout = cfg.barrier_timeout + (10 + 2 * len(ready)) * cfg.round_timeout + 2.0
         result = gs.collect(goals, ready, timeout)
@@ -100,7 +195,7 @@ def send(
     for rid in cfg.robot_ids:
         if rid not in ready:
             result["missing"].setdefault(rid, "not running")
-    result["default_altitude_for"] = goals_in.defaulted
+    result["default_altitude_for"] = defaulted
     live_undecided = sorted(set(result["missing"]) & ready)
     result["ok"] = not live_undecided and not result["refused"] and result["decided"] > 0
     if as_json:

@@ -2,10 +2,13 @@
 
     goals:                       # YAML / JSON: a list under `goals` (or the list itself)
       - {id: A, x: 10, y: 5, z: 3}
-      - {id: B, pos: [0, 12, 3]}
+      - {id: B, pos: [0, 12, 3], priority: 2}
 
-    id,x,y,z                     # CSV: a header line, z optional
-    A,10,5,3
+    id,x,y,z,priority            # CSV: a header line, z and priority optional
+    A,10,5,3,0
+
+`priority` (an integer, default 0): when goals outnumber the robots, higher priorities are served
+first, also after a robot is lost.
 
 Everything is checked before anything is sent (`read_goals`): the file's size before it is read
 (and never more than that is read), its encoding, its syntax, then the goal set against the fleet
@@ -32,7 +35,7 @@ import numpy as np
 from fleet import wire
 from fleet.errors import FleetError
 
-COLUMNS = ("id", "x", "y", "z")
+COLUMNS = ("id", "x", "y", "z", "priority")
 GOAL_ID = re.compile(r"[^\s,]{1,64}")
 # A goal is one short line; MAX_GOALS of them with comments fit in well under this. A larger file is
 # refused from its size alone, before a byte is parsed (a 50 MB file must not take 40 s and 1.7 GB).
@@ -52,6 +55,7 @@ class Goals:
     positions: np.ndarray  # float [M, 3]
     defaulted: list[str]  # ids of the goals that got the config's default altitude
     source: str
+    priorities: np.ndarray | None = None  # int [M]; None when the file gives none
 
 
 def read_text(path: str | Path, limit: int = MAX_FILE_BYTES) -> str:
@@ -103,7 +107,22 @@ def _number(value, where: str) -> float:
     return v
 
 
-Row = tuple[str, list[float | None]]  # id, [x, y, z or None]
+Row = tuple[str, list[float | None], int | None]  # id, [x, y, z or None], priority or None
+
+
+def _priority(value, where: str) -> int | None:
+    if value is None or value == "":
+        return None
+    try:
+        v = int(value) if not isinstance(value, bool | float) else None
+    except (TypeError, ValueError):
+        v = None
+    if isinstance(value, float) and value.is_integer():
+        v = int(value)
+    if v is None or abs(v) > wire.MAX_PRIORITY:
+        raise GoalFileError(f"{where}: priority must be a whole number in [-{wire.MAX_PRIORITY}, "
+                            f"{wire.MAX_PRIORITY}], got {value!r}")
+    return v
 
 
 def _rows_from_mapping(items, src: str) -> list[Row]:
@@ -120,7 +139,7 @@ def _rows_from_mapping(items, src: str) -> list[Row]:
             raise GoalFileError(f"{where}: expected a mapping with id and x, y[, z] (or pos)")
         unknown = set(item) - set(COLUMNS) - {"pos"}
         if unknown:
-            raise GoalFileError(f"{where}: unknown keys {sorted(unknown)} (known: id, x, y, z, pos)")
+            raise GoalFileError(f"{where}: unknown keys {sorted(unknown)} (known: id, x, y, z, pos, priority)")
         if "pos" in item:
             if set(item) & {"x", "y", "z"}:
                 raise GoalFileError(f"{where}: give either pos or x, y, z")
@@ -135,7 +154,8 @@ def _rows_from_mapping(items, src: str) -> list[Row]:
             pos = [item["x"], item["y"], item.get("z")]
         if "id" not in item:
             raise GoalFileError(f"{where}: missing id")
-        rows.append((str(item["id"]), [None if v is None else _number(v, f"{where} position") for v in pos]))
+        rows.append((str(item["id"]), [None if v is None else _number(v, f"{where} position") for v in pos],
+                     _priority(item.get("priority"), where)))
     return rows
 
 
@@ -149,7 +169,7 @@ def _rows_from_csv(text: str, src: str) -> list[Row]:
     header = [h.strip().lower() for h in lines[0]]
     unknown = [h for h in header if h not in COLUMNS]
     if unknown:
-        raise GoalFileError(f"{src}: unknown columns {unknown} (known: id, x, y, z)")
+        raise GoalFileError(f"{src}: unknown columns {unknown} (known: id, x, y, z, priority)")
     if len(set(header)) != len(header):
         raise GoalFileError(f"{src}: a column appears twice in the header")
     for need in ("id", "x", "y"):
@@ -162,7 +182,7 @@ def _rows_from_csv(text: str, src: str) -> list[Row]:
         rec = dict(zip(header, (c.strip() for c in line), strict=True))
         pos = [_number(rec[c], f"{src}: row {n} column {c}") for c in ("x", "y")]
         pos.append(_number(rec["z"], f"{src}: row {n} column z") if rec.get("z") else None)
-        rows.append((rec["id"], pos))
+        rows.append((rec["id"], pos, _priority(rec.get("priority"), f"{src}: row {n} column priority")))
     return rows
 
 
@@ -218,11 +238,13 @@ def check_goals(rows: list[Row], src: str = "goals", geofence: tuple | None = No
         if gid in seen:
             raise GoalFileError(f"{src}: duplicate goal id {gid!r}")
         seen.add(gid)
-    defaulted = [gid for gid, p in rows if p[2] is None]
+    defaulted = [gid for gid, p, _ in rows if p[2] is None]
     if defaulted and default_altitude is None:
         raise GoalFileError(f"{src}: {len(defaulted)} goal(s) without z ({_few(defaulted)}): give z, or "
                             "default_altitude in the fleet config")
-    pos = np.array([p[:2] + [default_altitude if p[2] is None else p[2]] for _, p in rows], dtype=np.float64)
+    pos = np.array([p[:2] + [default_altitude if p[2] is None else p[2]] for _, p, _ in rows], dtype=np.float64)
+    given = [r[2] for r in rows]
+    priorities = None if all(p is None for p in given) else np.array([p or 0 for p in given], dtype=np.int64)
     if geofence is not None and geofence[0] is not None:
         lo, hi = np.asarray(geofence[0]), np.asarray(geofence[1])
         outside = ~((pos >= lo) & (pos <= hi)).all(axis=1)
@@ -234,7 +256,7 @@ def check_goals(rows: list[Row], src: str = "goals", geofence: tuple | None = No
         check_robot_limits(cfg, ids, pos, src)
         check_separation(ids, pos, cfg.goal_separation, src)
         check_message_size(cfg.fleet, ids, pos, src)
-    return Goals(ids, pos, defaulted, src)
+    return Goals(ids, pos, defaulted, src, priorities)
 
 
 def _few(names: list[str], k: int = 5) -> str:

@@ -152,13 +152,15 @@ class GroundStation:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
                          priority=zenoh.Priority.REAL_TIME, express=True)
 
-    def publish_goals(self, ids: list[str], positions: np.ndarray, mission: str | None = None) -> wire.GoalSet:
+    def publish_goals(self, ids: list[str], positions: np.ndarray, mission: str | None = None,
+                      priorities=None) -> wire.GoalSet:
         positions = np.asarray(positions, dtype=np.float64)
         check_geofence(self.cfg, ids, positions)
         from groundstation.goals import check_message_size
 
         check_message_size(self.cfg.fleet, list(ids), positions)
-        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids), positions)
+        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids), positions,
+                             None if priorities is None else np.asarray(priorities, dtype=np.int64))
         self._put(wire.goals_key(self.cfg.fleet), wire.encode(goals))
         return goals
 
@@ -264,6 +266,25 @@ class GroundStation:
         except Exception:
             pass
         return out
+
+    def query_current(self, timeout: float = 1.0) -> wire.Replan | None:
+        """The fleet's standing mission (the newest any agent serves): the ground station's goal set
+        it started from, the re-plan generation and the goals done; None when no robot flies one."""
+        best = None
+        try:
+            for reply in self.session.get(wire.current_key(self.cfg.fleet), timeout=timeout):
+                try:
+                    msg = wire.decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                except Exception:  # an error reply, or a reply that does not parse: not ours to trust
+                    continue
+                if isinstance(msg, wire.Replan) and msg.fleet == self.cfg.fleet and msg.robot in (
+                        set(self.cfg.robot_ids) | {self.cfg.ground_station}):
+                    order = (msg.base.issued_at, msg.base.mission, msg.generation, msg.robot)
+                    if best is None or order > best[0]:
+                        best = (order, msg)
+        except Exception:
+            pass
+        return None if best is None else best[1]
 
     def send_command(self, command: str, robots: list[str] | None) -> wire.Command:
         cmd = wire.Command(self.cfg.fleet, command, None if robots is None else tuple(robots), time.time(),

@@ -34,7 +34,8 @@ def latest_replan(gs, base: str, robots: set[str], timeout: float) -> tuple[str,
     found = {}
 
     def complete() -> bool:
-        for mid, done in sorted(replans_of(gs, base).items(), key=lambda kv: -int(kv[0].split("-re")[-1].split("-")[0])):
+        newest_first = sorted(replans_of(gs, base).items(), key=lambda kv: -int(kv[0].split("-re")[-1].split("-")[0]))
+        for mid, done in newest_first:
             if set(done) == robots and all(set(d.participants) == robots for d in done.values()):
                 found["it"] = (mid, done)
                 return True
@@ -85,3 +86,74 @@ def test_a_lost_robots_goal_is_reassigned_and_a_robot_back_takes_one(tmp_path, m
             assert mid2 != mid
             goals2 = [d.goal_id for d in done2.values()]
             assert sorted(goals2) == [f"g{j}" for j in range(n)], goals2
+
+
+def fleet_cli(*args, timeout=60):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_goals_add_and_remove_change_the_mission_the_fleet_flies(tmp_path):
+    """`fleet goals add` puts a goal into the standing mission (the robots re-plan, the goal is
+    served); `fleet goals remove` takes one out; mistakes are one line, rc 2, and nothing is sent."""
+    import json
+
+    robots = positions3(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
+    with launch(tmp_path, robots.tolist(), round_timeout=2.0) as fl:
+        fl.wait_ready()
+        cfg = fl.config_path
+        send = tmp_path / "goals.yaml"
+        send.write_text("goals:\n  - {id: a, x: 1, y: 8, z: 5}\n  - {id: b, x: 11, y: 8, z: 5}\n"
+                        "  - {id: c, x: 40, y: 8, z: 5}\n")
+        r = fleet_cli("goals", "send", send, "--config", cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        first = json.loads(r.stdout)
+        assert {row["goal"] for row in first["assignment"]} == {"a", "b", "c"}
+
+        # The remaining mistakes first: nothing may be sent.
+        dup = tmp_path / "dup.yaml"
+        dup.write_text("goals:\n  - {id: a, x: 30, y: 30, z: 5}\n")
+        r = fleet_cli("goals", "add", dup, "--config", cfg)
+        assert r.returncode == 2 and "already in the mission" in r.stderr and "Traceback" not in r.stderr
+        r = fleet_cli("goals", "remove", "zz", "--config", cfg)
+        assert r.returncode == 2 and "no goal zz" in r.stderr and "Traceback" not in r.stderr
+
+        # A goal next to r2, cheaper for it than c: r2 takes it, c is left over (3 robots, 4 goals).
+        extra = tmp_path / "extra.csv"
+        extra.write_text("id,x,y,z\nd,21,8,5\n")
+        r = fleet_cli("goals", "add", extra, "--config", cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        added = json.loads(r.stdout)
+        got = {row["robot"]: row["goal"] for row in added["assignment"]}
+        assert got == {"r0": "a", "r1": "b", "r2": "d"}, got
+
+        r = fleet_cli("goals", "remove", "a", "--config", cfg, "--json")
+        assert r.returncode == 0, r.stderr
+        removed = json.loads(r.stdout)
+        got = {row["robot"]: row["goal"] for row in removed["assignment"]}
+        # Every robot re-plans from where it is: the optimum of the squared distances shifts them all.
+        assert set(got.values()) == {"b", "c", "d"}, got
+        assert removed["gap_percent"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_goal_files_carry_priorities_and_refuse_bad_ones(tmp_path):
+    from groundstation.goals import GoalFileError, check_goals, parse_goal_file
+
+    f = tmp_path / "g.csv"
+    f.write_text("id,x,y,z,priority\na,0,0,5,2\nb,5,0,5,\nc,10,0,5,-1\n")
+    g = check_goals(parse_goal_file(f), str(f))
+    assert g.priorities.tolist() == [2, 0, -1]
+    y = tmp_path / "g.yaml"
+    y.write_text("goals:\n  - {id: a, x: 0, y: 0, z: 5}\n")
+    assert check_goals(parse_goal_file(y), str(y)).priorities is None
+    for bad in ("high", 1.5, 10**6, True):
+        y.write_text(f"goals:\n  - {{id: a, x: 0, y: 0, z: 5, priority: {bad}}}\n")
+        with pytest.raises(GoalFileError, match="priority must be a whole number"):
+            parse_goal_file(y)
+    # The priorities travel with the goal set.
+    goals = wire.GoalSet("f", "m1", 1.0, ("a", "b", "c"), np.zeros((3, 3)), g.priorities)
+    back = wire.decode(wire.goals_key("f"), wire.encode(goals))
+    assert back.priorities.tolist() == [2, 0, -1]
