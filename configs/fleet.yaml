@@ -33,6 +33,10 @@ method: dhba           # what the agents run: dhba (default), dgnn, cbaa, lh, dc
 # rounds: 5            # L; left out: 5, or dgnn's model's own L (they must agree)
 # msg_bytes: 1400      # cap on one robot's message per exchange (one Wi-Fi / UDP frame); 0: no cap
 # exchanges_max: 12    # cap on the method's and the resolution's exchanges together
+# When robots come and go during a mission the others re-plan the goals (docs/protocol.md):
+# reassign: {on_loss: true, on_join: true, arrived: keep, queue: false, delay: 0.05}
+#   arrived: keep (robots at their goals stay) or replan; queue: a robot at its goal takes the
+#   next unserved goal; delay: s that gathers losses close together into one re-plan
 round_timeout: 0.5     # s a round waits for a neighbour before going on without it
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
 state_period: 0.25     # s between state messages

@@ -157,3 +157,42 @@ def test_goal_files_carry_priorities_and_refuse_bad_ones(tmp_path):
     goals = wire.GoalSet("f", "m1", 1.0, ("a", "b", "c"), np.zeros((3, 3)), g.priorities)
     back = wire.decode(wire.goals_key("f"), wire.encode(goals))
     assert back.priorities.tolist() == [2, 0, -1]
+
+
+def _with_reassign(path, **reassign):
+    import yaml
+
+    data = yaml.safe_load(path.read_text())
+    data["reassign"] = reassign
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def test_queue_mode_a_robot_at_its_goal_takes_the_next_unserved_one(tmp_path):
+    """reassign.queue: 2 robots, 4 goals. A robot at its goal counts it done and re-plans: in the
+    end every goal was reached by some robot, none twice."""
+    from groundstation.launch import write_fleet_config
+
+    robots = positions3(np.array([[0.0, 0.0], [30.0, 0.0]]))
+    cfg = _with_reassign(write_fleet_config(tmp_path, robots.tolist(), round_timeout=2.0,
+                                            autopilot={"kind": "kinematic", "speed_max": 20.0, "takeoff_alt": 2.0}),
+                         queue=True)
+    goal_pos = positions3(np.array([[0.0, 6.0], [30.0, 6.0], [0.0, 12.0], [30.0, 12.0]]), 2.0)
+    with launch(tmp_path, config=cfg) as fl:
+        with fl.ground_station(watch_state=True) as gs:
+            gs.wait_ready()
+            g = gs.publish_goals(["a", "b", "c", "d"], goal_pos)
+            reached: dict[str, set[str]] = {"r0": set(), "r1": set()}
+
+            def all_reached() -> bool:
+                for rid, st in list(gs.states.items()):
+                    ap = st.info.get("autopilot", {})
+                    if st.goal_id is not None and ap.get("arrived"):
+                        reached[rid].add(st.goal_id)
+                return set().union(*reached.values()) == {"a", "b", "c", "d"}
+
+            assert gs.wait(all_reached, 30), reached
+    assert not reached["r0"] & reached["r1"], reached
+    assert reached == {"r0": {"a", "c"}, "r1": {"b", "d"}}, reached
+    assert "done a" in fl.log("r0") and "done b" in fl.log("r1")
+    assert g.mission in fl.log("r0")
