@@ -117,6 +117,9 @@ class FleetConfig:
     goal_separation: float = DEFAULT_GOAL_SEPARATION  # m: closer goals in one set are refused
     default_altitude: float | None = None  # m (fleet-frame z) for goals without z; None = z is required
     reassign: Reassign = Reassign()
+    # s a flying robot may hear no other robot of the fleet before it runs its autopilot's
+    # failsafe (its radio is cut off); None: never. A fleet of one never triggers it.
+    silence_failsafe: float | None = 30.0
     path: Path | None = None
 
     @property
@@ -206,7 +209,7 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
               "round_timeout", "barrier_timeout", "state_period", "model", "zenoh", "certs", "geofence",
-              "goal_separation", "default_altitude", "reassign",
+              "goal_separation", "default_altitude", "reassign", "silence_failsafe",
               "schema"}
 
 
@@ -319,6 +322,9 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     if isinstance(separation, bool) or not isinstance(separation, int | float) or not 0 <= separation < math.inf:
         raise ConfigError(f"{where}: goal_separation must be a number of metres >= 0, got {separation!r}")
     reassign = _reassign(data.get("reassign"), where)
+    silence = data.get("silence_failsafe", 30.0)
+    if silence is not None:
+        silence = _number(data, "silence_failsafe", 30.0, where)
     return FleetConfig(
         fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
         ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
@@ -328,7 +334,8 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         state_period=_number(data, "state_period", 0.25, where),
         model=_path(base, data.get("model"), "model"), zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),
         certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax,
-        goal_separation=float(separation), default_altitude=default_altitude, reassign=reassign, path=path)
+        goal_separation=float(separation), default_altitude=default_altitude, reassign=reassign,
+        silence_failsafe=silence, path=path)
 
 
 def _reassign(raw: Any, where: str) -> Reassign:

@@ -160,6 +160,7 @@ class Agent:
         self.vehicle_lost: str | None = None  # why this robot withdrew from the fleet (its vehicle)
         self._ready_token = None
         self._live = None
+        self._alone_since: float | None = None  # monotonic: since when no other robot is alive
         self.session = None
 
     # ------------------------------------------------------------------ plumbing
@@ -316,6 +317,7 @@ class Agent:
                     continue
             if now >= self._next_state:
                 self._check_vehicle()
+                self._check_silence(now)
                 self._check_queue()
                 self._settle_in_flight()
                 self._publish_state()
@@ -516,6 +518,30 @@ class Agent:
             return
         self._maybe_replan(done=(self.goal_id,), reason=f"done {self.goal_id}")
 
+    def _check_silence(self, now: float) -> None:
+        """The failsafe of a robot cut off from its fleet: flying, and no other robot alive for
+        `silence_failsafe` s. It takes part again in the re-plan that its return starts."""
+        limit = self.cfg.silence_failsafe
+        with self._wake:
+            alone = len(self.fleet_ids) > 1 and not (self.alive_robots - {self.id})
+        if limit is None or not alone or self.status not in ("flying", "waiting_link"):
+            self._alone_since = None if not alone else self._alone_since
+            return
+        if self._alone_since is None:
+            self._alone_since = now
+            return
+        if now - self._alone_since < limit:
+            return
+        reason = f"no other robot of the fleet heard for {now - self._alone_since:.0f} s"
+        log.error("failsafe: %s", reason)
+        try:
+            self.autopilot.failsafe(reason)
+        except Exception as exc:
+            log.error("autopilot refused the failsafe: %s", exc)
+        self.goal, self.goal_id, self._flight = None, None, None
+        self.status, self.refusal = "failsafe", reason
+        self._alone_since = None
+
     def _check_vehicle(self) -> None:
         """A robot whose vehicle cannot serve a goal (the autopilot's health verdict) withdraws its
         ready token, so that the others re-assign its goal, and offers itself again once it recovers."""
@@ -585,7 +611,7 @@ class Agent:
             self.status = "flying"  # the link is back and flies the goal it kept
         with self._wake:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
-        if self.status in ("goal_refused", "autopilot_error") and self.refusal:
+        if self.status in ("goal_refused", "autopilot_error", "failsafe") and self.refusal:
             info["error"] = self.refusal[:256]
         if self.command_ack is not None:
             info["command"] = self.command_ack

@@ -196,3 +196,36 @@ def test_queue_mode_a_robot_at_its_goal_takes_the_next_unserved_one(tmp_path):
     assert reached == {"r0": {"a", "c"}, "r1": {"b", "d"}}, reached
     assert "done a" in fl.log("r0") and "done b" in fl.log("r1")
     assert g.mission in fl.log("r0")
+
+
+def test_a_robot_cut_off_from_its_fleet_runs_its_failsafe(tmp_path):
+    """silence_failsafe: r0 flies, r1 (the rest of the fleet) is gone; 1.5 s later r0's agent runs
+    the autopilot's failsafe and its state says why."""
+    import yaml
+
+    from groundstation.launch import write_fleet_config
+
+    robots = positions3(np.array([[0.0, 0.0], [5.0, 0.0]]))
+    cfg = write_fleet_config(tmp_path, robots.tolist(), round_timeout=2.0,
+                             autopilot={"kind": "kinematic", "speed_max": 1.0, "takeoff_alt": 2.0})
+    data = yaml.safe_load(cfg.read_text())
+    data["silence_failsafe"] = 1.5
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    with launch(tmp_path, config=cfg) as fl:
+        with fl.ground_station(watch_state=True) as gs:
+            gs.wait_ready()
+            g = gs.publish_goals(["a", "b"], positions3(np.array([[0.0, 40.0], [5.0, 40.0]]), 2.0))
+            assert gs.collect(g, {"r0", "r1"}, 20)["decided"] == 2
+            fl.kill("r1")
+            t0 = time.monotonic()
+
+            def failsafe() -> bool:
+                st = gs.states.get("r0")
+                return st is not None and st.status == "failsafe"
+
+            assert gs.wait(failsafe, 15), gs.states.get("r0")
+            took = time.monotonic() - t0
+            st = gs.states["r0"]
+    assert "no other robot of the fleet heard" in st.info["error"]
+    assert st.info["autopilot"]["failsafe_reason"].startswith("no other robot")
+    assert took >= 1.5
