@@ -779,7 +779,8 @@ class Agent:
                 self._early_count -= 1
                 m.receive(msg, now)
             self._early_seen.pop(goals.mission, None)
-        self.held_by = None  # a new goal set is an explicit instruction to fly again
+        if goals.base is None:  # a ground station's goal set is an instruction to fly again; a re-plan is not
+            self.held_by = None
         self._flight = None  # the old mission's claim ends with the new goal set
         self.status = "joining"
         try:
