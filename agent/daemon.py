@@ -861,7 +861,8 @@ class Agent:
             self._standing_participants = frozenset(m.participants)
             self.replan_info = None if replan is None else {
                 "base": g.base, "generation": g.generation, "reason": g.reason, "proposer": g.proposer,
-                "proposed_at": replan.proposed_at, "decided_at": done.timings.get("decided")}
+                "proposed_at": replan.proposed_at, "decided_at": done.timings.get("decided"),
+                "previous_goal": self.goal_id, "goal": done.goal_id}
             # Robots lost while this mission ran: their goals are re-assigned next.
             for r in m.participants:
                 if r not in self.ready_robots and r != self.id and self.cfg.reassign.on_loss:
