@@ -194,7 +194,7 @@ class Agent:
             m = self.mission
             hear = None if m is None else m.hear
             if (hear is not None and k.mission == m.goals.mission and k.kind in ("round", "claim")
-                    and k.robot not in hear):
+                    and k.robot not in hear and k.robot in self.fleet_ids):
                 # A participant we do not hear in this mission's graph: dropped before decoding.
                 with self._wake:
                     self.counters.dropped["not_neighbour"] += 1
