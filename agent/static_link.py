@@ -42,8 +42,11 @@ class StaticAutopilot:
     def failsafe(self, reason: str) -> None:
         self.mode = f"failsafe: {reason}"
 
+    def health(self) -> tuple[str, str | None]:
+        return "ok", None  # it never goes anywhere, so it never fails to
+
     def status(self) -> dict:
-        return {"link": "static", "mode": self.mode}
+        return {"link": "static", "mode": self.mode, "health": "ok"}
 
     def close(self) -> None:
         pass

@@ -1,4 +1,8 @@
-"""`fleet sim-vehicle`: run simulated PX4 / ArduPilot multicopters that speak MAVLink on the SITL ports."""
+"""`fleet sim-vehicle`: run simulated PX4 / ArduPilot multicopters that speak MAVLink on the SITL ports.
+
+Faults from outside: ``kill -USR1 PID`` reboots every vehicle of the process (``--reboot-downtime`` s
+silent, then a fresh boot on the ground), ``kill -USR2 PID`` drops their links (``--drop-seconds``).
+The process prints (or, with ``--json``, writes as a JSON line) each fault it carries out."""
 
 from __future__ import annotations
 
@@ -42,6 +46,10 @@ def sim_vehicle_command(
     duration: float = typer.Option(0.0, help="stop after this many seconds (0: until Ctrl-C)"),
     status_every: float = typer.Option(5.0, "--status-every", help="print a status line every N s (0: never)"),
     as_json: bool = typer.Option(False, "--json", help="JSON lines: the vehicles at start, their status at exit"),
+    battery: float = typer.Option(100.0, "--battery", help="battery remaining at boot, %"),
+    reboot_downtime: float = typer.Option(3.0, "--reboot-downtime", help="s a vehicle is away when rebooted by "
+                                                                           "SIGUSR1"),
+    drop_seconds: float = typer.Option(3.0, "--drop-seconds", help="s the links are out after SIGUSR2"),
     signing_key: Path | None = typer.Option(
         None, "--signing-key", help="MAVLink 2 signing key file (fleet mavlink-key init): the vehicles sign and "
                                     "refuse unsigned messages, as PX4 / ArduPilot with a key installed"),
@@ -49,8 +57,11 @@ def sim_vehicle_command(
     """Simulated multicopters speaking real MAVLink, on the usual per-instance SITL ports.
 
     Point each agent at its vehicle with the printed agent url (PX4: udpin:HOST:14540+i; ArduPilot:
-    tcp:HOST:5760+10*i) and system id i+1.
+    tcp:HOST:5760+10*i) and system id i+1. SIGUSR1 reboots the vehicles (the link drops, they come back
+    disarmed on the ground, ArduPilot silent until telemetry is asked for), SIGUSR2 drops their links.
     """
+    import signal
+
     from agent.vehicle_sim import start_vehicles
 
     if autopilot not in ("px4", "ardupilot"):
@@ -63,6 +74,10 @@ def sim_vehicle_command(
         raise FleetError("--speed and --rate must be > 0")
     if duration < 0 or ekf_delay < 0 or status_every < 0:
         raise FleetError("--duration, --ekf-delay and --status-every must be >= 0")
+    if not reboot_downtime > 0 or not drop_seconds > 0:
+        raise FleetError("--reboot-downtime and --drop-seconds must be > 0")
+    if not 0 <= battery <= 100:
+        raise FleetError(f"--battery must be in [0, 100] %, got {battery}")
     key = None
     if signing_key is not None:
         from agent.autopilot.signing import load_key
@@ -70,7 +85,18 @@ def sim_vehicle_command(
         key = load_key(signing_key)
     vehicles = start_vehicles(instances, autopilot, base_port=base_port, host=host, origin=_parse_origin(origin),
                               spacing=spacing, speed=speed, telemetry_hz=rate, ekf_ready_after=ekf_delay,
-                              signing_key=key)
+                              signing_key=key, battery_percent=battery)
+    faults: list[tuple[str, float]] = []  # noted by the handlers, printed by the loop (no I/O in a handler)
+
+    def fault(kind: str, seconds: float):
+        def handler(_signum, _frame) -> None:
+            for v in vehicles:
+                v.reboot(seconds) if kind == "reboot" else v.drop_link(seconds)
+            faults.append((kind, seconds))
+        return handler
+
+    previous = {signal.SIGUSR1: signal.signal(signal.SIGUSR1, fault("reboot", reboot_downtime)),
+                signal.SIGUSR2: signal.signal(signal.SIGUSR2, fault("drop_link", drop_seconds))}
     try:
         started = [{"instance": v.config.instance, "system_id": v.system_id, "autopilot": autopilot,
                     "sim_url": v.config.url, "agent_url": v.agent_url, "home": list(v.config.home)}
@@ -87,6 +113,13 @@ def sim_vehicle_command(
         try:
             while duration == 0 or time.monotonic() - t0 < duration:
                 time.sleep(0.2)
+                while faults:
+                    kind, seconds = faults.pop(0)
+                    if as_json:
+                        typer.echo(json.dumps({"fault": kind, "seconds": seconds,
+                                               "system_ids": [v.system_id for v in vehicles]}))
+                    else:
+                        typer.echo(f"{kind}: {len(vehicles)} vehicle(s), {seconds:g} s")
                 if status_every and not as_json and time.monotonic() >= next_status:
                     next_status += status_every
                     for v in vehicles:
@@ -97,6 +130,8 @@ def sim_vehicle_command(
         except KeyboardInterrupt:
             pass
     finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         for v in vehicles:
             v.stop()
     if as_json:

@@ -15,10 +15,25 @@ real autopilots make and a companion computer must survive (see ``shared/notes/a
   position targets while landed, and disarms itself when armed on the ground without taking off.
 - With a signing key (``signing_key``, or one installed by SETUP_SIGNING) it signs what it sends and
   drops, counted in ``refusals``, every message that is unsigned or signed with another key.
-- What a link must survive, on request (tests): ``reboot(s)`` (silent, TCP port closed, then a fresh
-  boot on the ground, streams back to their defaults: ArduPilot none), ``drop_link(s)`` (radio out, the
-  vehicle flies on), ``mute_heartbeats(s)`` (late heartbeats, telemetry flowing), ``ignore_command(id)``
-  (no COMMAND_ACK ever), ``pilot_mode(name)`` and ``force_disarm()``.
+- What a link must survive, on request (fault switches, for tests, benches and the demo):
+
+  - ``reboot(s)``: the autopilot restarts. The link drops (TCP clients closed and the port refused;
+    UDP silent), for ``s`` seconds nothing is sent and everything received is lost; then a fresh boot
+    where it is, on the ground: disarmed, boot mode, boot clock from 0, EKF anew, streams back to their
+    defaults, so an ArduPilot is silent but for its heartbeat until telemetry is asked for again.
+  - ``drop_link(s)``: the radio goes out (a lost link); the vehicle flies on (PX4 runs its
+    offboard-loss failsafe when setpoints stop). ``disconnect()``: TCP clients closed (the vehicle
+    flies on and accepts the next one; with ``new_link_silent`` that link gets no stream until it asks).
+  - ``mute_heartbeats(s)`` (late heartbeats, telemetry flowing), ``ignore_command(id)`` (a COMMAND_ACK
+    that never comes), ``refuse_command(id, result)`` (an ACK that says FAILED, UNSUPPORTED, ...),
+    ``refuse_mode(name)`` (only DO_SET_MODE to that mode refused), ``pilot_mode(name)`` (a pilot taking
+    the mode), ``force_disarm()`` (a disarm in flight), ``set_battery(percent, over=s)`` (the battery,
+    reported in SYS_STATUS and BATTERY_STATUS, drained to ``percent`` over ``s`` seconds),
+    ``ekf_ready_after`` (an EKF that is never ready: a large value).
+
+  From another process: ``fleet sim-vehicle`` reboots every vehicle it runs on SIGUSR1 (for
+  ``--reboot-downtime`` s, default 3) and drops their links on SIGUSR2 (``--drop-seconds``, default
+  3); run one process per vehicle to hit one. In-process, call ``SimVehicle.reboot(seconds)``.
 
 The vehicle is a point: it moves toward its target at ``speed`` horizontally and ``climb_speed``
 vertically (``land_speed`` when landing); the ground is the start altitude. Its LOCAL_NED origin (the
@@ -80,8 +95,9 @@ EKF_READY_FLAGS = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512  # attitude, velocities, p
 EKF_BOOT_FLAGS = 1 | 4 | 128  # attitude, vertical velocity, constant-position mode: no GPS yet
 
 # Messages the simulator can stream, and their default interval when asked with interval 0.
-_STREAMABLE = {24: "GPS_RAW_INT", 32: "LOCAL_POSITION_NED", 33: "GLOBAL_POSITION_INT", 193: "EKF_STATUS_REPORT",
-               242: "HOME_POSITION", 245: "EXTENDED_SYS_STATE", 49: "GPS_GLOBAL_ORIGIN"}
+_STREAMABLE = {1: "SYS_STATUS", 24: "GPS_RAW_INT", 30: "ATTITUDE", 32: "LOCAL_POSITION_NED",
+               33: "GLOBAL_POSITION_INT", 147: "BATTERY_STATUS", 193: "EKF_STATUS_REPORT", 242: "HOME_POSITION",
+               245: "EXTENDED_SYS_STATE", 49: "GPS_GLOBAL_ORIGIN"}
 _MAX_STREAM_HZ = 100.0
 
 R = mavlink2  # MAV_RESULT_* and friends
@@ -122,6 +138,12 @@ class SimVehicleConfig:
     auto_disarm_after: float = 10.0  # disarm when armed on the ground this long (ArduPilot and PX4 do)
     rtl_alt: float = 15.0  # m above home
     streams_on_request: bool | None = None  # None: ArduPilot waits for SET_MESSAGE_INTERVAL, PX4 streams
+    new_link_silent: bool = False  # every new TCP client starts with no stream until it asks (harsher than SITL)
+    battery_percent: float = 100.0  # remaining at boot, reported in SYS_STATUS / BATTERY_STATUS
+    # ATTITUDE messages a second on top of the default streams (PX4's; ArduPilot has none), as PX4's onboard
+    # link sends ~400 messages a second in all (benches: the load a companion computer's parser must keep
+    # up with); 0: none.
+    extra_stream_hz: float = 0.0
     extra_heartbeats: bool = False  # also emit GCS, gimbal and other-companion heartbeats on the link
     refuse_commands: dict[int, int] = field(default_factory=dict)  # command id -> MAV_RESULT (tests)
     # MAVLink 2 signing key installed on the vehicle (32 bytes); None: none, it accepts anything (as PX4
@@ -143,6 +165,12 @@ class SimVehicleConfig:
             value = getattr(self, name)
             if not isinstance(value, int | float) or not value > 0 or not math.isfinite(value):
                 raise SimError(f"{name} must be a positive number, got {value!r}")
+        if isinstance(self.battery_percent, bool) or not isinstance(self.battery_percent, int | float) or \
+                not 0 <= self.battery_percent <= 100:
+            raise SimError(f"battery_percent must be in [0, 100], got {self.battery_percent!r}")
+        if isinstance(self.extra_stream_hz, bool) or not isinstance(self.extra_stream_hz, int | float) or \
+                not 0 <= self.extra_stream_hz <= 1000:
+            raise SimError(f"extra_stream_hz must be in [0, 1000], got {self.extra_stream_hz!r}")
         if self.offboard_loss_action not in ("hold", "land"):
             raise SimError(f"offboard_loss_action must be 'hold' or 'land', got {self.offboard_loss_action!r}")
         if self.streams_on_request is None:
@@ -226,6 +254,12 @@ class SimVehicle:
         self._heartbeat_muted_until = 0.0
         self._events: list[SimEvent] = []
         self._refuse = dict(config.refuse_commands)
+        self._refuse_modes: dict[str, int] = {}  # mode name -> MAV_RESULT for DO_SET_MODE to it (tests)
+        self._battery = float(config.battery_percent)
+        self._battery_drain: tuple[float, float, float, float] | None = None  # from %, to %, since, over s
+        self._last_write: float | None = None
+        self._send_gap_max = 0.0  # longest time between two packets sent while the link was up
+        self._disconnect = False
         self._signing_key: bytes | None = None
         self.refusals = Refusals()  # what signing refused: unsigned or wrongly signed messages
         self._set_signing_key(None if config.signing_key is None else bytes(config.signing_key))
@@ -250,12 +284,18 @@ class SimVehicle:
         self._setpoints_received = 0
         self._last_setpoint_ned: np.ndarray | None = None
         self._commands_from: set = set()
-        if c.streams_on_request:
-            self._streams: dict[int, float] = {}
-        else:
-            self._streams = {32: 1.0 / c.telemetry_hz, 33: 1.0 / c.telemetry_hz, 245: 0.5}
+        self._streams = self._default_streams()
         self._stream_due: dict[int, float] = {}
         self._oneshots: list[int] = []
+
+    def _default_streams(self) -> dict[int, float]:
+        c = self.config
+        if c.streams_on_request:
+            return {}  # ArduPilot: nothing but the heartbeat until asked
+        streams = {32: 1.0 / c.telemetry_hz, 33: 1.0 / c.telemetry_hz, 245: 0.5, 1: 1.0}
+        if c.extra_stream_hz > 0:
+            streams[30] = 1.0 / c.extra_stream_hz
+        return streams
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -415,6 +455,62 @@ class SimVehicle:
             self._event("reboot", seconds=float(seconds))
         self._reboot_sockets = True  # the sim thread closes them: it owns the sockets
 
+    def disconnect(self) -> None:
+        """Close every TCP client now (the link drops; the vehicle flies on and takes the next client).
+        UDP: forget the peers (the next packet from the agent makes one again)."""
+        with self._lock:
+            self._event("disconnect")
+        self._disconnect = True  # the sim thread closes them: it owns the sockets
+
+    def refuse_mode(self, name: str, result: int = 4) -> None:
+        """Answer DO_SET_MODE to ``name`` with ``result`` (a MAV_RESULT), other modes as usual, until
+        ``accept_mode``."""
+        with self._lock:
+            known = PX4_MODE_BY_NAME if self.config.autopilot == "px4" else ARDUCOPTER_MODE_BY_NAME
+            if name not in known:
+                raise SimError(f"unknown mode {name!r} for {self.config.autopilot}")
+            self._refuse_modes[name] = int(result)
+
+    def accept_mode(self, name: str) -> None:
+        with self._lock:
+            self._refuse_modes.pop(name, None)
+
+    def set_battery(self, percent: float, over: float = 0.0) -> None:
+        """The battery drains (or is swapped) to ``percent`` remaining, at once or linearly over ``over`` s."""
+        if not 0 <= float(percent) <= 100 or not float(over) >= 0:
+            raise SimError(f"battery percent must be in [0, 100] and over >= 0, got {percent!r}, {over!r}")
+        with self._lock:
+            if over <= 0:
+                self._battery, self._battery_drain = float(percent), None
+            else:
+                self._battery_drain = (self._battery, float(percent), time.monotonic(), float(over))
+            self._event("battery", percent=float(percent), over=float(over))
+
+    @property
+    def battery_percent(self) -> float:
+        with self._lock:
+            return self._battery_now()
+
+    def _battery_now(self) -> float:
+        if self._battery_drain is not None:
+            start, end, t0, over = self._battery_drain
+            done = min(1.0, (time.monotonic() - t0) / over)
+            self._battery = start + (end - start) * done
+            if done >= 1.0:
+                self._battery_drain = None
+        return self._battery
+
+    def max_send_gap(self, reset: bool = False) -> float:
+        """The longest time (s) between two packets the vehicle sent while its link was up: what the link
+        could not have heard however well it listens. ``reset`` starts a new window."""
+        with self._lock:
+            gap = self._send_gap_max
+            if self._last_write is not None:
+                gap = max(gap, time.monotonic() - self._last_write) if self.link_up else gap
+            if reset:
+                self._send_gap_max = 0.0
+            return gap
+
     def mute_heartbeats(self, seconds: float) -> None:
         """No heartbeat for ``seconds`` while everything else streams on (a loaded PX4 sending late)."""
         with self._lock:
@@ -445,6 +541,7 @@ class SimVehicle:
                 "system_id": self.system_id, "autopilot": self.config.autopilot, "url": self.config.url,
                 "agent_url": self.agent_url, "mode": self._mode, "armed": self._armed,
                 "landed": self._is_landed(), "ekf_ready": self.ekf_ready,
+                "battery_percent": round(self._battery_now(), 1),
                 "position_ned": [round(float(v), 3) for v in self._pos],
                 "home": list(self._home), "setpoints_received": self._setpoints_received,
                 "peers": len(self._peers), "signing": self._signing_key is not None,
@@ -485,7 +582,15 @@ class SimVehicle:
                     log.exception("simulated vehicle %d: step failed", self.system_id)
 
     def _outage(self, now: float) -> None:
-        """Carry out a reboot: close the sockets at its start, boot afresh at its end (on this thread)."""
+        """Carry out a reboot: close the sockets at its start, boot afresh at its end (on this thread); and a
+        disconnect."""
+        if self._disconnect:
+            self._disconnect = False
+            for peer in list(self._peers.values()):
+                if peer.sock is not None:
+                    self._drop_peer(peer)
+            if self._scheme != "tcpin":
+                self._peers.clear()
         if self._reboot_sockets:
             self._reboot_sockets = False
             with self._lock:
@@ -508,6 +613,7 @@ class SimVehicle:
                     self._sock = sock
                 x, y = float(self._pos[0]), float(self._pos[1])
                 self._reset_state()
+                self._last_write = None  # the gap of a reboot is not one the link should have heard across
                 self._pos = np.array([x, y, self._ground_z])
                 self._hold_point = self._pos.copy()
                 self._event("booted")
@@ -530,6 +636,9 @@ class SimVehicle:
                 self._peers[address] = self._new_peer(address, client)
                 log.info("simulated vehicle %d: TCP client %s connected", self.system_id, address)
                 with self._lock:
+                    if self.config.new_link_silent:
+                        self._streams = self._default_streams()
+                        self._stream_due.clear()
                     self._send_heartbeat()  # greet at once instead of up to 1 s later
             elif s is sock:
                 while True:
@@ -590,7 +699,12 @@ class SimVehicle:
     def _write(self, buf: bytes) -> None:
         sock = self._sock
         if sock is None or not self.link_up:
+            self._last_write = None  # silent on purpose: not a gap of the vehicle's making
             return
+        now = time.monotonic()
+        if self._last_write is not None:
+            self._send_gap_max = max(self._send_gap_max, now - self._last_write)
+        self._last_write = now
         if self._scheme == "udpout":
             targets = [self._udp_dest]
         elif self._scheme == "udpin":
@@ -673,12 +787,27 @@ class SimVehicle:
             self._mav.ekf_status_report_send(flags, 0.05, 0.05, 0.05, 0.02, 0.0)
         elif msg_id == 245:
             self._mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
+        elif msg_id == 1:
+            pct = self._battery_now()
+            sensors = 0x3F | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY  # gyro, accel, mag, pressure, gps; battery
+            self._mav.sys_status_send(sensors, sensors, sensors, 250, self._battery_mv(pct), -1, round(pct),
+                                      0, 0, 0, 0, 0, 0)
+        elif msg_id == 147:
+            pct = self._battery_now()
+            cells = [self._battery_mv(pct) // 4] * 4 + [65535] * 6
+            self._mav.battery_status_send(0, 0, 0, 32767, cells, -1, -1, -1, round(pct))
+        elif msg_id == 30:
+            self._mav.attitude_send(t_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         elif msg_id == 49:
             self._mav.gps_global_origin_send(round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000),
                                              int(time.time() * 1e6))
         elif msg_id == 242:
             self._mav.home_position_send(round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000),
                                          0.0, 0.0, self._ground_z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
+    @staticmethod
+    def _battery_mv(pct: float) -> int:
+        return int(4 * (3500 + 7 * pct))  # a 4S pack, 14.0 V empty to 16.8 V full
 
     def _landed_state(self) -> int:
         if self._is_landed():
@@ -776,6 +905,9 @@ class SimVehicle:
             if name is None:
                 self._ack(msg, R.MAV_RESULT_DENIED, f"unknown copter mode {int(p[1])}")
                 return
+        if name in self._refuse_modes:
+            self._ack(msg, self._refuse_modes[name], f"mode change to {name} failed (simulated)")
+            return
         self._set_mode(name, "DO_SET_MODE", setpoints_before=self._setpoints_received)
         self._ack(msg, R.MAV_RESULT_ACCEPTED)
 
@@ -846,7 +978,7 @@ class SimVehicle:
         if interval_us < 0:
             self._streams.pop(msg_id, None)
         else:
-            default = 1.0 / self.config.telemetry_hz if msg_id in (32, 33) else 0.5
+            default = 1.0 / self.config.telemetry_hz if msg_id in (32, 33, 30) else 1.0 if msg_id in (1, 147) else 0.5
             interval = default if interval_us == 0 else max(interval_us * 1e-6, 1.0 / _MAX_STREAM_HZ)
             self._streams[msg_id] = interval
         self._stream_due.pop(msg_id, None)
@@ -1103,3 +1235,4 @@ def start_vehicles(count: int, autopilot: str = "px4", *, base_port: int | None 
             vehicle.stop()
         raise
     return vehicles
+

@@ -262,8 +262,9 @@ def test_start_ignores_other_systems_and_checks_the_autopilot_hint(rig):
     ap_wrong_kind = MavlinkAutopilot({**config, "system_id": 7, "autopilot": "ardupilot"})
     with pytest.raises(AutopilotError, match="config says autopilot ardupilot .* is px4"):
         ap_wrong_kind.start()
-    with pytest.raises(AutopilotError, match="call start"):
-        ap.go_to([1.0, 1.0, 2.0])
+    ap.go_to([1.0, 1.0, 2.0])  # before start(): kept for it, not refused (a goal caught up with early)
+    assert "goal kept" in ap.status()["detail"]
+    assert ap.health() == ("degraded", "the autopilot link is not started")
 
 
 def test_config_from_dict_validates_clearly():

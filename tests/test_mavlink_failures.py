@@ -90,6 +90,8 @@ def test_no_ack_for_takeoff_disarms_on_the_ground(rig):
     assert status["state"] == "error" and "refused takeoff" in status["error"]
     assert "no COMMAND_ACK" in status["error"] and "after 2 attempt(s)" in status["error"]
     assert not sim.armed and sim.landed and len(sim.events("command_ignored")) == 2
+    verdict, why = ap.health()
+    assert verdict == "lost" and "refused takeoff" in why and "made safe: disarm" in why
 
 
 def test_an_unsupported_command_is_not_retried(rig):
@@ -99,7 +101,8 @@ def test_an_unsupported_command_is_not_retried(rig):
     wait_until(state_is(ap, "error"), "the refusal", status=ap.status)
     assert "UNSUPPORTED" in ap.status()["error"] and "after 1 attempt(s)" in ap.status()["error"]
     assert len([e for e in sim.events("command") if e.detail["command"] == 176]) == 1
-    assert not sim.armed
+    assert not sim.armed and ap.health()[0] == "lost"
+    wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "no setpoints to a vehicle left on the ground")
 
 
 def test_disarm_in_flight_is_reported_with_its_reason(rig):
@@ -110,6 +113,8 @@ def test_disarm_in_flight_is_reported_with_its_reason(rig):
     status = ap.status()
     assert "disarmed during at_goal" in status["reason"] and "kill switch" in status["reason"]
     wait_until(lambda: ap.status()["setpoint_hz"] == 0.0, "no more setpoints to a disarmed vehicle")
+    verdict, why = ap.health()
+    assert verdict == "lost" and "disarmed during at_goal" in why
 
 
 def test_a_pilot_taking_the_mode_is_not_fought(rig):
@@ -122,6 +127,18 @@ def test_a_pilot_taking_the_mode_is_not_fought(rig):
     time.sleep(1.0)
     assert sim.mode == "LOITER" and not [e for e in sim.events("mode") if e.detail["why"] != "pilot"
                                          and e.t > sim.first_event("mode", why="pilot").t]
+    verdict, why = ap.health()
+    assert verdict == "lost" and why.startswith("overridden: the vehicle left GUIDED for LOITER")
+    # The pilot lands it from LOITER: still watched, a landing nobody asked for.
+    sim.pilot_mode("LAND")
+    wait_until(state_is(ap, "landing", "landed"), "the agent to see LAND", status=ap.status)
+    assert ap.health()[0] == "lost" and "LAND" in ap.health()[1]
+    wait_until(state_is(ap, "landed"), "landed", status=ap.status)
+    assert ap.health()[0] == "lost"
+    # A goal given again takes it back (the daemon's deliberate choice): ok, and flown.
+    ap.go_to(np.array([0.0, 0.0, 2.0]))
+    wait_until(state_is(ap, "at_goal"), "at_goal after the pilot", status=ap.status)
+    assert ap.health() == ("ok", None)
 
 
 def test_takeoff_timeout_lands_instead_of_hovering_in_guided(rig):
@@ -134,6 +151,90 @@ def test_takeoff_timeout_lands_instead_of_hovering_in_guided(rig):
     assert "did not reach the takeoff altitude" in status["error"] == status["failsafe_reason"]
     wait_until(state_is(ap, "landed"), "landed", status=ap.status)
     assert not sim.armed
+    verdict, why = ap.health()
+    assert verdict == "lost" and "did not reach the takeoff altitude" in why and "made safe: land" in why
+
+
+def test_a_takeoff_timeout_with_every_way_down_refused_holds_on_a_fixed_setpoint(rig):
+    sim, ap = rig("ardupilot", sim={"climb_speed": 0.2}, link={"takeoff_timeout": 2.0, "takeoff_alt": 3.0})
+    sim.refuse_mode("BRAKE")
+    sim.refuse_mode("LAND")
+    ap.go_to(np.array([2.0, 0.0, 3.0]))
+    wait_until(state_is(ap, "holding"), "the last resort", timeout=30.0, status=ap.status)
+    status = ap.status()
+    assert "did not reach the takeoff altitude" in status["error"]
+    assert "holding on a fixed setpoint in GUIDED (nothing else was accepted)" in status["error"]
+    refused = [e.detail["why"] for e in sim.events("command") if e.detail["command"] == 176 and e.detail["result"]]
+    assert any("BRAKE" in w for w in refused) and any("LAND" in w for w in refused)
+    # Never a silent GUIDED hover: the stream goes on, and the vehicle stays where it was stopped.
+    wait_until(lambda: sim.setpoint_rate() >= 10.0, "setpoints in GUIDED")
+    here = sim.position_ned.copy()
+    time.sleep(1.0)
+    np.testing.assert_allclose(sim.position_ned, here, atol=0.1)
+    assert sim.mode == "GUIDED" and sim.armed and not sim.landed
+    assert ap.health()[0] == "lost" and "nothing else was accepted" in ap.health()[1]
+
+
+def test_a_goal_refused_in_the_air_takes_the_failsafe_action(rig):
+    sim, ap = rig("ardupilot")
+    fly_to(ap, [3.0, 0.0, 3.0])
+    ap.hold()
+    wait_until(lambda: ap.status()["detail"] == "BRAKE accepted", "BRAKE", status=ap.status)
+    sim.refuse_mode("GUIDED")  # go_to has to switch back to GUIDED: refused
+    ap.go_to(np.array([0.0, 3.0, 3.0]))
+    wait_until(lambda: ap.status()["state"] == "failsafe" and ap.status()["detail"] == "BRAKE accepted",
+               "the failsafe hold after the refusal", status=ap.status)
+    status = ap.status()
+    assert "refused GUIDED" in status["error"] and status["failsafe_action"] == "hold"
+    assert status["failsafe_reason"] == status["error"]
+    assert sim.mode == "BRAKE" and sim.armed
+    verdict, why = ap.health()
+    assert verdict == "lost" and "refused GUIDED" in why and "made safe: hold" in why
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_hold_never_acknowledged_holds_on_a_fixed_setpoint(rig, autopilot):
+    sim, ap = rig(autopilot, link={"command_retries": 2, "command_timeout": 0.5})
+    fly_to(ap, [2.0, 2.0, 3.0])
+    sim.ignore_command(176)  # DO_SET_MODE: no COMMAND_ACK ever
+    ap.hold()
+    wait_until(lambda: "refused hold" in (ap.status()["error"] or ""), "the hold given up", status=ap.status)
+    status = ap.status()
+    assert status["state"] == "holding" and "no COMMAND_ACK" in status["error"]
+    mode = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+    assert f"holding on a fixed setpoint in {mode}" in status["error"]
+    wait_until(lambda: sim.setpoint_rate() >= 10.0, "the setpoints to go on")
+    here = sim.position_ned.copy()
+    time.sleep(1.0)
+    np.testing.assert_allclose(sim.position_ned, here, atol=0.2)
+    assert sim.mode == mode and len(sim.events("command_ignored")) == 2
+
+
+def test_a_quick_reboot_unseen_by_the_link_is_seen_by_the_boot_clock(rig):
+    sim, ap = rig("px4")  # UDP: back within link_timeout, no loss declared
+    fly_to(ap, [2.0, 1.0, 2.5])
+    time.sleep(1.0)  # a boot clock well past the 1 s that tells a reboot from reordered packets
+    sim.reboot(0.3)
+    wait_until(lambda: ap.telemetry.boots == 1, "the reboot seen", status=ap.status)
+    wait_until(state_is(ap, "at_goal"), "the goal resumed after the reboot", status=ap.status)
+    booted = sim.first_event("booted").t
+    assert ap.status()["link_losses"] == 0 and [e for e in sim.events("armed") if e.t > booted]
+    assert ap.health() == ("ok", None)
+
+
+def test_a_tcp_reconnect_asks_for_telemetry_again(rig):
+    # A link that streams nothing until asked, every time a client connects (harsher than SITL, whose
+    # rates live as long as the vehicle): the agent must ask again on every reconnect, not only on a reboot.
+    sim, ap = rig("ardupilot", sim={"new_link_silent": True})
+    fly_to(ap, [2.0, 0.0, 2.5])
+    sim.disconnect()
+    cut = time.monotonic()
+    wait_until(lambda: ap.connection.reopened >= 1, "the TCP link reopened", status=ap.status)
+    wait_until(lambda: [e for e in sim.events("command") if e.detail["command"] == 511 and e.t > cut],
+               "telemetry asked for again on the new link")
+    wait_until(lambda: (ap.connection.heard.get(MSG_LOCAL_POSITION_NED) or 0) > cut + 0.2, "fresh position")
+    status = ap.status()
+    assert status["link_losses"] == 0 and status["state"] == "at_goal" and ap.health() == ("ok", None)
 
 
 def test_an_ekf_never_ready_is_an_error_with_nothing_armed(rig):
@@ -142,6 +243,7 @@ def test_an_ekf_never_ready_is_an_error_with_nothing_armed(rig):
     wait_until(state_is(ap, "error"), "the EKF timeout", status=ap.status)
     assert "EKF not ready after 1.5 s" in ap.status()["error"]
     assert not sim.armed and not sim.events("armed")
+    assert ap.health()[0] == "lost" and "EKF not ready" in ap.health()[1]
 
 
 def test_a_refused_hold_holds_on_a_fixed_setpoint(rig):
@@ -168,21 +270,27 @@ def test_start_fails_then_a_goal_given_during_the_next_start_is_flown(rig):
                            "speed_max": 12.0, "takeoff_alt": 2.0, "goal_tolerance": 0.3})
     sim = None
     try:
+        assert ap.health() == ("degraded", "the autopilot link is not started")
         with pytest.raises(AutopilotError, match="no heartbeat"):
             ap.start()
         assert ap.status()["state"] == "error" and "no heartbeat" in ap.status()["reason"]
-        with pytest.raises(AutopilotError, match="call start"):
-            ap.go_to(np.array([1.0, 1.0, 2.0]))  # not started, not starting: refused
+        verdict, why = ap.health()
+        assert verdict == "lost" and why.startswith("the autopilot link did not start: no heartbeat")
+        # A goal caught up with between two tries of start() (the daemon retries): kept, not refused.
+        ap.go_to(np.array([1.0, 1.0, 2.0]))
+        assert "goal kept" in ap.status()["detail"]
         ap.config.heartbeat_timeout = 20.0
         starting = threading.Thread(target=ap.start, daemon=True)
         starting.start()
         wait_until(lambda: ap.status()["state"] == "connecting", "the second start")
-        ap.go_to(np.array([2.0, 1.0, 2.5]))  # while starting: kept
+        assert ap.health()[0] == "lost" and "trying again" in ap.health()[1]
+        ap.go_to(np.array([2.0, 1.0, 2.5]))  # while starting: kept, the latest goal wins
         assert "goal kept" in ap.status()["detail"]
         sim = SimVehicle(autopilot="px4", url=f"udpin:127.0.0.1:{port}", **FAST_SIM).start()
         starting.join(timeout=25.0)
         wait_until(state_is(ap, "at_goal"), "the goal kept during start() flown", status=ap.status)
         np.testing.assert_allclose(sim.position_ned, [1.0, 2.0, -2.5], atol=0.35)
+        assert ap.health() == ("ok", None)
     finally:
         ap.close()
         if sim is not None:

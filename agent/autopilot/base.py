@@ -56,6 +56,12 @@ class Autopilot(abc.ABC):
         """A small flat dict of scalars: state, reason, error, ... (MavlinkAutopilot.status has the keys)."""
 
     @abc.abstractmethod
+    def health(self) -> tuple[str, str | None]:
+        """Can the vehicle serve a goal: ``("ok", None)``, ``("degraded", reason)`` (transient: keep the goal,
+        join no new mission) or ``("lost", reason)`` (hand the goal over; the vehicle is already made safe).
+        The full contract is in ``MavlinkAutopilot.health``; never raises."""
+
+    @abc.abstractmethod
     def close(self) -> None:
         """Stop threads and close the link. The vehicle is left to its own failsafes."""
 
@@ -124,3 +130,7 @@ class FlightMode(abc.ABC):
 
     def action_mode_name(self, action: str) -> str:
         return self.action_modes[action][0]
+
+    @abc.abstractmethod
+    def mode_of(self, params) -> str:
+        """The mode name a DO_SET_MODE with these params (base mode, custom mode ...) asks for."""

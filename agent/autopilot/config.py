@@ -146,6 +146,9 @@ class AutopilotConfig:
     failsafe_action: str = "hold"  # on link loss or failsafe(reason): "hold", "land" or "rtl"
     link_timeout: float = 3.0  # s without any message from the vehicle: link lost
     resume_timeout: float = 60.0  # s: a link back within this resumes the goal (or the command) that stood
+    link_lost_grace_s: float = 5.0  # s after a declared link loss: health() degraded, then lost (goal handed over)
+    battery_min_percent: float = 20.0  # below this health() is lost, goals are refused (0: no battery check)
+    battery_action: str = "rtl"  # what a vehicle flying a goal does when its battery falls below: hold, land, rtl
     heartbeat_timeout: float = 30.0  # s that start() waits for the first vehicle heartbeat
     command_timeout: float = 1.5  # s to wait for each COMMAND_ACK
     command_retries: int = 5  # attempts per command before the refusal is final
@@ -199,6 +202,9 @@ class AutopilotConfig:
         if self.failsafe_action not in ACTIONS:
             raise AutopilotError(f"autopilot config: failsafe_action must be hold, land or rtl, "
                                  f"got {self.failsafe_action!r}")
+        if self.battery_action not in ACTIONS:
+            raise AutopilotError(f"autopilot config: battery_action must be hold, land or rtl, "
+                                 f"got {self.battery_action!r}")
         if self.setpoint_frame not in ("local_ned", "global_int"):
             raise AutopilotError(f"autopilot config: setpoint_frame must be local_ned or global_int, "
                                  f"got {self.setpoint_frame!r}")
@@ -220,8 +226,12 @@ class AutopilotConfig:
                      "command_timeout", "ready_timeout", "takeoff_timeout", "goal_tolerance", "telemetry_hz",
                      "max_origin_distance"):
             setattr(self, name, float(_number(getattr(self, name), name, positive=True)))
-        for name in ("retry_interval", "offboard_prestream"):
+        for name in ("retry_interval", "offboard_prestream", "link_lost_grace_s"):
             setattr(self, name, float(_number(getattr(self, name), name, minimum=0)))
+        self.battery_min_percent = float(_number(self.battery_min_percent, "battery_min_percent", minimum=0))
+        if self.battery_min_percent >= 100:
+            raise AutopilotError(f"autopilot config: battery_min_percent must be below 100 (0 turns the check "
+                                 f"off), got {self.battery_min_percent:g}")
         self.setpoint_hz = float(_number(self.setpoint_hz, "setpoint_hz", positive=True))
         if not 2.0 <= self.setpoint_hz <= 100.0:
             raise AutopilotError(f"autopilot config: setpoint_hz must be in [2, 100] (PX4 needs >= 2 Hz), "

@@ -14,6 +14,7 @@ from agent.autopilot.protocol import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_TAKEOFF,
+    mode_name,
 )
 
 log = logging.getLogger("fleet.autopilot")
@@ -24,6 +25,9 @@ class ArduPilotGuided(FlightMode):
     # Hold is BRAKE: it ignores the (absent) RC pilot, where LOITER would read the sticks.
     action_modes = {action: (ARDUCOPTER_MODE_NAMES[num], (num,)) for action, num in ARDUCOPTER_ACTION_MODES.items()}
     takes_off_by_setpoint = False
+
+    def mode_of(self, params) -> str:
+        return mode_name("ardupilot", int(params[1]))
 
     def go_to(self, generation: int) -> None:
         link = self.link

@@ -42,6 +42,7 @@ class KinematicAutopilot(Autopilot):
         self._then = "at_goal"  # state when the path is done: at_goal, holding, or "land"
         self._error: str | None = None
         self._failsafe: dict | None = None
+        self._lost: str | None = None  # health(): a failsafe taken, until the next goal
 
     def start(self) -> None:
         if self._closed:
@@ -98,6 +99,7 @@ class KinematicAutopilot(Autopilot):
             self._advance()
             self._goal = goal
             self._error = None
+            self._lost = None
             self._armed = True
             self._mode = "GOTO"
             self._then = "at_goal"
@@ -116,7 +118,20 @@ class KinematicAutopilot(Autopilot):
         with self._lock:
             self._failsafe = {"reason": str(reason), "action": self.config.failsafe_action, "time": time.time(),
                               "sent": True}
+            self._lost = f"failsafe taken ({self.config.failsafe_action}): {reason}"
         self._action(self.config.failsafe_action)
+
+    def health(self) -> tuple[str, str | None]:
+        """As MavlinkAutopilot.health, for what a point vehicle can go through: degraded before start(),
+        lost once closed or after a failsafe (until the next goal)."""
+        with self._lock:
+            if self._closed:
+                return "lost", "the autopilot is closed"
+            if not self._started:
+                return "degraded", "the autopilot is not started"
+            if self._lost is not None:
+                return "lost", self._lost
+            return "ok", None
 
     def _action(self, action: str) -> None:
         self._require_started()
@@ -148,6 +163,7 @@ class KinematicAutopilot(Autopilot):
             self._advance()
             distance = None if self._goal is None else round(float(np.linalg.norm(self._position - self._goal)), 3)
             failsafe = self._failsafe or {}
+            health, health_reason = self.health()
             return {
                 "autopilot": "kinematic",
                 "system_id": self.config.system_id,
@@ -159,6 +175,8 @@ class KinematicAutopilot(Autopilot):
                 "detail": None,
                 "arrived": self._goal is not None and distance is not None and distance < 1e-6,
                 "distance_to_goal": distance,
+                "health": health,
+                "health_reason": health_reason,
                 "setpoint_hz": 0.0,  # no setpoint stream: the motion is computed
                 "failsafe_reason": failsafe.get("reason"),
                 "failsafe_action": failsafe.get("action"),

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from agent.autopilot.base import Autopilot, Refused, Superseded
+from agent.autopilot.base import Autopilot, Refused, Superseded, rounded
 from agent.autopilot.config import AutopilotConfig, AutopilotError
 from agent.autopilot.connection import MavlinkConnection
 from agent.autopilot.guided import ArduPilotGuided
@@ -81,6 +81,14 @@ class MavlinkAutopilot(Autopilot):
         self._expected_since = 0.0
         self._expected_confirmed = False
         self._failsafe: dict | None = None
+        # health(): what makes the vehicle unable to serve a goal until the agent gives one again (go_to)
+        # or the vehicle reboots: a failsafe, an override, a disarm or landing nobody asked for, a failure.
+        self._lost: str | None = None
+        self._handed_over = False  # health() said lost: the goal is not resumed (link back, reboot) until go_to
+        self._start_error: str | None = None  # why the last start() failed (health: lost while it retries)
+        self._battery_low = False
+        self._boots_seen = 0
+        self._intent_goal = False  # the agent's last word was "fly the goal" (not an action, not given up)
 
     @property
     def _flight(self):
@@ -131,6 +139,7 @@ class MavlinkAutopilot(Autopilot):
                                      "not a multicopter: only ArduCopter mode numbers are supported")
         with self._lock:
             self._starting = False
+            self._start_error = None
             self._state = "idle"
             self._reason = f"{kind} system {cfg.system_id} connected"
             if self._pending is not None:
@@ -145,7 +154,7 @@ class MavlinkAutopilot(Autopilot):
             self._starting = False
             self._started = False
             self._state = "error"
-            self._error = self._reason = message
+            self._error = self._reason = self._start_error = message
             self._streaming = False
         log.error("system %d: %s", self.config.system_id, message)
         return AutopilotError(message)
@@ -184,16 +193,26 @@ class MavlinkAutopilot(Autopilot):
             return self.telemetry.position_enu(max_age=self.config.link_timeout)
 
     def go_to(self, goal_enu: np.ndarray) -> None:
-        """Fly to the goal; while the link is starting or lost, the goal is kept and flown once it is up."""
-        if not self._starting:
-            self._require_started()
+        """Fly to the goal; while the link is not started yet (or its start failed and is tried again),
+        starting or lost, the goal is kept and flown once it is up. Refused (AutopilotError) when closed,
+        outside the geofence, malformed, or with the battery below ``battery_min_percent``. A goal given
+        takes the vehicle back: it clears a lost verdict of health() that only a new goal clears."""
+        if self._closed:
+            raise AutopilotError(f"system {self.config.system_id}: the autopilot link is closed")
         goal = self._accepted_goal(goal_enu)
         with self._lock:
+            low = self._battery_refusal()
+            if low is not None:
+                self._error = f"goal {rounded(goal)} (fleet ENU m) refused: {low}"
+                log.warning("system %d: %s", self.config.system_id, self._error)
+                raise AutopilotError(self._error)
             if self._goal is None or not np.allclose(goal, self._goal):
                 self._arrived = False
             self._goal = goal
             self._error = None
-            if self._starting or not self.connection.connected:
+            self._lost = None
+            self._handed_over = False
+            if not self._started or self._starting or not self.connection.connected:
                 self._pending = ("goto", None)
                 self._detail = "goal kept: flown as soon as the link to the vehicle is up"
                 log.warning("system %d: no link to the vehicle (%s); %s", self.config.system_id, self._state,
@@ -211,6 +230,8 @@ class MavlinkAutopilot(Autopilot):
 
     def _queue_goto(self, reason: str) -> None:
         self._generation += 1
+        self._expected_mode = None  # the sequence sets what it expects once the vehicle accepted it
+        self._intent_goal = True
         self._state = "arming"
         self._reason = reason
         self._detail = "starting"
@@ -221,8 +242,88 @@ class MavlinkAutopilot(Autopilot):
         action = self.config.failsafe_action
         with self._lock:
             self._failsafe = {"reason": str(reason), "action": action, "time": time.time(), "sent": True}
+            self._lost = f"failsafe taken ({action}): {reason}"
         log.warning("system %d: failsafe (%s): %s", self.config.system_id, reason, action)
         self._action(action, state="failsafe", reason=f"failsafe: {reason}")
+
+    def health(self) -> tuple[str, str | None]:
+        """Can this vehicle serve a goal? ``("ok", None)``, ``("degraded", reason)`` or ``("lost", reason)``.
+
+        The contract the agent daemon relies on (poll it at its state period; cheap; never raises):
+
+        ``ok``: the link is up, a position fresher than ``link_timeout``, the battery at or above
+        ``battery_min_percent`` (or not reported), and no lost verdict below.
+
+        ``degraded``, transient, may recover by itself; keep the goal, sit new missions out:
+        the link not started yet, or connecting for the first time; connected but no fresh position yet
+        (ArduPilot streams nothing until asked); the link lost (nothing at all heard for ``link_timeout``)
+        for at most ``link_lost_grace_s`` since it was declared lost.
+
+        ``lost``: the vehicle cannot serve a goal; withdraw the robot and hand its goal over.
+
+        - Live, "ok" again as soon as they end: the link lost for longer than ``link_lost_grace_s``
+          (``link_timeout`` + ``link_lost_grace_s`` of silence in all); the battery below
+          ``battery_min_percent`` (ok again 5 points above it: a fresh battery, not a voltage bounce);
+          start() failed (also while it is tried again); the link closed.
+        - Sticky, until the agent gives a goal again (``go_to``: it takes the vehicle back) or the
+          vehicle reboots (its boot clock goes back): a failsafe taken (``failsafe()``, the failsafe
+          action after a failed sequence, a land or rtl failsafe found when the link comes back); a
+          failed sequence (a refusal, no COMMAND_ACK, takeoff timeout, EKF never ready; ``error`` says
+          which); the vehicle leaving the agent's mode, or the mode of an action it was given (a pilot,
+          or the vehicle's own failsafe: an override, or a landing nobody asked for); a disarm in
+          flight the agent did not command. hold(), land() and rtl() do not clear them.
+
+        When it says ``lost`` the vehicle is already made safe (the failsafe action, ``battery_action``
+        if it was flying for the agent, or what the pilot or the vehicle chose); ``status()["reason"]``
+        says which. The daemon need not command it.
+
+        Handing over: once this returned ``lost`` (but not for a failed start), the goal that stood is
+        not flown again behind the daemon's back: a link that comes back, or a vehicle that reboots,
+        does not resume it (in the air it is held by the failsafe action, never left hovering in
+        GUIDED/OFFBOARD without setpoints), until the next ``go_to``. A loss that ends within the grace
+        (no ``lost`` returned) resumes the goal as before. ``status()["health"]`` shows the same verdict
+        without this effect.
+        """
+        with self._lock:
+            verdict, reason, cause = self._verdict()
+            if verdict == "lost" and cause in ("link", "battery", "sticky"):
+                self._handed_over = True  # the daemon hands the goal over: it must not be flown behind its back
+            return verdict, reason
+
+    def _verdict(self) -> tuple[str, str | None, str | None]:
+        """(verdict, reason, cause) of health(), without its side effect (under the lock)."""
+        cfg, conn = self.config, self.connection
+        if self._closed:
+            return "lost", "the autopilot link is closed", "closed"
+        if not self._started or self._starting:
+            if self._start_error is not None:
+                again = ": trying again" if self._starting else ""
+                return "lost", f"the autopilot link did not start{again}: {self._start_error}", "start"
+            if self._starting:
+                return "degraded", self._reason, "start"
+            return "degraded", "the autopilot link is not started", "start"
+        now = time.monotonic()
+        if not conn.connected:
+            lost_for = 0.0 if conn.link_lost_at is None else now - conn.link_lost_at
+            silent = lost_for if conn.last_heard is None else now - conn.last_heard
+            what = f"autopilot link lost: nothing from system {cfg.system_id} for {silent:.1f} s"
+            if lost_for > cfg.link_lost_grace_s:
+                return "lost", f"{what} (link_lost_grace_s {cfg.link_lost_grace_s:g} s passed)", "link"
+            return "degraded", f"{what} (lost after link_lost_grace_s {cfg.link_lost_grace_s:g} s more)", "link"
+        if self._battery_low:
+            return "lost", self._battery_refusal() or "battery low", "battery"
+        if self._lost is not None:
+            return "lost", self._lost, "sticky"
+        if self.telemetry.position_enu(max_age=cfg.link_timeout) is None:
+            return "degraded", f"no position from system {cfg.system_id} yet", "position"
+        return "ok", None, None
+
+    def _battery_refusal(self) -> str | None:
+        """Why the battery refuses goals (under the lock), or None."""
+        pct, minimum = self.telemetry.battery_percent, self.config.battery_min_percent
+        if minimum <= 0 or pct is None or not (self._battery_low or pct < minimum):
+            return None
+        return f"battery at {pct:.0f} %, below battery_min_percent {minimum:g} %"
 
     def status(self) -> dict:
         """A small flat dict of scalars (the agent publishes it in its state): what the vehicle is doing and why.
@@ -230,7 +331,8 @@ class MavlinkAutopilot(Autopilot):
         ``state``: connecting, idle, arming, takeoff, flying, at_goal, holding, landing, returning, failsafe,
         link_lost, overridden (someone else took the mode), landed, disarmed (in flight, or not by us),
         error, closed; ``reason`` says why in a line, ``error`` what failed, ``arrived`` whether the current
-        goal was reached, ``failsafe_*`` the last failsafe the link took."""
+        goal was reached, ``health`` / ``health_reason`` the verdict of health() (without its side effect),
+        ``failsafe_*`` the last failsafe the link took."""
         with self._lock:
             tm, conn = self.telemetry, self.connection
             position = tm.position_enu()
@@ -242,6 +344,7 @@ class MavlinkAutopilot(Autopilot):
             heard = None if conn.last_heard is None else round(now - conn.last_heard, 3)
             position_age = tm.position_age()
             failsafe = self._failsafe or {}
+            health, health_reason, _ = self._verdict()
             return {
                 "autopilot": kind,
                 "system_id": self.config.system_id,
@@ -253,6 +356,9 @@ class MavlinkAutopilot(Autopilot):
                 "error": self._error,
                 "detail": self._detail,
                 "arrived": self._arrived,
+                "health": health,
+                "health_reason": health_reason,
+                "battery_percent": tm.battery_percent,
                 "distance_to_goal": distance,
                 "setpoint_hz": round(self._measured_setpoint_hz(), 2),
                 "setpoints_sent": self._setpoints_sent,
@@ -323,20 +429,43 @@ class MavlinkAutopilot(Autopilot):
 
     def _on_link_recovered(self, lost_for: float) -> None:
         log.warning("system %d: autopilot link recovered after %.1f s", self.config.system_id, lost_for)
+        handed_over = self._handed_over
         if self._state != "link_lost":
             return
+        cfg = self.config
         self._error = None
         back = f"link back after {lost_for:.1f} s"
-        if self._pending is not None and lost_for <= self.config.resume_timeout:
+        pending = self._pending
+        # An action asked for while the link was down is carried out; the goal only if it was not handed over.
+        if pending is not None and lost_for <= cfg.resume_timeout and (pending[0] == "action" or not handed_over):
             self._run_pending(back)
             return
-        if self._pending is not None:
-            back += f" (longer than resume_timeout {self.config.resume_timeout:g} s: not resumed)"
+        if pending is not None and pending[0] == "goto":
+            back += (" (health() said lost: the goal was handed over, not resumed)" if handed_over else
+                     f" (longer than resume_timeout {cfg.resume_timeout:g} s: not resumed)")
         self._pending = None
-        mode = self.telemetry.mode
-        self._state = MODE_STATE.get(mode, "overridden") if self.telemetry.armed else "idle"
-        self._reason = f"{back}; the vehicle is in {mode}" + ("" if self.telemetry.armed else ", disarmed")
+        tm = self.telemetry
+        mode = tm.mode
         self._detail = "send a goal again to fly"
+        if not tm.armed:
+            self._state = "idle"
+            self._reason = f"{back}; the vehicle is in {mode}, disarmed"
+            return
+        if mode == self._flight.mode:
+            # Hovering on its last setpoint with nobody streaming: never left so. The failsafe action.
+            action = cfg.failsafe_action
+            self._queue_action(action, "failsafe" if action != "hold" else "holding", f"{back}; {action} commanded")
+            if action != "hold":
+                self._lost = f"failsafe taken ({action}): {back}"
+            return
+        self._state = MODE_STATE.get(mode, "overridden")
+        self._reason = f"{back}; the vehicle is in {mode}"
+        self._expect_mode(mode)
+        if self._state != "holding":  # a hold, whoever chose it, can serve a goal again
+            # Landing, returning or a mode of someone else's: it cannot serve a goal now.
+            who = ("the agent's failsafe" if mode == self._flight.action_mode_name(cfg.failsafe_action)
+                   else "not at the agent's request")
+            self._lost = f"during the link loss the vehicle went to {mode} ({who})"
 
     def _run_pending(self, why: str) -> None:
         """Carry out what was asked while the link was down or starting (under the lock)."""
@@ -421,25 +550,26 @@ class MavlinkAutopilot(Autopilot):
                 self._setpoints_sent += 1
 
     def _supervise(self) -> None:
-        """State changes seen from the telemetry: takeoff done, at the goal, mode taken away, landed."""
+        """State changes seen from the telemetry: takeoff done, at the goal, mode taken away, landed, a
+        reboot, a battery running low."""
         now = time.monotonic()
-        state = self._state
         tm = self.telemetry
+        if tm.boots != self._boots_seen:
+            self._on_reboot()
+        self._supervise_battery()
+        state = self._state
         if state in FLYING_STATES:
             expected = self._expected_mode
-            if expected is not None:
-                if tm.mode == expected:
-                    self._expected_confirmed = True
-                elif self._expected_confirmed or now - self._expected_since > 3.0:
-                    self._on_mode_taken(expected)
-                    return
+            if expected is not None and self._mode_left(expected, now):
+                self._on_mode_taken(expected)
+                return
             if not tm.armed and now - tm.armed_at > 2.0:
                 self._streaming = False
                 self._expected_mode = None
                 said = self.connection.recent_statustext(now - 5.0)
                 self._state = "disarmed"
                 self._error = f"{self._who()} disarmed during {state}" + (f" (it says: '{said}')" if said else "")
-                self._reason = self._error
+                self._reason = self._lost = self._error
                 log.warning("system %d: %s", self.config.system_id, self._error)
                 return
             position = tm.position_enu()
@@ -461,21 +591,83 @@ class MavlinkAutopilot(Autopilot):
                 self._detail = "at the goal; holding it with setpoints"
             elif state == "at_goal" and distance > 2 * self.config.goal_tolerance:
                 self._state = "flying"
-        elif state in ("landing", "returning", "failsafe", "holding") and not tm.armed and now - tm.armed_at > 2.0:
-            self._state = "landed"
-            self._reason = f"landed and disarmed after {state} ({tm.mode})"
-            self._detail = "landed and disarmed"
+        elif state in ("landing", "returning", "failsafe", "holding"):
+            if not tm.armed and now - tm.armed_at > 2.0:
+                self._state = "landed"
+                self._reason = f"landed and disarmed after {state} ({tm.mode})"
+                self._detail = "landed and disarmed"
+                self._expected_mode = None
+            elif self._expected_mode is not None and tm.armed and self._mode_left(self._expected_mode, now):
+                self._on_mode_taken(self._expected_mode)  # the pilot, or the vehicle's own failsafe (a battery RTL)
+
+    def _mode_left(self, expected: str, now: float) -> bool:
+        """Has the vehicle left the mode the agent expects? Confirmed only by a heartbeat heard since the
+        expectation began (one sent before the switch may still arrive), then any other mode is a leave;
+        unconfirmed for 3 s is one too."""
+        tm = self.telemetry
+        if tm.mode == expected:
+            if tm.mode_heard_at >= self._expected_since:
+                self._expected_confirmed = True
+            return False
+        if not self._expected_confirmed and tm.mode_heard_at < self._expected_since:
+            return False  # only our own optimistic record so far
+        return self._expected_confirmed or now - self._expected_since > 3.0
+
+    def _on_reboot(self) -> None:
+        """The vehicle's boot clock went back: a fresh vehicle, disarmed on the ground (under the lock). What
+        the old one did no longer holds against it; the goal the agent was flying is flown again (what the
+        reboot itself looked like, a disarm or a mode change, does not count), unless health() handed it
+        over."""
+        self._boots_seen = self.telemetry.boots
+        self._lost = None
+        self._battery_low = False
+        log.warning("system %d: the vehicle rebooted (%s)", self.config.system_id, self._state)
+        if self._goal is not None and self._intent_goal and not self._handed_over and \
+                self.connection.connected and self._state != "link_lost":
+            self._streaming = False
+            self._expected_mode = None
+            self._queue_goto("the vehicle rebooted: resuming the goal")
+
+    def _supervise_battery(self) -> None:
+        """Below battery_min_percent: lost (health), goals refused, and a vehicle flying for the agent is sent
+        to battery_action; 5 points above it again (a fresh battery): ok."""
+        cfg, tm = self.config, self.telemetry
+        pct = tm.battery_percent
+        if cfg.battery_min_percent <= 0 or pct is None:
+            return
+        if self._battery_low:
+            if pct >= cfg.battery_min_percent + 5.0:
+                self._battery_low = False
+                log.warning("system %d: battery at %.0f %% again", cfg.system_id, pct)
+            return
+        if pct >= cfg.battery_min_percent:
+            return
+        self._battery_low = True
+        why = self._battery_refusal()
+        log.warning("system %d: %s", cfg.system_id, why)
+        if self._state not in (*FLYING_STATES, "arming", "holding") or not self.connection.connected:
+            return  # already landing, returning, in someone else's hands, or on the ground doing nothing
+        if not tm.armed or tm.on_ground():
+            self._fail(None, f"{why}: goal abandoned")  # disarmed if armed on the ground
+            return
+        action = cfg.battery_action
+        self._failsafe = {"reason": why, "action": action, "time": time.time(), "sent": True}
+        self._queue_action(action, "failsafe", f"failsafe {action}: {why}")
 
     def _on_mode_taken(self, expected: str) -> None:
         said = self.connection.recent_statustext(time.monotonic() - 5.0)
         self._streaming = False
-        self._expected_mode = None
         mode = self.telemetry.mode
         self._state = MODE_STATE.get(mode, "overridden")
         self._detail = (f"vehicle left {expected} for {mode}" + (f" (it says: '{said}')" if said else "")
                         + "; goal suspended, send a goal again to resume")
-        # Not fought over: a pilot (or the vehicle's own failsafe) has it, in a mode of its own.
+        # Not fought over: a pilot (or the vehicle's own failsafe) has it, in a mode of its own. Watched on:
+        # a pilot landing it from LOITER is seen too.
         self._reason = f"the vehicle left {expected} for {mode}, not at the agent's request"
+        self._lost = f"overridden: {self._reason}" + (f" (it says: '{said}')" if said else "")
+        self._expected_mode = mode
+        self._expected_since = time.monotonic()
+        self._expected_confirmed = True
         log.warning("system %d: %s", self.config.system_id, self._detail)
 
     # ------------------------------------------------------------ the worker: command sequences
@@ -513,12 +705,15 @@ class MavlinkAutopilot(Autopilot):
         with self._lock:
             if generation is not None and generation != self._generation:
                 return
+            if job == "action" and self._state == "failsafe" and self._error:
+                message = f"{self._error}; then {message}"  # the failsafe itself failed: keep the first cause
             self._state = "error"
             self._error = self._reason = message
             self._detail = None
-            self._streaming = False
             self._expected_mode = None
+            self._intent_goal = False
             tm = self.telemetry
+            airborne = self.connection.connected and tm.armed and not tm.on_ground()
             if not (self.connection.connected and tm.armed) or job == "disarm":
                 safe = None
             elif tm.on_ground():
@@ -527,6 +722,14 @@ class MavlinkAutopilot(Autopilot):
                 safe = self._ESCALATE.get(arg)
             else:
                 safe = self.config.failsafe_action
+            # In the air in the agent's own mode, a fixed setpoint holds it until the safe mode is accepted
+            # (ArduPilot GUIDED would hover silently, PX4 would run its offboard-loss failsafe).
+            ours = airborne and tm.mode == self._flight.mode
+            if ours:
+                self._hold_here()
+            else:
+                self._streaming = False
+            self._lost = message + (f"; made safe: {safe}" if safe else "")
             if safe == "disarm":
                 self._generation += 1
                 self._detail = "disarming on the ground"
@@ -534,8 +737,26 @@ class MavlinkAutopilot(Autopilot):
             elif safe is not None:
                 self._failsafe = {"reason": message, "action": safe, "time": time.time(), "sent": True}
                 self._queue_action(safe, "failsafe", f"failsafe {safe} after: {message}", keep_error=True)
+            elif ours:
+                # Nothing else was accepted: still commanded, by the setpoint stream.
+                self._state = "holding"
+                self._error = f"{message}; holding on a fixed setpoint in {tm.mode} (nothing else was accepted)"
+                self._lost = self._reason = self._error
+                self._expected_mode = tm.mode
+                self._expected_since = time.monotonic()
+                self._expected_confirmed = True
         log.error("system %d: %s%s", self.config.system_id, message,
-                  f"; making it safe: {safe}" if safe else "")
+                  f"; making it safe: {safe}" if safe else (" ; holding on a fixed setpoint" if ours else ""))
+
+    def _hold_here(self) -> None:
+        """Stream a fixed setpoint where the vehicle is (or where the stream already stands)."""
+        position = self.telemetry.position_enu()
+        if self._carrot is None and position is not None:
+            self._carrot = position.copy()
+        if self._carrot is not None:
+            self._carrot_target = self._carrot.copy()
+            self._takeoff_z = None
+            self._streaming = True
 
     # What the flight-mode plugins use to run their sequences (package-internal).
 
@@ -569,6 +790,11 @@ class MavlinkAutopilot(Autopilot):
         self.connection.command(command, name, params, check=lambda: self._check(generation),
                                 sleep=lambda s: self._sleep(s, generation), on_retry=on_retry,
                                 retries=retries, hint=hint)
+        if command == MAV_CMD_DO_SET_MODE and len(params) >= 2:
+            # Accepted: the vehicle is in that mode now, though its next heartbeat may be a moment away. A
+            # sequence that reads the mode right after (go_to after hold) must not see the old one.
+            with self._lock:
+                self.telemetry.mode = self._flight.mode_of(params)
 
     def _wait_position(self, generation: int) -> tuple[np.ndarray, VehicleFrame]:
         deadline = time.monotonic() + self.config.ready_timeout
@@ -597,7 +823,7 @@ class MavlinkAutopilot(Autopilot):
         with self._lock:
             self._expected_mode = mode
             self._expected_since = time.monotonic()
-            self._expected_confirmed = self.telemetry.mode == mode
+            self._expected_confirmed = False  # by the next heartbeat (_mode_left)
 
     def _arm(self, generation: int) -> None:
         if self.telemetry.armed:
@@ -635,6 +861,8 @@ class MavlinkAutopilot(Autopilot):
 
     def _queue_action(self, action: str, state: str, reason: str, keep_error: bool = False) -> None:
         self._generation += 1
+        self._expected_mode = None  # the mode is about to change at our request: watched again once accepted
+        self._intent_goal = False
         if self._carrot is not None:
             self._carrot_target = self._carrot.copy()  # freeze the stream until the mode switch lands
             self._takeoff_z = None
@@ -654,15 +882,18 @@ class MavlinkAutopilot(Autopilot):
                           flight.action_params(action))
         except Refused as exc:
             with self._lock:
-                if action == "hold" and self._streaming and self.telemetry.mode == flight.mode:
-                    # Still ours: hovering on a fixed setpoint is a hold too.
+                if action == "hold" and self._state != "failsafe" and self._streaming and \
+                        self.telemetry.mode == flight.mode:
+                    # Still ours: hovering on a fixed setpoint is a hold too. (A failsafe hold escalates to
+                    # land instead: something already went wrong.)
                     self._state = "holding"
                     self._error = f"{exc}; holding on a fixed setpoint in {self.telemetry.mode} instead"
+                    self._expect_mode(flight.mode)
                     log.warning("system %d: %s", self.config.system_id, self._error)
                     return
             raise
         with self._lock:
             self._check(generation)
             self._streaming = False
-            self._expected_mode = None
             self._detail = f"{name} accepted"
+            self._expect_mode(name)  # watched: a pilot or the vehicle's own failsafe may take it from there

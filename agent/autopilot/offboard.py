@@ -7,13 +7,17 @@ import time
 import numpy as np
 
 from agent.autopilot.base import FlightMode, Refused
-from agent.autopilot.protocol import MAV_CMD_DO_SET_MODE, PX4_ACTION_MODES, PX4_MODE_NAMES, PX4_OFFBOARD
+from agent.autopilot.protocol import MAV_CMD_DO_SET_MODE, PX4_ACTION_MODES, PX4_MODE_NAMES, PX4_OFFBOARD, mode_name
 
 
 class Px4Offboard(FlightMode):
     mode = "OFFBOARD"
     action_modes = {action: (PX4_MODE_NAMES[main_sub], main_sub) for action, main_sub in PX4_ACTION_MODES.items()}
     takes_off_by_setpoint = True
+
+    def mode_of(self, params) -> str:
+        main, sub = int(params[1]), int(params[2]) if len(params) > 2 else 0
+        return mode_name("px4", (main << 16) | (sub << 24))
 
     def go_to(self, generation: int) -> None:
         link = self.link

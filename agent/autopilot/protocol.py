@@ -28,6 +28,7 @@ MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 TYPE_MASK_POSITION_ONLY = 3576  # 0x0DF8: bits say *ignore*; velocity, acceleration, yaw, yaw rate ignored
 MAV_LANDED_STATE_ON_GROUND = 1
 
+MSG_SYS_STATUS, MSG_BATTERY_STATUS = 1, 147
 MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_GPS_GLOBAL_ORIGIN = 32, 33, 49
 MSG_EKF_STATUS_REPORT, MSG_EXTENDED_SYS_STATE = 193, 245
 # EKF_STATUS_REPORT: horizontal velocity, absolute horizontal position, absolute vertical position ...

@@ -20,6 +20,7 @@ from agent.autopilot.protocol import (
     MSG_GLOBAL_POSITION_INT,
     MSG_GPS_GLOBAL_ORIGIN,
     MSG_LOCAL_POSITION_NED,
+    MSG_SYS_STATUS,
     ekf_ready,
     mode_name,
 )
@@ -40,6 +41,7 @@ class Telemetry:
         self.armed = False
         self.armed_at = 0.0
         self.mode = "unknown"
+        self.mode_heard_at = 0.0  # when a heartbeat last said the mode (self.mode may be set ahead of it)
         self.local_ned: np.ndarray | None = None
         self.local_vel = np.zeros(3)
         self.local_boot_ms = 0
@@ -49,6 +51,10 @@ class Telemetry:
         self.ekf_flags: int | None = None
         self.landed_state: int | None = None
         self.landed_state_t = 0.0
+        self.battery_percent: float | None = None  # remaining, from SYS_STATUS or BATTERY_STATUS; None: unknown
+        self.battery_t = 0.0
+        self.boots = 0  # reboots seen: the vehicle's boot clock went back
+        self._boot_ms_seen: int | None = None
         self.reported_origin: GeodeticPoint | None = None
         self.derived_origin: GeodeticPoint | None = None
         self._frame_cache: tuple = (None, None)
@@ -64,7 +70,9 @@ class Telemetry:
                                   ("GLOBAL_POSITION_INT", self._on_global_position),
                                   ("GPS_GLOBAL_ORIGIN", self._on_origin),
                                   ("EKF_STATUS_REPORT", self._on_ekf),
-                                  ("EXTENDED_SYS_STATE", self._on_extended_sys_state)):
+                                  ("EXTENDED_SYS_STATE", self._on_extended_sys_state),
+                                  ("SYS_STATUS", self._on_sys_status),
+                                  ("BATTERY_STATUS", self._on_battery_status)):
             connection.subscribe(msg_type, handler)
 
     # ------------------------------------------------------------ handlers
@@ -75,10 +83,12 @@ class Telemetry:
             self.armed_at = time.monotonic()
         self.armed = armed
         self.mode = mode_name(kind, int(msg.custom_mode))
+        self.mode_heard_at = time.monotonic()
 
     def _on_local_position(self, msg) -> None:
         if not all(math.isfinite(v) for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
             return  # PX4 sends NaN while its estimate is invalid
+        self._boot_clock(msg.time_boot_ms)
         self.local_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
         self.local_vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
         self.local_boot_ms = msg.time_boot_ms
@@ -87,6 +97,7 @@ class Telemetry:
     def _on_global_position(self, msg) -> None:
         if msg.lat == 0 and msg.lon == 0:
             return  # no GPS fix yet: (0, 0) is not a position
+        self._boot_clock(msg.time_boot_ms)
         self.global_pos = GeodeticPoint.from_mavlink_int(msg.lat, msg.lon, msg.alt)
         self.global_rel_alt = msg.relative_alt * 1e-3
         self.global_boot_ms = msg.time_boot_ms
@@ -106,6 +117,27 @@ class Telemetry:
     def _on_extended_sys_state(self, msg) -> None:
         self.landed_state = int(msg.landed_state)
         self.landed_state_t = time.monotonic()
+
+    def _on_sys_status(self, msg) -> None:
+        if msg.battery_remaining >= 0:  # -1: the autopilot does not estimate it
+            self.battery_percent = float(msg.battery_remaining)
+            self.battery_t = time.monotonic()
+
+    def _on_battery_status(self, msg) -> None:
+        if msg.id == 0 and msg.battery_remaining >= 0:  # the main battery only
+            self.battery_percent = float(msg.battery_remaining)
+            self.battery_t = time.monotonic()
+
+    def _boot_clock(self, boot_ms: int) -> None:
+        """A boot clock that goes back by more than 1 s is a new boot (a reboot, maybe unseen by the link:
+        a UDP vehicle back before link_timeout). Small steps back are reordered packets, not reboots."""
+        if self._boot_ms_seen is not None and boot_ms < self._boot_ms_seen - 1000:
+            self.boots += 1
+            self.battery_percent = None  # a battery swapped meanwhile: wait for the new reading
+            log.warning("system %d: the vehicle rebooted (its boot clock went from %.1f s to %.1f s)",
+                        self.config.system_id, self._boot_ms_seen / 1000, boot_ms / 1000)
+        self._boot_ms_seen = boot_ms if self._boot_ms_seen is None else (
+            boot_ms if boot_ms < self._boot_ms_seen - 1000 else max(boot_ms, self._boot_ms_seen))
 
     def _maybe_derive_origin(self) -> None:
         """Without home_offset or GPS_GLOBAL_ORIGIN, infer the EKF origin from both position messages once."""
@@ -179,6 +211,8 @@ class Telemetry:
                   MSG_EXTENDED_SYS_STATE: 2.0}
         if self.connection.kind == "ardupilot":
             wanted[MSG_EKF_STATUS_REPORT] = 2.0  # readiness to arm and take off; PX4 has no such message
+        if cfg.battery_min_percent > 0:
+            wanted[MSG_SYS_STATUS] = 1.0  # battery_remaining, for health(); PX4 streams it anyway
         return wanted
 
     def keep_streams(self, now: float) -> None:
