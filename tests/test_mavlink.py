@@ -350,3 +350,33 @@ def test_sim_vehicle_command_prints_the_vehicles_as_json():
     assert final[0]["mode"] == "STABILIZE" and final[0]["armed"] is False
     bad = CliRunner().invoke(app, ["sim-vehicle", "--autopilot", "betaflight"])
     assert isinstance(bad.exception, FleetError) and "px4 or ardupilot" in str(bad.exception)
+
+
+def test_sigusr1_reboots_the_vehicles_of_a_sim_vehicle_process():
+    """The external trigger `fleet demo --fault reboot:...` uses: a real process, a real signal."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "sim-vehicle", "--autopilot", "ardupilot",
+                             "--base-port", "0", "--json", "--reboot-downtime", "2.5", "--duration", "60"],
+                            stdout=subprocess.PIPE, text=True)
+    ap = None
+    try:
+        started = json.loads(proc.stdout.readline())["vehicles"][0]
+        ap = MavlinkAutopilot({"url": started["agent_url"], "system_id": 1, "origin": list(DEFAULT_HOME),
+                               "home_offset": [0.0, 0.0, 0.0], "link_timeout": 1.5, "heartbeat_timeout": 20.0})
+        ap.start()
+        wait_until(lambda: ap.position_enu() is not None, "a position before the reboot", status=ap.status)
+        proc.send_signal(signal.SIGUSR1)
+        assert json.loads(proc.stdout.readline()) == {"fault": "reboot", "seconds": 2.5, "system_ids": [1]}
+        wait_until(lambda: ap.status()["state"] == "link_lost", "the link to drop", status=ap.status)
+        # Back on the ground and silent but for heartbeats: the link asks for telemetry again.
+        wait_until(lambda: ap.status()["connected"] and ap.position_enu() is not None, "the vehicle back",
+                   status=ap.status)
+        assert ap.status()["link_losses"] == 1 and ap.health() == ("ok", None)
+    finally:
+        if ap is not None:
+            ap.close()
+        proc.terminate()
+        proc.wait(timeout=10)

@@ -61,12 +61,14 @@ def test_a_radio_loss_resumes_the_goal_given_meanwhile(rig):
     sim.drop_link(3.0)
     wait_until(state_is(ap, "link_lost"), "link_lost", status=ap.status)
     assert ap.status()["failsafe_reason"] == "autopilot link lost"
+    assert ap.health()[0] == "degraded"  # within link_lost_grace_s (5 s): the goal stays
     ap.go_to(np.array([4.0, 3.0, 3.0]))  # the mission goes on: a new goal while the link is down
     assert ap.status()["state"] == "link_lost" and "goal kept" in ap.status()["detail"]
     wait_until(lambda: sim.mode == "AUTO.LOITER", "PX4's own offboard-loss hold meanwhile")
     wait_until(state_is(ap, "at_goal"), "the kept goal flown when the link is back", status=ap.status)
     np.testing.assert_allclose(sim.position_ned, [3.0, 4.0, -3.0], atol=0.35)
     assert sim.mode == "OFFBOARD" and ap.status()["link_losses"] == 1
+    assert ap.health() == ("ok", None)
 
 
 def test_telemetry_keeps_the_link_alive_without_heartbeats(rig):
