@@ -141,11 +141,12 @@ class BidLog:
         return bids.transpose(0, 2, 1), winners.transpose(0, 2, 1)
 
 
-def auction(score: np.ndarray, bids: np.ndarray, winners: np.ndarray,
-            choice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The local phase: which robots without a goal bid, and on what. Returns (batch, robot, goal) indices."""
+def auction(score: np.ndarray, bids: np.ndarray, winners: np.ndarray, choice: np.ndarray,
+            ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The local phase: which robots without a goal bid, and on what. Returns (batch, robot, goal) indices.
+    `ids` [N]: the robots' ids for ties (default 0 .. N-1; one robot alone passes its own)."""
     n = score.shape[1]
-    ids = np.arange(n)[None, :, None]
+    ids = (np.arange(n) if ids is None else np.asarray(ids))[None, :, None]
     # i can win goal j if its score beats the winning bid, or ties it with a lower id than the winner.
     can_win = (score > bids) | ((score == bids) & (ids < winners))
     best = np.where(can_win, score, -np.inf).argmax(axis=2)
@@ -313,7 +314,9 @@ class CBAARobot(RobotMethod):
             return self._bid_at[1]
         y, z, st, pend = self.bids.copy(), self.winners.copy(), self.stamp.copy(), self.pending.copy()
         x = self.choice
-        bi, _, goal = auction(self.score[None, None], y[None, None], z[None, None], np.array([[x]]))
+        # Its own id breaks ties (equal bids: the hold columns of fewer goals than robots).
+        bi, _, goal = auction(self.score[None, None], y[None, None], z[None, None], np.array([[x]]),
+                              np.array([self.ctx.robot]))
         if bi.size:
             g = int(goal[0])
             y[g], z[g], x = self.score[g], self.ctx.robot, g
