@@ -59,7 +59,8 @@ def make_test_sets(sizes: Sequence[int], bins: Sequence[tuple[float, float]], gr
 
 
 def information_limit(inst: Instances, rounds: int) -> np.ndarray:
-    """Each robot's goal when it solves the exact assignment over the robots within `rounds` hops.
+    """Each robot's goal when it solves the exact assignment over the robots within `rounds` hops
+    (-1: it holds, when they outnumber the goals: the rectangular optimum).
 
     Robots with the same set of robots within reach solve the same problem: it is solved once.
     """
@@ -74,7 +75,7 @@ def information_limit(inst: Instances, rounds: int) -> np.ndarray:
             rows, cols = linear_sum_assignment(inst.costs[bi, members])
             goal_of = dict(zip(members[rows].tolist(), cols.tolist(), strict=True))
             for i in np.flatnonzero(first.reshape(-1) == si):
-                out[bi, i] = goal_of[int(i)]
+                out[bi, i] = goal_of.get(int(i), -1)
     return out
 
 
@@ -98,12 +99,29 @@ class Cell:
         return dataclasses.asdict(self)
 
 
+def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray):
+    """The shared resolution as `Method.assign` runs it: with M < N goals the robots see the hold
+    columns (a robot that holds, -1, claims one), and who ends on one holds (-1)."""
+    from fleet.methods.per_robot import pad_holds, unpad
+    from fleet.resolve import count_conflicts
+
+    b, n, m = costs.shape
+    if m >= n:
+        return resolve(choice, costs, adjacency)
+    # The k-th robot that holds claims hold column k (they are all alike; more holders than holds share).
+    rank = np.cumsum(choice < 0, axis=1) - 1
+    res = resolve(np.where(choice < 0, m + rank % (n - m), choice), pad_holds(costs, n), adjacency)
+    res.assignment = unpad(res.assignment, m)
+    res.conflicts = count_conflicts(res.assignment)  # robots that hold share no goal
+    return res
+
+
 def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndarray | None,
                      limit: np.ndarray | None, rounds: int | None = None) -> Cell:
     inst = ts.inst
     label = ts.label
     decoded = one_hot(choice, inst.goals)
-    res = resolve(choice, inst.costs, inst.adjacency)
+    res = resolve_holds(choice, inst.costs, inst.adjacency)
     cell = Cell(name, ts.robots, float(inst.density().mean()), ts.density_bin,
                 f1_score(scores > 0.5, label) if scores is not None else f1_score(decoded, label),
                 f1_score(decoded, label), float(gap_percent(inst.costs, res.assignment, ts.optimal).mean()),
@@ -112,7 +130,7 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
         cell.exchanges = float(rounds + res.rounds.mean())
     if limit is not None:
         cell.limit_f1 = f1_score(one_hot(limit, inst.goals), label)
-        lres = resolve(limit, inst.costs, inst.adjacency)
+        lres = resolve_holds(limit, inst.costs, inst.adjacency)
         cell.limit_gap_percent = float(gap_percent(inst.costs, lres.assignment, ts.optimal).mean())
         if rounds is not None:
             cell.limit_exchanges = float(rounds + lres.rounds.mean())

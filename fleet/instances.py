@@ -35,6 +35,9 @@ class Instances:
     robot_pos: np.ndarray | None = None  # float [B, N, d]
     goal_pos: np.ndarray | None = None  # float [B, M, d]
     cost_family: str | None = None  # how the costs were made (COST_FAMILIES), when known
+    # Hold columns at the end of costs (never in a file): fleet.methods pads M < N goals with N - M
+    # of them for the methods to see (fleet.methods.per_robot.pad_holds).
+    holds: int = 0
 
     def __post_init__(self) -> None:
         validate(self)
@@ -61,7 +64,7 @@ class Instances:
             return None if a is None else a[index]
 
         return Instances(pick(self.costs), pick(self.adjacency), pick(self.robot_pos), pick(self.goal_pos),
-                         self.cost_family)
+                         self.cost_family, self.holds)
 
     def save(self, path: str | Path, **extra: np.ndarray) -> None:
         arrays = {"costs": self.costs, "adjacency": self.adjacency}
@@ -87,8 +90,8 @@ def validate(inst: Instances) -> None:
         raise InstanceError("the instance batch is empty (B = 0)")
     if n < 2:
         raise InstanceError(f"need at least 2 robots, got N = {n}")
-    if m < n:
-        raise InstanceError(f"need at least as many goals as robots, got N = {n} robots and M = {m} goals")
+    if m < 1:
+        raise InstanceError("need at least 1 goal, got M = 0 (with M < N goals the robots left over hold)")
     if not np.issubdtype(costs.dtype, np.number) or np.iscomplexobj(costs):
         raise InstanceError(f"costs must be real numbers, got dtype {costs.dtype}")
     costs = costs.astype(np.float64, copy=False)
@@ -123,6 +126,8 @@ def validate(inst: Instances) -> None:
         if not np.isfinite(pos).all():
             raise InstanceError(f"{name} must be finite")
         setattr(inst, name, pos)
+    if not 0 <= inst.holds < m:
+        raise InstanceError(f"holds must count hold columns among the M = {m}, got {inst.holds}")
     if inst.cost_family is not None and not isinstance(inst.cost_family, str):
         raise InstanceError(f"cost_family must be a string such as 'sqdist' or 'uniform', got {inst.cost_family!r}")
     inst.costs = costs
@@ -160,13 +165,14 @@ def load(path: str | Path) -> Instances:
 
 
 def hungarian(costs: np.ndarray) -> np.ndarray:
-    """Optimal assignment per instance: goal index per robot, int [B, N]."""
+    """Optimal assignment per instance: goal index per robot, int [B, N]; with M < N goals the
+    rectangular optimum (which M robots serve, at least total cost), -1 for the robots that hold."""
     # Imported here: scipy.optimize costs an agent ~45 MB and a second at start, and most methods
     # the fleet flies never need it.
     from scipy.optimize import linear_sum_assignment
 
     costs = np.asarray(costs)
-    out = np.empty(costs.shape[:2], dtype=np.int64)
+    out = np.full(costs.shape[:2], -1, dtype=np.int64)
     for b in range(costs.shape[0]):
         rows, cols = linear_sum_assignment(costs[b])
         out[b, rows] = cols
@@ -236,8 +242,8 @@ def _check_generator(robots: int, goals: int | None, cost: str, density) -> tupl
     goals = robots if goals is None else goals
     if robots < 2:
         raise InstanceError(f"need at least 2 robots, got {robots}")
-    if goals < robots:
-        raise InstanceError(f"need at least as many goals as robots ({goals} < {robots})")
+    if goals < 1:
+        raise InstanceError(f"need at least 1 goal, got {goals} (with fewer goals than robots the others hold)")
     if cost not in COST_FAMILIES:
         raise InstanceError(f"unknown cost family {cost!r}; choose one of {COST_FAMILIES}")
     lo, hi = (density, density) if np.isscalar(density) else density

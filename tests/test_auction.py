@@ -96,10 +96,11 @@ def test_a_disconnected_graph_ends_each_part_conflict_free_and_says_so():
 
 
 def random_instances(seed: int) -> Instances:
-    """Random sizes and densities, one disconnected graph, more goals than robots in one."""
+    """Random sizes and densities, one disconnected graph; more goals than robots in some, fewer
+    in the odd seeds (the robots pad their rows with holds)."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(4, 9))
-    m = n + int(rng.integers(0, 3))
+    m = n + int(rng.integers(0, 3)) if seed % 2 == 0 else n - int(rng.integers(1, 4))
     inst, _ = generate(4, n, goals=m, density=(0.1, 1.0), seed=seed)
     adj = inst.adjacency.copy()
     adj[0] = two_parts(n // 2, n - n // 2)

@@ -71,7 +71,7 @@ def good():
 @pytest.mark.parametrize("mutate,match", [
     (lambda c, a: (np.where(np.arange(9).reshape(1, 3, 3) == 4, np.nan, c), a), "finite"),
     (lambda c, a: (np.where(np.arange(9).reshape(1, 3, 3) == 4, np.inf, c), a), "finite"),
-    (lambda c, a: (c[:, :, :2], a), "at least as many goals"),
+    (lambda c, a: (c[:, :, :0], a), "at least 1 goal"),  # fewer goals than robots is fine (tests/test_fewer_goals.py)
     (lambda c, a: (c[:, :1, :], a[:, :1, :1]), "at least 2 robots"),
     (lambda c, a: (c, a[:, :2, :2]), "adjacency must be"),
     (lambda c, a: (c, np.triu(a)), "symmetric"),

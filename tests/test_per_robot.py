@@ -54,6 +54,9 @@ def cases():
         for gen, dens in ((generate, (0.15, 0.5)), (generate, (0.5, 1.0)), (generate_varied, (0.15, 1.0))):
             out.append((f"{gen.__name__}-N{n}-D{dens[0]}", gen(batch, n, density=dens, seed=100 + n)[0]))
     out.append(("disconnected-N10", disconnected(generate(3, 10, density=0.6, seed=7)[0])))
+    # Fewer goals than robots: every robot pads its row with holds, as the batched form does.
+    out.append(("fewer-goals-N10-M6", generate_varied(4, 10, goals=6, density=(0.15, 1.0), seed=12)[0]))
+    out.append(("fewer-goals-disconnected-N8-M3", disconnected(generate(3, 8, goals=3, density=0.7, seed=8)[0])))
     return out
 
 
@@ -380,28 +383,29 @@ def test_resolution_with_a_budget_per_robot_equals_the_robots_apart():
     # budget stands by its last claim, one with none is never heard.
     import dataclasses
 
-    from fleet.methods.per_robot import ResolutionRobot, run_exchanges
+    from fleet.methods.per_robot import ResolutionRobot, pad_holds, run_exchanges
     from fleet.resolve import resolve, resolve_budgets
 
     rng = np.random.default_rng(0)
     differs = 0
     for _, inst in cases():
         b, n = inst.batch, inst.robots
+        costs = pad_holds(inst.costs, n)  # fewer goals than robots: the resolution sees the holds
         choice = rng.integers(0, n, size=(b, n))
         for budgets in (rng.integers(0, 4, size=(b, n)), np.full((b, n), 2)):
-            res = resolve_budgets(choice, inst.costs, inst.adjacency, budgets)
+            res = resolve_budgets(choice, costs, inst.adjacency, budgets)
             for bi in range(b):
-                ctxs = contexts(inst.adjacency[bi], n, 0)
+                ctxs = contexts(inst.adjacency[bi], inst.goals, 0)
                 robots = [ResolutionRobot(dataclasses.replace(ctx, rounds=int(budgets[bi, i])), inst.costs[bi, i],
                                           int(choice[bi, i])) for i, ctx in enumerate(ctxs)]
                 run_exchanges(robots)
                 np.testing.assert_array_equal([r.decision() for r in robots], res.assignment[bi])
                 assert max(r.exchanges_used() for r in robots) == res.rounds[bi]
         # The same budget for all is the plain capped resolution; unequal budgets do matter.
-        uniform = resolve(choice, inst.costs, inst.adjacency, max_rounds=2)
-        same = resolve_budgets(choice, inst.costs, inst.adjacency, np.full((b, n), 2))
+        uniform = resolve(choice, costs, inst.adjacency, max_rounds=2)
+        same = resolve_budgets(choice, costs, inst.adjacency, np.full((b, n), 2))
         np.testing.assert_array_equal(same.assignment, uniform.assignment)
-        unequal = resolve_budgets(choice, inst.costs, inst.adjacency, rng.integers(0, 3, size=(b, n)))
+        unequal = resolve_budgets(choice, costs, inst.adjacency, rng.integers(0, 3, size=(b, n)))
         differs += int((unequal.assignment != uniform.assignment).any())
     assert differs > 0
 

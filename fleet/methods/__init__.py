@@ -7,9 +7,11 @@ forms equal (`fleet.methods.per_robot.run_robots` runs the per-robot form on a b
 
 A method fills in `choose`: what each robot would pick after at most L synchronous rounds of
 one-hop communication over the adjacency (a centralized method ignores both). `assign` then runs
-the shared greedy conflict resolution (`fleet.resolve`) unless told not to. New methods register
-here by name; modules are imported on first use so that `fleet assign --method cbaa` never pays
-for importing torch.
+the shared greedy conflict resolution (`fleet.resolve`) unless told not to. With fewer goals than
+robots `assign` pads the costs with hold columns (fleet.methods.per_robot.pad_holds: a square
+problem whose optimum is the rectangular one); `choose` and the resolution see them, and a robot
+that ends on one holds (-1). New methods register here by name; modules are imported on first use
+so that `fleet assign --method cbaa` never pays for importing torch.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import ClassVar
 import numpy as np
 
 from fleet.instances import Instances
+from fleet.methods.per_robot import pad_holds, unpad
 from fleet.resolve import count_conflicts, resolve, resolve_budgets
 
 # name -> "module:Class"; every entry is a decentralized method unless the class says otherwise.
@@ -110,25 +113,42 @@ class Method:
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
                resolution_rounds: int | None = None, exchanges_max: int | None = None) -> AssignResult:
         """Choose with at most `rounds` rounds, then resolve; `exchanges_max` caps both together
-        (the method gets min(rounds, cap // exchanges per round) rounds, the resolution the rest)."""
+        (the method gets min(rounds, cap // exchanges per round) rounds, the resolution the rest).
+        With M < N goals both run on the costs padded with holds, and a robot on a hold column gets
+        -1 (it holds) in the result: the same computation as the robots apart (`run_robots`)."""
         if rounds < 0:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
         if exchanges_max is not None:
             if exchanges_max < 0:
                 raise ValueError(f"exchanges_max must be >= 0, got {exchanges_max}")
             rounds = min(rounds, exchanges_max // self.exchanges_per_round)
-        choice = self.choose(inst, rounds, np.random.default_rng(seed))
+        m = inst.goals
+        padded = with_holds(inst)
+        choice = self.choose(padded, rounds, np.random.default_rng(seed))
         used = self.method_exchanges(choice, rounds)
+        chosen = choice.assignment
+        scores = None if choice.scores is None else choice.scores[..., :m]
+        choice = dataclasses.replace(choice, assignment=unpad(chosen, m), scores=scores)
         if resolve_conflicts and self.decentralized:
             if exchanges_max is None:
-                res = resolve(choice.assignment, inst.costs, inst.adjacency, max_rounds=resolution_rounds)
+                res = resolve(chosen, padded.costs, inst.adjacency, max_rounds=resolution_rounds)
             else:  # per robot: what the cap leaves after the method's exchanges it knows of
                 own = choice.robot_exchanges if self.fixed_point and choice.robot_exchanges is not None else None
-                own = np.broadcast_to(used[:, None], choice.assignment.shape) if own is None else own
-                res = resolve_budgets(choice.assignment, inst.costs, inst.adjacency, np.maximum(exchanges_max - own, 0))
-            return AssignResult(res.assignment, choice, res.rounds, res.conflicts, used)
+                own = np.broadcast_to(used[:, None], chosen.shape) if own is None else own
+                res = resolve_budgets(chosen, padded.costs, inst.adjacency, np.maximum(exchanges_max - own, 0))
+            final = unpad(res.assignment, m)
+            return AssignResult(final, choice, res.rounds, count_conflicts(final), used)
         zero = np.zeros(inst.batch, dtype=np.int64)
         return AssignResult(choice.assignment.copy(), choice, zero, count_conflicts(choice.assignment), used)
+
+
+def with_holds(inst: Instances) -> Instances:
+    """The instances with M < N goals padded with hold columns (`pad_holds`), as the methods see
+    them; the instances themselves when M >= N."""
+    if inst.goals >= inst.robots:
+        return inst
+    return Instances(pad_holds(inst.costs, inst.robots), inst.adjacency, inst.robot_pos, None, inst.cost_family,
+                     inst.robots - inst.goals)
 
 
 class UnknownMethod(ValueError):

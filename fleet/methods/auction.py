@@ -81,6 +81,12 @@ from fleet.methods._common import check_budget, message_bytes
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, settled
 
 DELTA = 0.01  # final relative ε: E % <= 100 δ at convergence
+# What a hold column (fewer goals than robots, fleet.methods.per_robot.pad_holds) costs in the
+# auction. Any constant gives the same optimum; at HOLD_COST (2**20) the prices of the goals must
+# climb to about 2**20 in steps of ε before the robots left over settle for holding (no instance of
+# 10 robots and 5 goals converged in 5,000 exchanges), at 0 the auction converges as fast as with
+# M = N (10 robots, 5 goals: 75 exchanges on average; 20 and 12: 192).
+AUCTION_HOLD_COST = 0.0
 SCALING = 8.0  # θ, the ratio of ε between phases
 PHASES = 3  # ε-scaling phases: δ θ^2, δ θ, δ
 FLOOR = 1e-3  # s_i >= FLOOR x the robot's median cost
@@ -89,6 +95,15 @@ FLOOR = 1e-3  # s_i >= FLOOR x the robot's median cost
 # ---------------------------------------------------------------------------- shared arithmetic
 # Both forms call these on the same values, so they compute bit for bit the same thing.
 
+def auction_costs(costs: np.ndarray, holds: int) -> np.ndarray:
+    """The costs the auction bids on: the last `holds` columns (holds) at AUCTION_HOLD_COST."""
+    if not holds:
+        return costs
+    out = np.array(costs, dtype=np.float64)
+    out[..., out.shape[-1] - holds:] = AUCTION_HOLD_COST
+    return out
+
+
 def robot_scale(costs: np.ndarray) -> np.ndarray:
     """s_i of each robot from its own costs [..., M] -> [...]: its cheapest cost, floored."""
     s = np.maximum(costs.min(axis=-1), FLOOR * np.median(costs, axis=-1))
@@ -96,14 +111,16 @@ def robot_scale(costs: np.ndarray) -> np.ndarray:
 
 
 def epsilons(costs: np.ndarray, delta: float = DELTA, phases: int = PHASES, scaling: float = SCALING,
-             epsilon: float | None = None, robots: int | None = None) -> np.ndarray:
+             epsilon: float | None = None, robots: int | None = None, holds: int = 0) -> np.ndarray:
     """ε of each robot in each phase, float [..., P], largest first. With more goals than `robots`,
     one phase: a goal released at a phase switch could end unheld at a positive price, and the
-    forward auction's bound needs every priced goal held."""
+    forward auction's bound needs every priced goal held. The scale is the goals' (the last `holds`
+    columns are holds)."""
     if robots is not None and robots < costs.shape[-1]:
         phases = 1
     factors = scaling ** np.arange(phases - 1, -1, -1, dtype=np.float64)
-    base = np.full(costs.shape[:-1], float(epsilon)) if epsilon is not None else delta * robot_scale(costs)
+    goals = costs[..., :costs.shape[-1] - holds]
+    base = np.full(costs.shape[:-1], float(epsilon)) if epsilon is not None else delta * robot_scale(goals)
     return base[..., None] * factors
 
 
@@ -205,7 +222,8 @@ class AuctionRobot(RobotMethod):
         if anchor is not None and not 0 <= anchor < ctx.goals:
             raise ValueError(f"anchor must be a goal index in [0, {ctx.goals}), got {anchor}")
         _check_fits(check_budget(ctx.msg_bytes), auction_bytes(ctx.goals), "auction", ctx.goals)
-        self.eps = epsilons(self.costs, delta, int(phases), scaling, epsilon, ctx.robots)
+        self.costs = auction_costs(self.costs, ctx.holds)
+        self.eps = epsilons(self.costs, delta, int(phases), scaling, epsilon, ctx.robots, ctx.holds)
         self.phase = 0
         m = ctx.goals
         self.prices = np.zeros(m, dtype=np.float32)
@@ -326,14 +344,16 @@ class AuctionMethod(Method):
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> AuctionChoice:
         _check_fits(self.msg_bytes, auction_bytes(inst.goals), "auction", inst.goals)
-        return self.run(inst.costs, inst.adjacency, rounds)
+        return self.run(inst.costs, inst.adjacency, rounds, holds=inst.holds)
 
     def run(self, costs: np.ndarray, adjacency: np.ndarray, rounds: int, anchor: np.ndarray | None = None,
-            offset: int = 0) -> AuctionChoice:
+            offset: int = 0, holds: int = 0) -> AuctionChoice:
         """The auction for `rounds` exchanges; `anchor` [B, N]: each robot's warm-start goal (its first
-        prices are `lifted` for it); `offset`: exchanges used before (added to rounds_used only)."""
+        prices are `lifted` for it); `offset`: exchanges used before (added to rounds_used only);
+        `holds`: hold columns at the end of costs (priced at AUCTION_HOLD_COST)."""
         b, n, m = costs.shape
-        eps = epsilons(costs, self.delta, self.phases, self.scaling, self.epsilon, n)  # [B, N, P]
+        costs = auction_costs(costs, holds)
+        eps = epsilons(costs, self.delta, self.phases, self.scaling, self.epsilon, n, holds)  # [B, N, P]
         phases = eps.shape[2]
         dist = hops(adjacency)  # [B, N, N], N where unreachable
         reach = dist < n
@@ -540,9 +560,9 @@ class DGNNAuctionMethod(Method):
         dgnn = DGNNMethod(self.checkpoint, self.threads)
         model_rounds = dgnn.model_rounds()
         if model_rounds > rounds or inst.goals > inst.robots:
-            return self.auction.run(inst.costs, inst.adjacency, rounds)
+            return self.auction.run(inst.costs, inst.adjacency, rounds, holds=inst.holds)
         warm = dgnn.choose(inst, model_rounds, rng)
         out = self.auction.run(inst.costs, inst.adjacency, rounds - model_rounds, anchor=warm.assignment,
-                               offset=model_rounds)
+                               offset=model_rounds, holds=inst.holds)
         out.scores = warm.scores
         return out

@@ -54,7 +54,7 @@ from fleet.methods._common import (
     run_improvement,
     swap_costs,
 )
-from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, check_start
 
 # Bytes of the state message without its row (goal, row, cols, proposal); see `row_capacity`.
 _BASE = fields_bound({"row": 0, "cols": 0}, ("goal", "proposal"))
@@ -204,8 +204,7 @@ class DCAPTRobot(RobotMethod):
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
-        if ctx.start is None or ctx.graph is None:
-            raise ValueError("dcapt needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        check_start(ctx, "dcapt")
         self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
         self.goal = int(ctx.start[ctx.robot])
         self.proposal = -1

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
+from fleet.methods.per_robot import HOLD_COST, Field, Message, MessageError, RobotContext, RobotMethod
 from fleet.robot import RobotDGNN, RoundMessage, Weights
 
 
@@ -22,6 +22,13 @@ class DGNNRobot(RobotMethod):
         if weights.config.rounds != ctx.rounds:
             raise ValueError(f"the model is for L = {weights.config.rounds} rounds, the mission has {ctx.rounds}")
         self.model = RobotDGNN(weights, self.costs)
+
+    @classmethod
+    def early_message_ignores_holds(cls, costs: np.ndarray, weights: Weights | None = None, **options) -> bool:
+        # Exchange 0 reads only the costs of the K goals kept (the cheapest, ties to the lower index):
+        # no hold is among them when K goals cost at most HOLD_COST (a goal beats a hold it ties).
+        k = (weights or Weights.load()).config.edges_per_robot
+        return int((np.asarray(costs, dtype=np.float64) <= HOLD_COST).sum()) >= k
 
     def message(self) -> Message:
         out = self.model.message()

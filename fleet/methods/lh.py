@@ -52,7 +52,7 @@ from fleet.methods._common import (
     run_improvement,
 )
 from fleet.methods.dcapt import check_row, unpack_row
-from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, check_start
 
 NO_PRIORITY = np.iinfo(np.uint64).max
 
@@ -185,8 +185,7 @@ class LHRobot(RobotMethod):
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
-        if ctx.start is None or ctx.graph is None:
-            raise ValueError("lh needs the shared random start (ctx.start) and the topology (ctx.graph)")
+        check_start(ctx, "lh")
         self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
         self.goal = int(ctx.start[ctx.robot])
         self.plan: tuple[np.ndarray, np.ndarray] | None = None  # a leader's (members, new goals)

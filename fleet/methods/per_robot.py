@@ -18,6 +18,10 @@ change happened at exchange r - hops or later, so every later exchange repeats t
 adjacency: the reference the agents' runtime must equal, and what tests hold the batched
 `fleet.methods.Method` implementations equal to.
 
+Fewer goals than robots (M < N): each robot pads its cost row with N - M hold columns
+(`pad_holds`, the context from `padded_context`), so every method solves a square problem; a
+decision on a hold column means the robot holds (`unpad`: -1).
+
 Messages are dicts of numpy arrays and Python scalars. Each class lists its fields in `fields`, so
 the wire layer can validate any method's messages by the same code (`check_message`).
 """
@@ -43,6 +47,53 @@ class MessageError(ValueError):
         self.reason = reason
 
 
+# ---------------------------------------------------------------------------- fewer goals than robots
+
+# What holding (taking no goal) costs a robot, the same for every robot and every hold column. Any
+# constant gives the exact methods the right answer (`pad_holds`). To the greedy and learned ones
+# (CBAA, the resolution, DGNN-GA) a hold is a goal dearer than any real one, so they take real goals
+# while one is free: 2**20 is (1024 m)^2, above the squared distance to any goal of a fleet within a
+# kilometre. A power of two, exact in float32 (DHBA's costs4, the batched DGNN-GA's float32 costs),
+# so every robot and both forms read the same hold cost. Not larger: DGNN-GA keeps holds among its
+# goals when M < K, and 2**24 made it worse there (10 robots, 5 goals: E % 62 / 35 / 17 against
+# 44 / 23 / 14 at D = 20 / 50 / 90 %). The auction prices holds its own way (AUCTION_HOLD_COST).
+HOLD_COST = float(2**20)
+
+
+def padded_goals(goals: int, robots: int) -> int:
+    """The columns a method sees for M goals and N robots: M, or N when hold columns pad M < N."""
+    return max(int(goals), int(robots))
+
+
+def pad_holds(costs: np.ndarray, robots: int) -> np.ndarray:
+    """Costs [..., M] with hold columns appended up to `robots` columns, at HOLD_COST: [..., max(M, N)].
+
+    With M < N goals the N - M robots left over hold. Padding turns that into a square problem every
+    method already solves: any one-to-one assignment of the padded matrix uses all N - M hold
+    columns, so its total is the cost of the goals served plus (N - M) x HOLD_COST, and its optimum
+    is the rectangular one (which M robots serve, at least total cost) whatever the constant.
+
+    Contract (the agents' mission protocol relies on it): a robot pads its own row, costs [M], with
+    robots = N, the mission's participants; a batch pads [B, N, M] with robots = N. The goals keep
+    their indices 0 .. M-1, the holds follow, and a decision >= M is a hold (`unpad` makes it -1).
+    With M >= N the costs are returned as they are (float64). Deterministic: every robot and the
+    batched form get the same columns, bit for bit."""
+    costs = np.asarray(costs, dtype=np.float64)
+    m = costs.shape[-1]
+    if m >= robots:
+        return costs
+    return np.concatenate([costs, np.full(costs.shape[:-1] + (robots - m,), HOLD_COST)], axis=-1)
+
+
+def unpad(assignment, goals: int):
+    """Decisions on a padded matrix -> goal indices of the M `goals`: a hold column (>= M) is -1.
+    Takes an int (one robot's decision) or an int array [...]."""
+    if np.ndim(assignment) == 0:
+        return -1 if int(assignment) >= goals else int(assignment)
+    a = np.asarray(assignment)
+    return np.where(a >= goals, -1, a)
+
+
 @dataclasses.dataclass(frozen=True)
 class Field:
     """One message field. kind: "int" / "float" scalar, or a tensor dtype ("<f8", "<f4", "<i4").
@@ -59,7 +110,7 @@ class RobotContext:
 
     robot: int  # this robot's index among the participants (ids in fleet order); ties go to the lower
     robots: int  # N, participants
-    goals: int  # M
+    goals: int  # M, the columns of the robot's costs: with fewer goals than robots, holds included
     neighbours: tuple[int, ...]  # one-hop neighbours (indices, increasing), itself excluded
     hops: int  # diameter of the robot's part of the communication graph (from the joins)
     rounds: int  # L: the method's round budget (one round = `exchanges_per_round` exchanges)
@@ -68,6 +119,17 @@ class RobotContext:
     # The mission's communication graph [N, N] bool as the joins give it (topology, no costs): LH and
     # D-CAPT read their neighbours' neighbour lists from it (who leads a group, which pairs can swap).
     graph: np.ndarray | None = None
+    # Hold columns at the end of the costs (`pad_holds`): N - M when the M < N goals are padded, else
+    # 0. The goals proper are columns 0 .. goals - holds - 1.
+    holds: int = 0
+
+
+def padded_context(ctx: RobotContext) -> RobotContext:
+    """A context made with goals = M, the mission's goal count, as the methods take it: with M < N
+    the columns include the N - M holds (`pad_holds`), and `holds` says how many."""
+    if ctx.holds or ctx.goals >= ctx.robots:
+        return ctx
+    return dataclasses.replace(ctx, goals=ctx.robots, holds=ctx.robots - ctx.goals)
 
 
 def settled(exchange: int, hops: int, changed: int) -> bool:
@@ -95,8 +157,10 @@ class RobotMethod:
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, **options):
         costs = np.asarray(costs, dtype=np.float64)
+        if ctx.holds and costs.shape == (ctx.goals - ctx.holds,):
+            costs = pad_holds(costs, ctx.goals)  # the goals' costs: the holds are added here
         if costs.shape != (ctx.goals,) or not np.isfinite(costs).all() or (costs < 0).any():
-            raise ValueError(f"a robot's costs must be {ctx.goals} finite non-negative numbers")
+            raise ValueError(f"a robot's costs must be {ctx.goals - ctx.holds} finite non-negative numbers")
         self.ctx = ctx
         self.costs = costs
         self.exchange = 0  # exchanges completed
@@ -107,6 +171,14 @@ class RobotMethod:
     def budget(self) -> int:
         """Exchanges this method may use: its round budget times its exchanges per round."""
         return self.ctx.rounds * self.exchanges_per_round
+
+    @classmethod
+    def early_message_ignores_holds(cls, costs: np.ndarray, **options) -> bool:
+        """For an `early_message` method: is exchange 0's message, made from the goals' costs [M]
+        alone, the one the robot sends from its row padded with any number of holds? Only then may
+        it ride on the join when M < N is possible (N, hence the holds, is known after the
+        barrier); otherwise exchange 0 goes out after the barrier as the later ones do."""
+        return False
 
     # -- what subclasses fill in
 
@@ -218,12 +290,14 @@ def component_hops(adjacency: np.ndarray) -> np.ndarray:
 
 def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray | None = None,
              msg_bytes: int | None = None) -> list[RobotContext]:
-    """The RobotContext of every robot of one instance (adjacency [N, N] with its diagonal)."""
+    """The RobotContext of every robot of one instance (adjacency [N, N] with its diagonal) with M
+    = `goals` goals (M < N: padded with holds, `padded_context`)."""
     n = adjacency.shape[0]
     hops = component_hops(adjacency)
     graph = np.asarray(adjacency, dtype=bool)
-    return [RobotContext(i, n, goals, tuple(int(k) for k in np.flatnonzero(adjacency[i]) if k != i), int(hops[i]),
-                         rounds, None if start is None else np.asarray(start, dtype=np.int64), msg_bytes, graph)
+    start = None if start is None else np.asarray(start, dtype=np.int64)
+    return [padded_context(RobotContext(i, n, goals, tuple(int(k) for k in np.flatnonzero(adjacency[i]) if k != i),
+                                        int(hops[i]), rounds, start, msg_bytes, graph))
             for i in range(n)]
 
 
@@ -234,7 +308,20 @@ def shared_start(cls: type[RobotMethod], batch: int, robots: int, goals: int, se
         return None
     from fleet.methods._common import initial_assignment
 
-    return initial_assignment(batch, robots, goals, np.random.default_rng(seed))
+    # Over the padded columns (M < N: the holds too), as the batched method draws it.
+    return initial_assignment(batch, robots, padded_goals(goals, robots), np.random.default_rng(seed))
+
+
+def check_start(ctx: RobotContext, name: str) -> None:
+    """The shared start a method reads (`needs_start`) must be one column of this robot's costs per
+    robot, all distinct (drawn by `shared_start` over the padded columns); a clear ValueError if not."""
+    start = ctx.start
+    if start is None or ctx.graph is None:
+        raise ValueError(f"{name} needs the shared random start (ctx.start) and the topology (ctx.graph)")
+    if (start.shape != (ctx.robots,) or start.min() < 0 or start.max() >= ctx.goals
+            or np.unique(start).size != start.size):
+        raise ValueError(f"{name} needs a one-to-one start over its {ctx.goals} columns (shared_start), "
+                         f"got {start.tolist()[:8]}")
 
 
 def options_for(cls: type[RobotMethod], options: Mapping) -> dict:
@@ -331,7 +418,9 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
     """Every robot of every instance run apart, one RobotMethod each, synchronously on the adjacency.
 
     costs [B, N, M], adjacency [B, N, N]; start [B, N] is the shared random start (LH, D-CAPT).
-    `drop(phase, exchange, sender, receiver)` loses messages ("round": the method, "resolve")."""
+    `drop(phase, exchange, sender, receiver)` loses messages ("round": the method, "resolve").
+    With M < N each robot pads its row with holds (`pad_holds`) as the agents do; a robot that
+    decides a hold column gets -1."""
     b, n, m = costs.shape
     rounds = effective_rounds(cls, rounds, exchanges_max)
     assignment = np.full((b, n), -1, dtype=np.int64)
@@ -348,7 +437,7 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
         if hasattr(robots[0], "scores"):
             if scores is None:
                 scores = np.zeros((b, n, m))
-            scores[bi] = [r.scores() for r in robots]
+            scores[bi] = [r.scores()[:m] for r in robots]
         if not resolve:
             assignment[bi] = choice[bi]
             continue
@@ -360,4 +449,4 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
         run_exchanges(res, drop=None if drop is None else lambda e, k, i: drop("resolve", e, k, i))
         assignment[bi] = [r.decision() for r in res]
         res_rounds[bi] = max(r.exchanges_used() for r in res)
-    return RobotsResult(assignment, choice, method_ex, res_rounds, scores)
+    return RobotsResult(unpad(assignment, m), unpad(choice, m), method_ex, res_rounds, scores)
