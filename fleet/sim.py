@@ -14,6 +14,9 @@ costs a robot sees are squared distances from where it is now:
 
 What is scored is what the robots do: for each robot, (path driven + distance left to its goal at
 T)^2, summed, against the Hungarian optimum of the initial squared distances (E % of eq. 16).
+With fewer goals than robots the N - M left over hold where they are: they claim hold columns
+(fleet.methods.per_robot.pad_holds) in every resolution round, as the methods do, and the optimum
+is the rectangular one.
 Conflicts still unmet at T are settled as if the robots met (the same greedy rule, everyone in
 range), so a goal is never counted twice.
 
@@ -43,6 +46,7 @@ import scipy.sparse.csgraph
 from fleet.errors import FleetError
 from fleet.instances import Instances, disk_graph, generate, hungarian
 from fleet.methods._common import DEFAULT_MSG_BYTES
+from fleet.methods.per_robot import pad_holds, padded_goals, unpad
 from fleet.metrics import complete_on_the_way
 from fleet.resolve import count_conflicts, resolve_step
 
@@ -105,7 +109,7 @@ class Outcome:
 
     cost: np.ndarray  # float [B]: sum over robots of (driven + left)^2
     optimal: np.ndarray  # float [B]: Hungarian optimum of the initial squared distances
-    goal: np.ndarray  # int [B, N]: each robot's goal at the end (one-to-one)
+    goal: np.ndarray  # int [B, N]: each robot's goal at the end (one-to-one; -1: it holds, M < N)
     driven: np.ndarray  # float [B, N]: path length driven in T
     left: np.ndarray  # float [B, N]: distance left to the final goal at T
     arrival: np.ndarray  # float [B, N]: time the robot reached its final goal (nan: not within T)
@@ -128,6 +132,22 @@ class Outcome:
 def squared_distances(pos: np.ndarray, goal_pos: np.ndarray) -> np.ndarray:
     """c_ij = d_ij^2 from the robots' current positions, [B, N, M]."""
     return ((pos[:, :, None, :] - goal_pos[:, None, :, :]) ** 2).sum(-1)
+
+
+def _costs(pos: np.ndarray, goal_pos: np.ndarray, holds: int) -> np.ndarray:
+    """What the robots price now: squared distances [B, N, M] and `holds` hold columns after them."""
+    return pad_holds(squared_distances(pos, goal_pos), goal_pos.shape[1] + holds)
+
+
+def _onto_holds(choice: np.ndarray, goals: int, holds: int) -> np.ndarray:
+    """Robots that hold (-1) on hold columns of their own, in robot order, while there are free
+    ones (a robot left over keeps looking for a goal, as any robot without one)."""
+    out = choice.copy()
+    for b in np.flatnonzero((choice < 0).any(axis=1)):
+        free = [h for h in range(goals, goals + holds) if h not in set(choice[b].tolist())]
+        idle = np.flatnonzero(choice[b] < 0)[:len(free)]
+        out[b, idle] = free[:idle.size]
+    return out
 
 
 def shared_goal_pairs(choice: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -168,14 +188,15 @@ def _met_conflicts(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray) 
 
 
 def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray, goal_pos: np.ndarray,
-                    lost: np.ndarray, involved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    lost: np.ndarray, involved: np.ndarray, holds: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """resolve_step on the robots that can change (`involved`: in a met conflict or without a goal)
     and their neighbours only, one connected group of them at a time; everyone else would keep
     their goal anyway, and robots in different groups do not hear each other. Same result as
     resolve_step on the whole team, at a cost that grows with the conflicts rather than with N^3.
 
-    pos [R, N, d], choice [R, N], comm_range [R], goal_pos [R, M, d], lost [R, N, M] (updated in
-    place). Returns the new choices and a bool [R, N] of robots that moved.
+    pos [R, N, d], choice [R, N], comm_range [R], goal_pos [R, M, d], lost [R, N, M + holds] (updated
+    in place), holds: hold columns after the goals. Returns the new choices and a bool [R, N] of
+    robots that moved.
     """
     r, n = choice.shape
     ri, ci = np.nonzero(involved)
@@ -219,7 +240,7 @@ def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray,
         g_adj[:, np.arange(robot.shape[1]), np.arange(robot.shape[1])] = True
         g_choice = np.where(present, choice[run[:, None], robot], 0)
         g_lost = lost[run[:, None], robot]
-        new, moved = resolve_step(g_choice, squared_distances(g_pos, goal_pos[run]), g_adj, g_lost)
+        new, moved = resolve_step(g_choice, _costs(g_pos, goal_pos[run], holds), g_adj, g_lost)
         at = (run[g_row], robot[g_row, g_slot])
         out[at] = new[g_row, g_slot]
         lost[at] = g_lost[g_row, g_slot]
@@ -230,7 +251,8 @@ def _resolve_around(pos: np.ndarray, choice: np.ndarray, comm_range: np.ndarray,
 def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray, assignment: np.ndarray,
              motion: Motion = Motion(), improve: ImproveRound | None = None, record: bool = False,
              reference: bool = False) -> Outcome:
-    """Drive B runs for T seconds from `assignment` (int [B, N], -1 = none).
+    """Drive B runs for T seconds from `assignment` (int [B, N], -1 = none; with M < N goals -1, or a
+    hold column M .. N-1, is a robot that holds).
 
     improve: one communication round of an assignment-improving method (LH, D-CAPT), called every
     step as improve(assignment, costs, adjacency, step). record: keep positions, goals and link
@@ -243,15 +265,20 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
     comm_range = np.broadcast_to(np.asarray(comm_range, dtype=np.float64), robot_pos.shape[:1]).copy()
     b, n, _ = robot_pos.shape
     m = goal_pos.shape[1]
+    holds = padded_goals(m, n) - m
     choice = np.asarray(assignment, dtype=np.int64).copy()
-    if choice.shape != (b, n) or (choice >= m).any() or (choice < -1).any():
-        raise FleetError(f"assignment must be [B, N] = {(b, n)} of goal indices in [-1, {m - 1}], "
-                         f"got shape {choice.shape}")
+    if choice.shape != (b, n) or (choice >= m + holds).any() or (choice < -1).any():
+        raise FleetError(f"assignment must be [B, N] = {(b, n)} of goal indices in [-1, {m - 1}]"
+                         + (f" or hold columns {m} .. {m + holds - 1}" if holds else "")
+                         + f", got shape {choice.shape}")
+    if holds:
+        choice = _onto_holds(choice, m, holds)
     start_costs = squared_distances(robot_pos, goal_pos)
-    optimal = start_costs[np.arange(b)[:, None], np.arange(n), hungarian(start_costs)].sum(axis=1)
+    best = hungarian(start_costs)  # rectangular when M < N: -1 for the robots that hold
+    optimal = np.where(best >= 0, start_costs[np.arange(b)[:, None], np.arange(n), np.maximum(best, 0)], 0.0).sum(1)
 
     pos = robot_pos.copy()
-    lost = np.zeros((b, n, m), dtype=bool)
+    lost = np.zeros((b, n, m + holds), dtype=bool)
     driven = np.zeros((b, n))
     arrival = np.full((b, n), np.nan)
     met_switches = np.zeros(b, dtype=np.int64)
@@ -260,7 +287,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
     step_length = motion.speed * motion.dt
     active = np.ones(b, dtype=bool)  # runs in which something can still change
     steps_active = np.zeros(b, dtype=np.int64)
-    trace = {"pos": [pos.copy()], "goal": [choice.copy()], "links": []} if record else None
+    trace = {"pos": [pos.copy()], "goal": [unpad(choice, m)], "links": []} if record else None
     every_run = reference or record
 
     loop_start, steps_run = time.perf_counter(), 0
@@ -273,12 +300,12 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         adjacency = costs = None
         if improve is not None or every_run:
             adjacency = disk_graph(p, ranges)
-            costs = squared_distances(p, goal_pos[rows])
+            costs = _costs(p, goal_pos[rows], holds)
             if record:
                 trace["links"].append((adjacency.sum(axis=(1, 2)) - n) // 2)
         if improve is not None:
             new = np.asarray(improve(c.copy(), costs, adjacency, step), dtype=np.int64)
-            if new.shape != c.shape or (new >= m).any() or (new < -1).any():
+            if new.shape != c.shape or (new >= m + holds).any() or (new < -1).any():
                 raise FleetError(f"improve_round returned an invalid assignment of shape {new.shape}")
             improve_switches[rows] += (new != c).sum(axis=1)
             c = new
@@ -299,7 +326,7 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
                 sub = rows[need]
                 sub_lost = lost[sub]
                 resolved, moved = _resolve_around(p[need], c[need], ranges[need], goal_pos[sub], sub_lost,
-                                                  involved[need])
+                                                  involved[need], holds)
                 lost[sub] = sub_lost
                 c[need] = resolved
                 met_switches[sub] += moved.sum(axis=1)
@@ -308,9 +335,10 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         arrival_rows = arrival[rows]
         arrival_rows[changed] = np.nan
 
-        # Straight towards the current goal at full speed; a robot within one step lands on it.
-        has_goal = c >= 0
-        target = np.where(has_goal[..., None], goal_pos[rows[:, None], np.maximum(c, 0)], p)
+        # Straight towards the current goal at full speed; a robot within one step lands on it. One
+        # that holds (a hold column, or no goal) stays where it is.
+        has_goal = (c >= 0) & (c < m)
+        target = np.where(has_goal[..., None], goal_pos[rows[:, None], np.clip(c, 0, m - 1)], p)
         delta = target - p
         dist = np.linalg.norm(delta, axis=-1)
         lands = dist <= step_length * (1 + 1e-9)
@@ -323,24 +351,26 @@ def simulate(robot_pos: np.ndarray, goal_pos: np.ndarray, comm_range: np.ndarray
         arrival[rows] = arrival_rows
         if record:
             trace["pos"].append(pos.copy())
-            trace["goal"].append(choice.copy())
-        # A run is settled when every robot sits on its own goal: a robot on its goal costs 0 so
-        # it never loses it, and no per-step round can lower a total that is already 0.
+            trace["goal"].append(unpad(choice, m))
+        # A run is settled when every robot sits on its own goal (or holds on a hold column of its
+        # own): a robot on its goal costs 0 so it never loses it, and no per-step round can lower a
+        # total that is already 0.
         at_goal = has_goal & lands
-        settled = at_goal.all(axis=1) & ~_has_shared_goal(c)
+        settled = (at_goal | (c >= m)).all(axis=1) & ~_has_shared_goal(c)
         active[rows] = ~settled
         steps_run += 1
     step_seconds = (time.perf_counter() - loop_start) / max(steps_run, 1)
 
     # Conflicts never met within T: settle them as the robots would when they meet (everyone in
     # range, the same greedy rule on the distances left), so that no goal is counted twice.
-    final_costs = squared_distances(pos, goal_pos)
+    final_costs = _costs(pos, goal_pos, holds)
     unmet = count_conflicts(choice) + (choice < 0).sum(axis=1)
     goal = complete_on_the_way(choice, final_costs) if unmet.any() else choice
     if (goal < 0).any() or (count_conflicts(goal) > 0).any():
         raise FleetError("internal error: the final assignment is not one-to-one")
     arrival[goal != choice] = np.nan
-    left = np.sqrt(final_costs[np.arange(b)[:, None], np.arange(n), goal])
+    goal = unpad(goal, m)  # a robot that holds has nothing left to fly
+    left = np.where(goal >= 0, np.sqrt(final_costs[np.arange(b)[:, None], np.arange(n), np.maximum(goal, 0)]), 0.0)
     cost = ((driven + left) ** 2).sum(axis=1)
     if record:
         trace = {"times": np.arange(len(trace["pos"])) * motion.dt, "pos": np.stack(trace["pos"], 1),
@@ -445,8 +475,8 @@ def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int
     b, n, m = inst.costs.shape
     rng = np.random.default_rng(seed)
     if method in MOVING_METHODS:
-        improve = moving_round(method, m, msg_bytes)
-        initial = importlib.import_module(INITIAL_ASSIGNMENT).initial_assignment(b, n, m, rng)
+        improve = moving_round(method, padded_goals(m, n), msg_bytes)
+        initial = importlib.import_module(INITIAL_ASSIGNMENT).initial_assignment(b, n, padded_goals(m, n), rng)
         outcome = simulate(inst.robot_pos, inst.goal_pos, comm_range, initial, motion, improve=improve,
                            **sim_options)
         from fleet.methods import get_method

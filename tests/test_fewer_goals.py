@@ -262,3 +262,40 @@ def test_fleet_generate_and_assign_take_fewer_goals_than_robots(tmp_path):
             assert summary["gap_percent_mean"] == 0.0
     bad = runner.invoke(app, ["generate", "--out", str(tmp_path / "none.npz"), "--robots", "4", "--goals", "0"])
     assert bad.exit_code != 0 and "at least 1 goal" in str(bad.exception)
+
+
+# ---------------------------------------------------------------------------- the motion simulation
+
+
+@pytest.mark.parametrize(("robots", "goals", "density"), [(8, 3, 0.3), (12, 7, 0.6)])
+def test_sim_fast_path_equals_the_plain_loop_with_robots_that_hold(robots, goals, density):
+    from fleet import sim
+
+    inst, comm_range = generate(10, robots, goals=goals, density=density, seed=robots)
+    rng = np.random.default_rng(robots)
+    assignment = rng.integers(-1, robots, size=(10, robots))  # goals, holds and -1, many conflicts
+    fast = sim.simulate(inst.robot_pos, inst.goal_pos, comm_range, assignment)
+    plain = sim.simulate(inst.robot_pos, inst.goal_pos, comm_range, assignment, reference=True)
+    assert fast.met_switches.sum() > 0
+    for field in ("cost", "goal", "driven", "left", "met_switches", "unmet_at_end"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(plain, field), err_msg=field)
+    assert ((fast.goal >= 0).sum(axis=1) == goals).all() and (fast.gap >= 0).all()
+    for method in sorted(sim.MOVING_METHODS):
+        a, _ = sim.run_method(inst, comm_range, method, None, seed=1)
+        b, _ = sim.run_method(inst, comm_range, method, None, seed=1, reference=True)
+        np.testing.assert_array_equal(a.cost, b.cost)
+        np.testing.assert_array_equal(a.goal, b.goal)
+
+
+@pytest.mark.parametrize("method", ["hungarian", "dhba", "cbaa", "lh", "dcapt", "random", "dgnn"])
+def test_sim_every_method_serves_every_goal_and_the_others_hold_still(method):
+    from fleet import sim
+
+    inst, comm_range = generate(6, 7, goals=3, density=0.4, seed=3)
+    out, _ = sim.run_method(inst, comm_range, method, 5, seed=2)
+    assert ((out.goal >= 0).sum(axis=1) == 3).all() and (out.gap >= 0).all()
+    taken = [g[g >= 0] for g in out.goal]
+    assert all(np.unique(t).size == t.size for t in taken)
+    assert (out.left[out.goal < 0] == 0).all()
+    if method == "hungarian":  # nobody meets a conflict: the robots that hold never move
+        assert (out.gap == 0).all() and (out.driven[out.goal < 0] == 0).all()
