@@ -398,6 +398,8 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
            "method": methods.pop() if len(methods) == 1 else sorted(methods) or None,
            "exchanges": max((d.exchanges for d in decided.values()), default=None),
            "assignment": rows, "conflicts": conflicts, "missing": missing, "total_cost": round(total, 4),
+           # Robots that decided no goal and hold where they are (fewer goals than robots: those left over).
+           "holding": [r["robot"] for r in rows if r.get("goal_index") is not None and r["goal_index"] < 0],
            "optimal_cost": None, "decision_gap_percent": None, "gap_percent": None}
     # The optimum over the robots that decided, from the positions they reported.
     if decided:
@@ -406,7 +408,7 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
         ids = list(decided)
         costs, optimal = _costs_and_optimum(np.array([decided[r].position for r in ids]), goals.positions)
         got = np.array([[decided[r].goal for r in ids]])
-        out["optimal_cost"] = round(float(costs[np.arange(len(ids)), optimal].sum()), 4)
+        out["optimal_cost"] = round(float(_served_cost(costs, optimal)), 4)
         out["decision_gap_percent"] = round(float(gap_percent(costs[None], got, optimal[None])[0]), 3)
         arrived = [d.timings.get("arrived") for d in decided.values() if d.timings.get("arrived")]
         dec = [d.timings.get("decided") for d in decided.values() if d.timings.get("decided")]
@@ -418,7 +420,8 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
 
 
 def _costs_and_optimum(positions: np.ndarray, goal_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What the agents priced (fleet.mission.sq_distances) and the Hungarian optimum, goal per robot."""
+    """What the agents priced (fleet.mission.sq_distances) and the Hungarian optimum, goal per robot
+    (-1 for the robots it leaves holding when they outnumber the goals)."""
     from scipy.optimize import linear_sum_assignment
 
     costs = np.stack([sq_distances(p, goal_pos) for p in positions])
@@ -428,15 +431,22 @@ def _costs_and_optimum(positions: np.ndarray, goal_pos: np.ndarray) -> tuple[np.
     return costs, optimal
 
 
+def _served_cost(costs: np.ndarray, goals) -> float:
+    """The cost of the goals served (one per robot, -1: it holds and costs nothing)."""
+    goals = np.asarray(goals, dtype=np.int64)
+    return float(np.where(goals >= 0, costs[np.arange(len(goals)), np.maximum(goals, 0)], 0.0).sum())
+
+
 def flown_gap(costs: np.ndarray, flown, optimal) -> float | None:
-    """E % of the goals flown (one per robot, -1 none) against the optimum; None unless every robot
-    flies to a goal of its own (a shared goal is a sum that counts one goal twice)."""
+    """E % of the goals flown (one per robot, -1 none) against the optimum; None unless every goal
+    is flown by one robot of its own, or, with fewer goals than robots, every goal is and the others
+    hold (a shared goal counts one goal twice, a goal left out while a robot holds looks cheap)."""
     flown = [int(g) for g in flown]
-    if any(g < 0 for g in flown) or len(set(flown)) != len(flown):
+    served = [g for g in flown if g >= 0]
+    if len(set(served)) != len(served) or len(served) < min(len(flown), costs.shape[1]):
         return None
-    rows = np.arange(len(flown))
-    best = float(costs[rows, np.asarray(optimal)].sum())
-    return 100.0 * (float(costs[rows, flown].sum()) - best) / max(best, 1e-12)
+    best = _served_cost(costs, optimal)
+    return 100.0 * (_served_cost(costs, flown) - best) / max(best, 1e-12)
 
 
 def _flown_gap(result: dict, goals: wire.GoalSet) -> None:
@@ -455,12 +465,13 @@ def _flown_gap(result: dict, goals: wire.GoalSet) -> None:
     gap = None if refused else flown_gap(costs, flown, optimal)
     if gap is not None:
         result["gap_percent"] = round(gap, 3)
-        result["flown_cost"] = round(float(costs[np.arange(len(rows)), flown].sum()), 4)
+        result["flown_cost"] = round(_served_cost(costs, flown), 4)
         result.pop("gap_note", None)
     elif refused:
         result["gap_note"] = f"not flown: {', '.join(refused)} refused its goal"
-    elif any(g < 0 for g in flown):
-        result["gap_note"] = "a robot has no goal"
+    elif len({g for g in flown if g >= 0}) == len([g for g in flown if g >= 0]):  # no goal shared: one left out
+        result["gap_note"] = ("a robot has no goal" if len(flown) <= len(goals.ids)
+                              else "a goal is left unserved while robots hold")
     else:
         result["gap_note"] = "goals still shared (they are settled in flight when the robots meet; --follow S)"
 
@@ -489,9 +500,9 @@ def _any_port(endpoint: str) -> str:
 
 
 def check_enough_goals(goal_count: int, robot_count: int) -> None:
-    if goal_count < robot_count:
-        raise FleetError(f"fewer goals ({goal_count}) than robots ({robot_count}): not supported "
-                         "(every robot needs a goal of its own)")
+    """A goal set needs a goal; with fewer goals than robots the robots left over hold."""
+    if goal_count < 1:
+        raise FleetError(f"no goals for the {robot_count} robots")
 
 
 def check_geofence(cfg: FleetConfig, ids, positions: np.ndarray) -> None:

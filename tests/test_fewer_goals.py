@@ -264,6 +264,49 @@ def test_fleet_generate_and_assign_take_fewer_goals_than_robots(tmp_path):
     assert bad.exit_code != 0 and "at least 1 goal" in str(bad.exception)
 
 
+# ---------------------------------------------------------------------------- the ground station
+
+
+def test_ground_station_takes_fewer_goals_and_reports_who_holds(tmp_path):
+    import subprocess
+    import sys
+
+    from agent.config import load as load_config
+    from fleet import wire
+    from groundstation.station import check_enough_goals, flown_gap, report
+
+    check_enough_goals(2, 5)  # no longer refused
+    with pytest.raises(Exception, match="no goals"):
+        check_enough_goals(0, 5)
+    few = tmp_path / "few.csv"
+    few.write_text("id,x,y\na,1,2\nb,5,5\n")
+    out = subprocess.run([sys.executable, "-m", "fleet.cli", "goals", "send", str(few), "--config",
+                          str(CONFIGS / "fleet.yaml"), "--dry-run"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "2 valid goals" in out.stdout, out.stderr
+
+    cfg = load_config(CONFIGS / "fleet.yaml")
+    robots = cfg.robot_ids[:4]
+    goals = wire.GoalSet(cfg.fleet, "m1", 0.0, ("a", "b"), np.array([[0.0, 0, 5], [10, 0, 5]]))
+    where = {robots[0]: (0.0, 1.0, 0.0), robots[1]: (9.0, 0.0, 0.0), robots[2]: (30.0, 30.0, 0.0),
+             robots[3]: (-20.0, 5.0, 0.0)}
+    decided = {robots[0]: 0, robots[1]: 1, robots[2]: -1, robots[3]: -1}
+
+    def done(r, g):
+        cost = float("inf") if g < 0 else float(sum((goals.positions[g, :2] - np.array(where[r][:2])) ** 2))
+        return wire.Done(cfg.fleet, "m1", r, g, None if g < 0 else goals.ids[g], cost, g, where[r],
+                         np.zeros(0, dtype=np.float32), tuple(robots), {}, "dhba", 3)
+
+    result = report(cfg, goals, set(robots), {r: done(r, g) for r, g in decided.items()}, {}, set(robots), 0.0)
+    assert result["holding"] == [robots[2], robots[3]]
+    assert result["optimal_cost"] == pytest.approx(1.0 + 1.0) and result["decision_gap_percent"] == 0.0
+    assert result["gap_percent"] == 0.0 and not result["conflicts"]
+    costs = np.array([[1.0, 9.0], [2.0, 1.0], [5.0, 5.0]])
+    assert flown_gap(costs, [0, 1, -1], [0, 1, -1]) == 0.0
+    assert flown_gap(costs, [-1, 1, 0], [0, 1, -1]) == pytest.approx(200.0)
+    assert flown_gap(costs, [-1, 1, -1], [0, 1, -1]) is None  # goal 0 left out while robots hold
+    assert flown_gap(costs, [1, 1, -1], [0, 1, -1]) is None  # goal 1 counted twice
+
+
 # ---------------------------------------------------------------------------- the motion simulation
 
 
