@@ -256,39 +256,102 @@ def _print_result(result: dict) -> None:
 
 
 def _status_rows(cfg, gs) -> list[dict]:
+    now = time.time()
+    return [status_row(rid, gs.states.get(rid), rid in gs.ready, gs.state_seen.get(rid, now), now)
+            for rid in cfg.robot_ids]
+
+
+# What the vehicle's own state (the agent's autopilot.status()) says, worth a line of its own in the table:
+# anything but the ordinary way to and at a goal. Red: it cannot serve its goal as things stand.
+VEHICLE_NOTEWORTHY = {"link_lost", "failsafe", "landed", "disarmed", "overridden", "error", "holding", "landing",
+                      "returning", "closed", "connecting"}
+VEHICLE_BAD = {"link_lost", "failsafe", "disarmed", "overridden", "error", "closed"}
+
+
+def status_row(rid: str, st, alive: bool, seen: float, now: float) -> dict:
+    """One robot's row of `fleet status` from its last state message (None: none heard yet). The vehicle's
+    part comes from the agent's ``info["autopilot"]`` (its autopilot's status(): state, reason, arrived,
+    health, failsafe, error), the agent's own error from ``info["error"]``; `--json` prints these rows."""
     from groundstation.station import REFUSED, refusal_reason
 
-    now = time.time()
-    rows = []
-    for rid in cfg.robot_ids:
-        st = gs.states.get(rid)
-        row = {"robot": rid, "alive": rid in gs.ready}
-        if st is not None:
-            t = st.info.get("timings", {}) if isinstance(st.info, dict) else {}
-            counters = st.info.get("counters", {}) if isinstance(st.info, dict) else {}
-            row.update({"status": st.status, "position": st.position, "mission": st.mission, "goal": st.goal_id,
-                        "age_s": round(now - gs.state_seen.get(rid, now), 2),
-                        "last_assignment_ms": t.get("total_ms"), "rounds_ms": t.get("rounds_ms"),
-                        "invalid": counters.get("invalid"), "timeouts": counters.get("timeouts"),
-                        "error": refusal_reason(st) if st.status in REFUSED else (
-                            st.info.get("error") if isinstance(st.info, dict) else None)})
-        rows.append(row)
-    return rows
+    row = {"robot": rid, "alive": alive}
+    if st is None:
+        return row
+    info = st.info if isinstance(st.info, dict) else {}
+    t = info.get("timings") if isinstance(info.get("timings"), dict) else {}
+    counters = info.get("counters") if isinstance(info.get("counters"), dict) else {}
+    ap = info.get("autopilot") if isinstance(info.get("autopilot"), dict) else {}
+    row.update({"status": st.status, "position": st.position, "mission": st.mission, "goal": st.goal_id,
+                "age_s": round(now - seen, 2),
+                "last_assignment_ms": t.get("total_ms"), "rounds_ms": t.get("rounds_ms"),
+                "invalid": counters.get("invalid"), "timeouts": counters.get("timeouts"),
+                "error": refusal_reason(st) if st.status in REFUSED else info.get("error")})
+    failsafe = None
+    if ap.get("failsafe_reason"):
+        failsafe = {"reason": ap.get("failsafe_reason"), "action": ap.get("failsafe_action"),
+                    "at": ap.get("failsafe_at"), "sent": ap.get("failsafe_sent")}
+    row.update({"vehicle": ap.get("state"), "vehicle_reason": ap.get("reason"), "arrived": ap.get("arrived"),
+                "health": ap.get("health"), "health_reason": ap.get("health_reason"),
+                "vehicle_error": ap.get("error"), "failsafe": failsafe, "battery_percent": ap.get("battery_percent"),
+                "connected": ap.get("connected"), "mode": ap.get("mode"), "armed": ap.get("armed")})
+    return row
+
+
+def _vehicle_cell(r: dict) -> str:
+    state = r.get("vehicle")
+    if state is None:
+        return "-"
+    text = state
+    if state == "failsafe" and r.get("failsafe"):
+        text = f"failsafe {r['failsafe'].get('action') or ''}".strip()
+    if r.get("arrived") and state != "at_goal":
+        text += " (arrived)"  # it reached its goal before this
+    if state in VEHICLE_BAD:
+        return f"[red]{text}[/red]"
+    return f"[green]{text}[/green]" if state == "at_goal" else text
+
+
+def _health_cell(r: dict) -> str:
+    health = r.get("health")
+    if health is None:
+        return "-"
+    return {"ok": "ok", "degraded": "[yellow]degraded[/yellow]", "lost": "[red]lost[/red]"}.get(health, str(health))
+
+
+def _status_notes(r: dict) -> list[str]:
+    """The lines under the table for one robot: each thing worth saying about it, with its reason."""
+    notes = []
+    state = r.get("vehicle")
+    if state in VEHICLE_NOTEWORTHY or state == "at_goal":
+        notes.append(f"vehicle {state}: {r.get('vehicle_reason') or 'no reason given'}")
+    if r.get("health") in ("degraded", "lost") and r.get("health_reason") and \
+            r.get("health_reason") != r.get("vehicle_reason"):
+        notes.append(f"health {r['health']}: {r.get('health_reason')}")
+    fs = r.get("failsafe")
+    if fs and fs.get("reason") not in (r.get("vehicle_reason") or ""):
+        notes.append(f"failsafe taken ({fs.get('action')}): {fs.get('reason')}")
+    vehicle_error = r.get("vehicle_error")
+    if vehicle_error and vehicle_error not in (r.get("vehicle_reason"), r.get("error")):
+        notes.append(f"autopilot error: {vehicle_error}")
+    if r.get("error"):
+        notes.append(str(r["error"]))
+    return notes
 
 
 def _status_table(rows: list[dict]):
     from rich.table import Table
 
-    table = Table(title="fleet status", caption="\n".join(f"{r['robot']}: {r['error']}" for r in rows
-                                                         if r.get("error")) or None)
-    for col in ("robot", "alive", "status", "position", "goal", "mission", "last ms", "round ms (max)", "invalid"):
+    caption = "\n".join(f"{r['robot']}: {note}" for r in rows for note in _status_notes(r))
+    table = Table(title="fleet status", caption=caption or None, caption_justify="left")
+    for col in ("robot", "alive", "status", "vehicle", "health", "position", "goal", "mission", "last ms",
+                "round ms (max)", "invalid"):
         table.add_column(col)
     for r in rows:
         pos = r.get("position")
         rounds = r.get("rounds_ms") or []
         st = r.get("status", "-")
         st = f"[red]{st}[/red]" if r.get("error") else st
-        table.add_row(r["robot"], "yes" if r["alive"] else "[red]no[/red]", st,
+        table.add_row(r["robot"], "yes" if r["alive"] else "[red]no[/red]", st, _vehicle_cell(r), _health_cell(r),
                       "-" if pos is None else ", ".join(f"{v:.1f}" for v in pos), str(r.get("goal") or "-"),
                       str(r.get("mission") or "-"),
                       "-" if r.get("last_assignment_ms") is None else f"{r['last_assignment_ms']:.1f}",
@@ -303,7 +366,9 @@ def status(
     as_json: bool = typer.Option(False, "--json", help="print the states as JSON"),
 ) -> None:
     """A table of the fleet's agents: alive, position, state, goal, last round timings, and why a
-    robot refused its goal. One snapshot after --for s; --watch keeps it live until Ctrl-C."""
+    robot refused its goal; and each vehicle's own state (at the goal, link lost, failsafe taken,
+    landed, disarmed, overridden, ...) and health (ok, degraded, lost), each with its reason under the
+    table. One snapshot after --for s; --watch keeps it live until Ctrl-C. --json prints the same rows."""
     from groundstation.station import GroundStation
 
     cfg = _load(config)

@@ -153,3 +153,131 @@ def test_fleet_config_takes_one_autopilot_per_robot(tmp_path):
         {"kind": "kinematic", "speed_max": 3.0, "start_position": [9.0, 1.0, 0.0]}]
     with pytest.raises(FleetError, match="one entry per robot"):
         write_fleet_config(tmp_path, [[0, 0, 0]], autopilot=["static", "static"])
+
+
+# ---------------------------------------------------------------------------- fleet status: the vehicles
+
+
+def _state(status: str, autopilot: dict, error: str | None = None):
+    from fleet import wire
+
+    info = {"autopilot": autopilot, "counters": {}, "timings": {}}
+    if error is not None:
+        info["error"] = error
+    return wire.State("test", "r", 0.0, (1.0, 2.0, 3.0), status, "m1", 0, "g0", info)
+
+
+def test_status_rows_show_each_vehicle_state_with_its_reason():
+    """`fleet status` from the autopilot status the agents publish (info["autopilot"]) and their own
+    error (info["error"]): at goal, link lost, failsafe taken, landed, disarmed, overridden, each with
+    its reason, in the table and the same in --json."""
+    from rich.console import Console
+
+    from groundstation.commands import _status_table, status_row
+
+    cases = {
+        "r0": _state("flying", {"state": "at_goal", "reason": "arrived: within 0.5 m of the goal", "arrived": True,
+                                "health": "ok", "health_reason": None}),
+        "r1": _state("flying", {"state": "link_lost", "arrived": True, "health": "degraded",
+                                "reason": "autopilot link lost: no message from system 2 for 3.1 s; failsafe "
+                                          "action hold",
+                                "health_reason": "autopilot link lost: nothing from system 2 for 3.1 s (lost after "
+                                                 "link_lost_grace_s 5 s more)",
+                                "failsafe_reason": "autopilot link lost", "failsafe_action": "hold",
+                                "failsafe_at": 1.0, "failsafe_sent": True}),
+        "r2": _state("flying", {"state": "failsafe", "reason": "failsafe land after: ArduPilot (system 3) did not "
+                                "reach the takeoff altitude 5 m within 60 s (at 0.4 m)", "health": "lost",
+                                "health_reason": "ArduPilot (system 3) did not reach the takeoff altitude 5 m within "
+                                                 "60 s (at 0.4 m); made safe: land",
+                                "failsafe_reason": "ArduPilot (system 3) did not reach the takeoff altitude 5 m "
+                                                   "within 60 s (at 0.4 m)", "failsafe_action": "land"}),
+        "r3": _state("flying", {"state": "landed", "reason": "landed and disarmed after landing (LAND)",
+                                "health": "ok"}),
+        "r4": _state("flying", {"state": "disarmed", "reason": "PX4 (system 5) disarmed during at_goal (it says: "
+                                "'Disarmed: kill switch')", "health": "lost", "arrived": True}),
+        "r5": _state("flying", {"state": "overridden", "reason": "the vehicle left GUIDED for ALT_HOLD, not at the "
+                                "agent's request", "health": "lost"}),
+        "r6": _state("autopilot_error", {"state": "error", "error": "no heartbeat from an autopilot with system id 7",
+                                         "reason": "no heartbeat from an autopilot with system id 7"},
+                     error="the autopilot link did not start: no heartbeat from an autopilot with system id 7"),
+        "r7": _state("flying", {"link": "static", "mode": "go_to", "health": "ok"}),  # no vehicle state at all
+    }
+    rows = [status_row(rid, st, True, 0.0, 0.5) for rid, st in cases.items()] + [status_row("r8", None, False, 0, 0)]
+    by = {r["robot"]: r for r in rows}
+    assert by["r0"]["vehicle"] == "at_goal" and by["r0"]["arrived"] is True and by["r0"]["health"] == "ok"
+    assert by["r1"]["vehicle"] == "link_lost" and by["r1"]["failsafe"]["action"] == "hold"
+    assert by["r1"]["health"] == "degraded" and "link_lost_grace_s" in by["r1"]["health_reason"]
+    assert by["r2"]["failsafe"]["reason"].startswith("ArduPilot (system 3) did not reach")
+    assert by["r6"]["error"].startswith("the autopilot link did not start") and by["r6"]["vehicle"] == "error"
+    assert by["r7"]["vehicle"] is None and by["r8"] == {"robot": "r8", "alive": False}
+    printed = {r["robot"]: r for r in json.loads(json.dumps(rows))}  # --json prints these rows
+    assert printed["r1"]["failsafe"] == by["r1"]["failsafe"] and printed["r4"]["vehicle_reason"] == by["r4"][
+        "vehicle_reason"]
+    console = Console(record=True, width=250)
+    console.print(_status_table(rows))
+    text = console.export_text()
+    for line in ("r0: vehicle at_goal: arrived: within 0.5 m of the goal",
+                 "r1: vehicle link_lost: autopilot link lost: no message from system 2 for 3.1 s",
+                 "r1: health degraded: autopilot link lost",
+                 "r2: vehicle failsafe: failsafe land after: ArduPilot (system 3) did not reach",
+                 "r2: health lost: ArduPilot (system 3) did not reach the takeoff altitude 5 m within 60 s (at 0.4 m); "
+                 "made safe: land",
+                 "r3: vehicle landed: landed and disarmed after landing (LAND)",
+                 "r4: vehicle disarmed: PX4 (system 5) disarmed during at_goal (it says: 'Disarmed: kill switch')",
+                 "r5: vehicle overridden: the vehicle left GUIDED for ALT_HOLD, not at the agent's request",
+                 "r6: the autopilot link did not start"):
+        assert line in text, f"{line!r} not in:\n{text}"
+    assert "failsafe land" in text and "disarmed (arrived)" in text
+
+
+def test_fleet_status_shows_a_real_vehicle_at_its_goal_then_its_link_lost(tmp_path):
+    """End to end: an agent flying a simulated PX4 over MAVLink; `fleet status --json` and the table show
+    what its autopilot link says, with the reason, soon after it happens."""
+    import time
+
+    from agent.vehicle_sim import DEFAULT_HOME, SimVehicle
+
+    sim = SimVehicle(autopilot="px4", url="udpin:127.0.0.1:0", speed=10.0, climb_speed=6.0, heartbeat_hz=5.0).start()
+    link = {"kind": "mavlink", "url": sim.agent_url, "system_id": 1, "origin": list(DEFAULT_HOME),
+            "home_offset": [0.0, 0.0, 0.0], "offboard_prestream": 0.3, "takeoff_alt": 2.0, "speed_max": 10.0,
+            "link_timeout": 1.5, "link_lost_grace_s": 1.0, "goal_tolerance": 0.3}
+    goals = tmp_path / "goals.yaml"
+    goals.write_text("goals:\n  - {id: g0, x: 3, y: 2, z: 3}\n")
+
+    def rows():
+        out = fleet_cli("status", "--config", fl.config_path, "--json", "--for", "0.5")
+        assert out.returncode == 0, out.stderr
+        return {r["robot"]: r for r in json.loads(out.stdout)}
+
+    def poll(predicate, what, timeout=40.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            row = rows()["r0"]
+            if predicate(row):
+                return row
+            assert time.monotonic() < deadline, f"timed out waiting for {what}: {row}"
+
+    try:
+        with launch(tmp_path / "fleet", [[0, 0, 0]], model=random_model(tmp_path / "model.npz"), autopilot=link,
+                    geofence={"min": [-50, -50, 0], "max": [50, 50, 30]}) as fl:
+            poll(lambda r: r.get("health") == "ok", "the vehicle connected")
+            out = fleet_cli("goals", "send", goals, "--config", fl.config_path, "--json")
+            assert out.returncode == 0, out.stderr
+            row = poll(lambda r: r.get("vehicle") == "at_goal", "at_goal")
+            assert row["arrived"] is True and row["vehicle_reason"].startswith("arrived: within 0.3 m")
+            sim.drop_link(60.0)
+            dropped = time.monotonic()
+            row = poll(lambda r: r.get("vehicle") == "link_lost", "link_lost")
+            print(f"\nlink_lost shown by fleet status {time.monotonic() - dropped:.2f} s after the radio went out "
+                  f"(link_timeout 1.5 s, plus the status command's own start and --for 0.5 s)")
+            assert "autopilot link lost: no message from system 1" in row["vehicle_reason"]
+            assert row["failsafe"]["reason"] == "autopilot link lost" and row["failsafe"]["action"] == "hold"
+            row = poll(lambda r: r.get("health") == "lost", "lost after the grace")
+            assert "link_lost_grace_s 1 s passed" in row["health_reason"]
+            table = fleet_cli("status", "--config", fl.config_path, "--for", "0.5", "--json")
+            assert table.returncode == 0
+            pretty = fleet_cli("status", "--config", fl.config_path, "--for", "0.5")
+            assert "r0: vehicle link_lost: autopilot link lost" in pretty.stdout.replace("\n", " ") or \
+                "vehicle link_lost" in pretty.stdout, pretty.stdout
+    finally:
+        sim.stop()
