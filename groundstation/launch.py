@@ -163,6 +163,7 @@ class Fleet:
     started: dict[str, float] = dataclasses.field(default_factory=dict)
     log_level: str = "info"
     agent_args: dict[str, list[str]] = dataclasses.field(default_factory=dict)  # extra options per robot
+    drop_rate: float = 0.0  # fault drill: every agent loses this share of its incoming mission messages
 
     def start(self, robot_id: str) -> subprocess.Popen:
         old = self.procs.get(robot_id)
@@ -172,6 +173,8 @@ class Fleet:
         logs.mkdir(exist_ok=True)
         with open(logs / f"{robot_id}.log", "ab") as log:
             command = agent_command(self.config_path, robot_id, self.log_level) + self.agent_args.get(robot_id, [])
+            if self.drop_rate:  # also for an agent started again: the radio stays as lossy
+                command += ["--drop-rate", repr(float(self.drop_rate))]
             proc = subprocess.Popen(command, stdout=log,
                                     stderr=subprocess.STDOUT, env=agent_env(), start_new_session=True)
         self.procs[robot_id] = proc
@@ -215,6 +218,7 @@ class Fleet:
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGCONT)  # a stopped agent (fault drill) would never see the SIGTERM
         deadline = time.monotonic() + timeout
         codes = {}
         for rid, proc in self.procs.items():
@@ -230,9 +234,10 @@ class Fleet:
 @contextlib.contextmanager
 def launch(workdir: str | Path, positions=None, *, config: str | Path | None = None, start: list[str] | None = None,
            wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info",
-           agent_args: dict[str, list[str]] | None = None, **config_options):
+           agent_args: dict[str, list[str]] | None = None, drop_rate: float = 0.0, **config_options):
     """Write a fleet config (or use `config`), start the agents (`start`: which ids, default all) and
-    wait until they are ready. Yields a Fleet; every agent is stopped on the way out."""
+    wait until they are ready. Yields a Fleet; every agent is stopped on the way out. `drop_rate`:
+    each agent loses that share of its incoming mission messages (`fleet agent start --drop-rate`)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     if config is None:
@@ -240,7 +245,8 @@ def launch(workdir: str | Path, positions=None, *, config: str | Path | None = N
             raise FleetError("launch needs robot positions or a fleet config")
         config = write_fleet_config(workdir, positions, **config_options)
     config = Path(config)
-    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, agent_args=agent_args or {})
+    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, agent_args=agent_args or {},
+               drop_rate=drop_rate)
     try:
         for rid in (start if start is not None else fl.cfg.robot_ids):
             fl.start(rid)

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fleet.errors import FleetError
 from fleet.instances import hungarian, load
 from fleet.metrics import gap_percent
-from groundstation.demo import agent_costs, costs_match
+from groundstation.demo import ARDUPILOT_SITL_HOME, agent_costs, costs_match, parse_faults, vehicle_urls
 from groundstation.launch import random_model
 
 L = 5
@@ -31,9 +32,9 @@ def model(tmp_path_factory):
     return random_model(tmp_path_factory.mktemp("model") / "model.npz")
 
 
-def run_demo(*args, timeout=240):
+def run_demo(*args, timeout=240, rc=0):
     proc = subprocess.run(FLEET + ["demo", "--json", *args], capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == rc, proc.stderr[-3000:]
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stdout  # one JSON object, nothing else on stdout
     return json.loads(lines[0])
@@ -115,6 +116,9 @@ def test_demo_flies_ardupilot(tmp_path, model):
     (["--autopilot", "foo"], "--autopilot"),
     (["--save-instance", "out.txt"], ".npz"),
     (["--method", "dgnn", "--rounds", "3"], "L = 5"),
+    (["--fault", "kill:r3"], "kill:rK@T"),
+    (["--robots", "3", "--fault", "stop:r7@1+2"], "no robot 'r7'"),
+    (["--robots", "3", "--vehicles", "tcp:127.0.0.1:5760,tcp:127.0.0.1:5770"], "2 vehicle URL(s) for 3 robots"),
 ])
 def test_bad_option_is_one_clear_line(tmp_path, model, args, message):
     proc = subprocess.run(FLEET + ["demo", "--checkpoint", str(model), *args], capture_output=True, text=True,
@@ -161,3 +165,136 @@ def test_saved_costs_are_horizontal_squared_distances():
     assert np.allclose(costs, flat) and costs[0, 0] == 1.0
     assert costs_match(costs, [(0, 0, 1.0), (1, 1, 4.0)])
     assert not costs_match(costs, [(0, 0, 26.0)])
+
+
+IDS = [f"r{i}" for i in range(6)]
+
+
+@pytest.mark.parametrize("specs,message", [
+    (["kill:r3@"], "expected kill:rK@T"),
+    (["boom:r3@1"], "expected one of"),
+    (["kill:r9@1"], "no robot 'r9'"),
+    (["kill:r1@-0.5"], "must be >= 0"),
+    (["kill:r1@1+2"], "a kill lasts"),
+    (["stop:r1@1"], "for how long"),
+    (["stop:r1@1+0"], "duration must be > 0"),
+    (["reboot:r1@nan"], "expected reboot:rK@T[+D]"),
+    (["drop:1"], "in [0, 1)"),
+    (["drop:0.1", "drop:0.2"], "more than once"),
+    (["kill:r1@1", "kill:r1@2"], "kills r1 twice"),
+    ([f"kill:{r}@1" for r in IDS], "at least one must survive"),
+])
+def test_bad_fault_is_one_clear_line(specs, message):
+    with pytest.raises(FleetError, match=None) as err:
+        parse_faults(specs, IDS)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_faults_parse():
+    kill, stop, reboot, short, drop = parse_faults(
+        ["kill:r3@2.0", "stop:r5@1.0+3.0", "reboot:r2@3", "reboot:r1@0+1.5", "drop:0.3"], IDS)
+    assert (kill.kind, kill.robot, kill.at, kill.duration) == ("kill", "r3", 2.0, None)
+    assert (stop.robot, stop.at, stop.end) == ("r5", 1.0, 4.0)
+    assert reboot.duration > 3.0  # by default longer than the agents' link_timeout: a real loss
+    assert short.duration == 1.5 and drop.rate == 0.3
+    with pytest.raises(FleetError, match="built-in simulated vehicles"):
+        parse_faults(["reboot:r2@3"], IDS, external=True)
+
+
+def test_vehicle_urls():
+    assert vehicle_urls(["tcp:127.0.0.1:5760+10i"], 3) == [
+        ("tcp:127.0.0.1:5760", 1), ("tcp:127.0.0.1:5770", 2), ("tcp:127.0.0.1:5780", 3)]
+    assert vehicle_urls(["udpin:0.0.0.0:14540+1i#1"], 2) == [("udpin:0.0.0.0:14540", 1), ("udpin:0.0.0.0:14541", 1)]
+    assert vehicle_urls(["udpin:127.0.0.1:14540, udpin:127.0.0.1:14541", "/dev/ttyUSB0,57600#7"], 3) == [
+        ("udpin:127.0.0.1:14540", 1), ("udpin:127.0.0.1:14541", 2), ("/dev/ttyUSB0,57600", 7)]
+    for values, message in ((["tcp:127.0.0.1:5760"] * 2, "twice"), (["tcp:127.0.0.1:65530+10i"], "65535"),
+                            (["ftp:host:1", "tcp:h:2"], "not understood"), (["tcp:h:1#0", "tcp:h:2"], "1..254")):
+        with pytest.raises(FleetError, match=message):
+            vehicle_urls(values, 2)
+
+
+def test_kill_in_flight_hands_the_goal_over():
+    # 4 robots, 3 goals: one robot holds; r2 flies to a goal of its own (seed 5) and is killed on the way.
+    # Everyone hears everyone: how the fleet's methods do on sparse graphs is bench_dynamics' business.
+    result = run_demo("--robots", "4", "--goals", "3", "--seed", "5", "--speed", "10", "--comm-range", "100",
+                      "--fault", "kill:r2@1")
+    assert result["goals"] == 3 and result["lost"] == ["r2"]
+    (fault,) = result["faults"]
+    assert fault["kind"] == "kill" and fault["robot"] == "r2" and 1.0 <= fault["applied_s"] < 2.0
+    assert fault["detected_s"] >= fault["applied_s"] - 0.1  # the ground station saw its token go
+    lost_goal = result["goal_ids"][result["assignment"][2]]
+    assert result["assignment"][2] >= 0 and result["arrival_s"][2] is None, "r2 must be killed in flight"
+    # The survivors re-planned: someone took r2's goal, conflict-free, soon after the loss was seen.
+    assert result["replans"] and all(r["conflict_free"] for r in result["replans"])
+    assert any("r2" in r["reason"] for r in result["replans"])
+    took = [r for r in result["reassignments"] if r["from"] == "r2"]
+    assert len(took) == 1 and took[0]["goal"] == lost_goal and took[0]["to"] not in (None, "r2")
+    assert 0 < took[0]["after_detection_s"] < 5.0 and took[0]["latency_s"] >= took[0]["after_detection_s"]
+    # Every goal is served at the end, by a live robot.
+    assert sorted(result["goals_served"]) == ["g0", "g1", "g2"] and result["goals_unserved"] == []
+    assert "r2" not in result["goals_served"].values() and result["goals_served"][lost_goal] == took[0]["to"]
+    assert result["flown_assignment"][2] == -1 and result["ok"] and result["errors"] == {}
+    # Robots whose goal the re-plan left alone kept their setpoint stream.
+    assert result["setpoint_gaps"] and all(g["max_gap_s"] < 0.5 for g in result["setpoint_gaps"].values())
+
+
+def test_stop_reboot_and_lossy_radio_are_applied_and_reported():
+    # A freeze shorter than the Zenoh lease: nobody sees r1 go. r3's vehicle reboots in flight for 1 s:
+    # it lands (disarmed) and its agent flies it to its goal again.
+    result = run_demo("--robots", "4", "--seed", "5", "--speed", "10", "--fault", "stop:r1@0.5+1",
+                      "--fault", "reboot:r3@1.5+1", "--fault", "drop:0.02")
+    drop, stop, reboot = result["faults"]
+    assert drop == {"kind": "drop", "robot": None, "at_s": 0.0, "rate": 0.02}
+    assert stop["robot"] == "r1" and stop["resumed_s"] - stop["applied_s"] == pytest.approx(1.0, abs=0.3)
+    assert reboot["robot"] == "r3" and reboot["link_back_s"] >= reboot["applied_s"] + 0.9
+    assert reboot["position_fresh_s"] is not None and reboot["position_fresh_s"] >= 0
+    assert result["lost"] == [] and result["arrived"] == [True] * 4, result["errors"]
+    assert sorted(result["goals_served"]) == ["g0", "g1", "g2", "g3"] and result["ok"]
+
+
+def _free_base(step: int, count: int) -> int:
+    import random
+    import socket
+
+    for _ in range(100):
+        base = random.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(count):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", base + step * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free ports")
+
+
+def test_demo_flies_external_vehicles():
+    """--vehicles: the demo starts no simulator; it flies MAVLink endpoints it is given (here simulated
+    ArduPilots this test starts on known ports, as SITL would listen), the goals around where they are."""
+    from agent.vehicle_sim import SimVehicle, sim_home
+
+    base = _free_base(10, 3)
+    sims = [SimVehicle(autopilot="ardupilot", instance=i, url=f"tcpin:127.0.0.1:{base + 10 * i}",
+                       home=sim_home(ARDUPILOT_SITL_HOME, (3.0 * i, 1.0, 0.0)), speed=10.0, climb_speed=6.0).start()
+            for i in range(3)]
+    try:
+        result = run_demo("--robots", "3", "--autopilot", "ardupilot", "--vehicles", f"tcp:127.0.0.1:{base}+10i",
+                          "--seed", "2", "--speed", "10", "--goals", "2")
+        assert result["vehicles"] == "external" and result["ok"], result["errors"]
+        # The robots are where the vehicles are (fleet frame: ArduPilot SITL's home is the origin).
+        assert np.allclose(np.array(result["robot_pos"])[:, :2], [[0, 1], [3, 1], [6, 1]], atol=0.05)
+        assert len(result["goals_served"]) == 2
+        for goal, robot in result["goals_served"].items():
+            i, g = int(robot[1:]), result["goal_ids"].index(goal)
+            # The vehicle itself is there (its LOCAL_NED, home = where it started).
+            assert sims[i].position_ned[2] == pytest.approx(-5.0, abs=0.6)
+            assert result["distance_left_m"][i] <= 0.5 and result["flown_assignment"][i] == g
+        assert sum(s.setpoints_received > 0 for s in sims) >= 2
+    finally:
+        for s in sims:
+            s.stop()
