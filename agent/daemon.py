@@ -636,14 +636,15 @@ class Agent:
 
     def _valid_decision(self, msg: wire.Exchange, goals: wire.GoalSet) -> bool:
         """A final claim that arrives after our decision, checked as the protocol checks claims."""
-        from fleet.methods.per_robot import MessageError, ResolutionRobot, check_message
+        from fleet.methods.per_robot import MessageError, ResolutionRobot, check_message, padded_goals
 
         try:
             if msg.method != ResolutionRobot.name:
                 raise MessageError("method", msg.method)
-            check_message(ResolutionRobot, msg.fields, len(self.fleet_ids), len(goals.ids))
+            holds = padded_goals(len(goals.ids), len(self.fleet_ids))  # a claim may be a hold column
+            check_message(ResolutionRobot, msg.fields, len(self.fleet_ids), holds)
             goal, cost = int(msg.fields["goal"]), float(msg.fields["cost"])
-            if not -1 <= goal < len(goals.ids) or (goal < 0) != math.isinf(cost) or cost < 0:
+            if not -1 <= goal < holds or (goal < 0) != math.isinf(cost) or cost < 0:
                 raise MessageError("range", "claim")
         except MessageError as exc:
             self.counters.reject(exc.reason, "claim", str(exc))
@@ -655,6 +656,8 @@ class Agent:
         queryable (under the lock)."""
         if mission != self._table_mission:
             self._table_mission, self._assignment_table = mission, {}
+        if goal >= len(goals.ids):  # a hold column (fewer goals than robots): it holds
+            goal, cost = -1, math.inf
         pos = [float(v) for v in goals.positions[goal]] if goal >= 0 else None
         self._assignment_table[robot] = {"goal": goal, "goal_id": goals.ids[goal] if goal >= 0 else None,
                                          "cost": cost, "goal_pos": pos}

@@ -43,6 +43,8 @@ from fleet.methods.per_robot import (
     component_hops,
     effective_rounds,
     options_for,
+    padded_context,
+    padded_goals,
     resolution_budget,
     shared_start,
 )
@@ -206,7 +208,9 @@ class MissionProtocol:
             self.costs = self.costs + KEEP_FACTOR * (1.0 + float(self.costs.max()))
             self.costs[kept] = 0.0
         round0 = None
-        if self.cls.early_message and not self._tiered():
+        # Exchange 0 rides on the join unless the costs need the joins first: priorities, or fewer
+        # goals than robots (the hold columns count the participants).
+        if self.cls.early_message and not self._tiered() and len(self.goals.ids) >= len(self.expected):
             # The method's exchange 0 needs nothing of the graph: it rides on the join.
             try:
                 self.robot = self._make_robot(self._context(provisional=True))
@@ -397,10 +401,13 @@ class MissionProtocol:
     def _decide(self, now: float, out: list) -> None:
         self.phase = "decided"
         self._deadline = None
+        m = len(self.goals.ids)
         goal, _ = self.resolution.resolver.claim()
+        goal = -1 if goal >= m else goal  # a hold column: this robot holds
+        self.choice = -1 if self.choice >= m else self.choice
         # What the goal costs to fly to (the method may have seen penalties for a kept goal or priorities).
         cost = float(self.raw_costs[goal]) if goal >= 0 else float("inf")
-        scores = self.robot.scores() if hasattr(self.robot, "scores") else np.zeros(0)
+        scores = self.robot.scores()[:m] if hasattr(self.robot, "scores") else np.zeros(0)
         res_rounds = self.resolution.exchanges_used()
         timings = {"arrived": self.arrived + self.wall_offset, "decided": now + self.wall_offset,
                    "total_ms": round(1000 * (now - self.arrived), 3), "barrier_ms": round(self.barrier_ms, 3),
@@ -445,8 +452,10 @@ class MissionProtocol:
             return RobotContext(0, len(self.expected), m, (), 0, rounds, None, self.plan.msg_bytes)
         n = len(self.participants)
         start = shared_start(self.cls, 1, n, m, mission_seed(self.goals.mission))
-        return RobotContext(self.index[self.me], n, m, tuple(self.index[k] for k in self.neighbours), self.hops,
-                            rounds, None if start is None else start[0], self.plan.msg_bytes, self.adjacency)
+        # With fewer goals than participants the methods see hold columns after the goals (pad_holds).
+        return padded_context(RobotContext(self.index[self.me], n, m, tuple(self.index[k] for k in self.neighbours),
+                                           self.hops, rounds, None if start is None else start[0],
+                                           self.plan.msg_bytes, self.adjacency))
 
     def _make_robot(self, ctx: RobotContext) -> RobotMethod:
         return self.cls(ctx, self.costs, **self.options)
@@ -462,7 +471,9 @@ class MissionProtocol:
         try:
             if msg.method != want:
                 raise MessageError("method", f"{msg.robot} runs {msg.method!r}, this fleet {want!r}")
-            check_message(cls, msg.fields, len(self.plan.fleet_ids), len(self.goals.ids))
+            # Bounds for any participant count (hold columns included); the method checks the rest.
+            n = len(self.plan.fleet_ids)
+            check_message(cls, msg.fields, n, padded_goals(len(self.goals.ids), n))
         except MessageError as exc:
             self.invalid[exc.reason] += 1
             return False

@@ -301,16 +301,23 @@ def test_a_goal_set_no_robot_can_price_is_refused_not_fatal(weights):
         assert isinstance(out[0], wire.Join) and out[0].sit_out
 
 
-def test_a_method_that_cannot_run_the_mission_decides_no_goal_and_says_why(weights):
-    """LH needs a one-to-one start: with fewer goals than robots every robot refuses in one line
-    and decides no goal instead of raising."""
-    inst = instances(seed=28)
-    net = Network(inst, 0, "lh", weights)
-    net.goals = wire.GoalSet("t", "m1", 1.0, ("g0", "g1"), net.goals.positions[:2])
-    net.protocols = {r: MissionProtocol(r, net.goals, net.plan, net.ids, 0.0) for r in net.ids}
-    net.run()
-    assert set(net.assignment().tolist()) == {-1}
-    assert all(p.refusal and "lh cannot run this mission" in p.refusal for p in net.protocols.values())
+@pytest.mark.parametrize("method", METHODS)
+def test_fewer_goals_than_robots_the_others_hold_as_the_robots_run_apart(method, weights):
+    """6 robots, 3 goals: the protocol pads each robot's costs with hold columns as run_robots
+    (and `fleet assign`) do; the robots left over decide no goal (-1, cost inf), and no goal twice."""
+    inst, _ = generate(2, 6, 3, density=(0.5, 1.0), seed=28)
+    for b in range(inst.batch):
+        net = Network(inst, b, method, weights).run()
+        ref = reference(inst, b, method, weights)
+        a = net.assignment()
+        assert a.tolist() == ref.assignment[0].tolist()
+        assert [net.decided[r].choice for r in net.ids] == ref.choice[0].tolist()
+        holding = [r for r in net.ids if net.decided[r].goal == -1]
+        assert all(net.decided[r].goal_id is None and np.isinf(net.decided[r].cost) for r in holding)
+        # The resolution leaves no conflict between neighbours (others are settled in flight).
+        adj = inst.adjacency[b]
+        assert not [(i, j) for i in range(6) for j in range(i) if adj[i, j] and a[i] >= 0 and a[i] == a[j]]
+        assert not [n for n in net.notes if n.level == "warning"]
 
 
 # ---------------------------------------------------------------------------- re-plans
