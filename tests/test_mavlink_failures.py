@@ -297,3 +297,53 @@ def test_start_fails_then_a_goal_given_during_the_next_start_is_flown(rig):
         ap.close()
         if sim is not None:
             sim.stop()
+
+
+AGENT_SCRIPT = """
+import json, sys, time
+from agent.autopilot import MavlinkAutopilot
+ap = MavlinkAutopilot(json.loads(sys.argv[1]))
+ap.start()
+print("started", flush=True)
+for line in sys.stdin:
+    print(json.dumps(ap.status()), flush=True)
+ap.close()
+"""
+
+
+def test_a_frozen_agent_process_reads_its_backlog_instead_of_declaring_the_link_lost(rig):
+    """A loaded host stops the agent's threads for longer than link_timeout while the vehicle goes on
+    sending: waking up, what waits on the socket proves the link alive (pymavlink's recv_match gives up
+    on its timeout before reading it, so the watchdog must read it first)."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    sim, _ = rig("ardupilot", start=False)
+    config = {"url": sim.agent_url, "system_id": 1, "origin": [47.397742, 8.545594, 488.0],
+              "home_offset": [0.0, 0.0, 0.0], "link_timeout": 1.5, "heartbeat_timeout": 20.0}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", AGENT_SCRIPT, json.dumps(config)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=env)
+
+    def status() -> dict:
+        proc.stdin.write("?\n")
+        proc.stdin.flush()
+        return json.loads(proc.stdout.readline())
+
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        wait_until(lambda: status()["position_age_s"] is not None, "telemetry streaming")
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(3.0)  # twice link_timeout; the vehicle streams on, the socket queues it
+        proc.send_signal(signal.SIGCONT)
+        time.sleep(1.0)
+        s = status()
+        assert s["link_losses"] == 0 and s["connected"] and s["state"] == "idle", s
+        assert s["backlog_saves"] >= 1, "the watchdog had to read the backlog to see the link alive"
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.stdin.close()
+        proc.wait(timeout=10)

@@ -73,6 +73,7 @@ class MavlinkConnection:
         self.heard: dict[int, float] = {}  # message id -> when it last came from the vehicle
         self.reopened = 0  # TCP reconnects and link recoveries: telemetry is asked for again after each
         self.link_lost_at: float | None = None
+        self.drained_false_losses = 0  # watchdog near-misses: silence that was only an unread backlog
         self.ignored = Counter()
         self.statustexts: deque = deque(maxlen=20)
         self._acks: dict[int, tuple[int, float]] = {}
@@ -274,12 +275,45 @@ class MavlinkConnection:
         texts = [text for t, _, text in self.statustexts if t >= since]
         return texts[-1] if texts else None
 
+    def _silent_for(self) -> float | None:
+        """Seconds since anything came from the vehicle, past link_timeout; None while it is alive."""
+        with self.lock:
+            if not self.connected or self.last_heard is None:
+                return None
+            silent = time.monotonic() - self.last_heard
+            return silent if silent > self.config.link_timeout else None
+
+    def _drain(self, limit: int = 1000) -> None:
+        """Handle what is already waiting on the link, without blocking. A receive thread starved on a
+        loaded host wakes with a backlog, and pymavlink's recv_match returns None on its own timeout
+        before reading it: that backlog is not silence (issue 12's false losses)."""
+        conn = self._conn
+        for _ in range(limit):
+            if conn is None or self._link_broken or self._stop.is_set():
+                return
+            try:
+                msg = conn.recv_match(blocking=False)
+            except Exception:
+                return
+            if msg is None:
+                return
+            try:
+                self._handle(msg)
+            except Exception:
+                log.exception("system %d: cannot handle %s", self.config.system_id, msg.get_type())
+            if self._silent_for() is None:
+                return  # alive after all
+
     def _watchdog(self) -> None:
+        if self._silent_for() is None:
+            return
+        self._drain()
         with self.lock:
             if not self.connected or self.last_heard is None:
                 return
             silent = time.monotonic() - self.last_heard
             if silent <= self.config.link_timeout:
+                self.drained_false_losses += 1  # counted: how often the backlog saved the link
                 return
             self.connected = False
             self.link_lost_at = time.monotonic()

@@ -367,6 +367,7 @@ class MavlinkAutopilot(Autopilot):
                 "position_age_s": None if position_age is None else round(position_age, 3),
                 "ekf_ready": tm.ekf_ready(),
                 "link_losses": self._link_losses,
+                "backlog_saves": conn.drained_false_losses,
                 "telemetry_requests": tm.requests,
                 "failsafe_reason": failsafe.get("reason"),
                 "failsafe_action": failsafe.get("action"),
