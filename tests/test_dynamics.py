@@ -229,3 +229,23 @@ def test_a_robot_cut_off_from_its_fleet_runs_its_failsafe(tmp_path):
     assert "no other robot of the fleet heard" in st.info["error"]
     assert st.info["autopilot"]["failsafe_reason"].startswith("no other robot")
     assert took >= 1.5
+
+
+def test_fewer_goals_than_robots_a_holding_robot_takes_a_lost_robots_goal(tmp_path):
+    """4 robots, 2 goals: two hold. The robot serving a goal dies; a re-plan gives its goal to one
+    of the robots that held, and both goals are served again."""
+    robots = positions3(np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]]))
+    goal_pos = positions3(np.array([[1.0, 1.0], [9.0, 9.0]]), 5.0)
+    ids = {"r0", "r1", "r2", "r3"}
+    with launch(tmp_path, robots.tolist(), round_timeout=2.0) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g = gs.publish_goals(["a", "b"], goal_pos)
+            rep = gs.collect(g, ids, 20)
+            assert rep["decided"] == 4
+            first = {r: d.goal_id for r, d in gs.done[g.mission].items()}
+            assert first == {"r0": "a", "r3": "b", "r1": None, "r2": None}, first
+            fl.kill("r0")
+            mid, done = latest_replan(gs, g.mission, ids - {"r0"}, 15)
+            after = {r: d.goal_id for r, d in done.items()}
+    assert after["r3"] == "b" and sorted(v for v in after.values() if v) == ["a", "b"], after
