@@ -14,9 +14,10 @@ messages a second like PX4's onboard stream of ~400 messages a second, half Ardu
 1-minute load average is at least ``--min-load``, and lasts ``--seconds``.
 
 Printed: the false link-loss events (and when), beside the target; the load average over the window;
-the longest silence each vehicle really made (its longest gap between two packets sent: a loss is only
-false if that stayed below link_timeout); the oldest message age each agent saw; the PX4 vehicles' own
-offboard-loss failsafes (setpoint gaps over 1 s at the vehicle); the kernel's UDP receive-queue drops.
+how often the watchdog found the link alive only by reading its backlog; the longest silence each
+vehicle really made (its longest gap between two packets sent: a loss is only false if that stayed
+below link_timeout); the oldest message age each agent saw; the PX4 vehicles' own offboard-loss
+failsafes (setpoint gaps over 1 s at the vehicle); the kernel's UDP receive-queue drops.
 One JSON line, then a summary line.
 """
 
@@ -140,6 +141,7 @@ def run_agent(spec: dict) -> None:
     ap.close()
     print(json.dumps({"system_id": spec["system_id"], "autopilot": spec["autopilot"],
                       "link_losses": (s["link_losses"] - baseline) if baseline is not None else None,
+                      "backlog_saves": s["backlog_saves"],
                       "losses": losses, "max_message_age_s": round(max_age, 3),
                       "max_heartbeat_age_s": round(max_hb_age, 3), "states": states, "health": health,
                       "telemetry_requests": s["telemetry_requests"], "errors": errors[:5]}), flush=True)
@@ -264,6 +266,7 @@ def main() -> None:
         "runnable_mean": round(sum(n for _, n in samples) / len(samples), 1),
         "false_link_losses": false_losses, "target": TARGET_FALSE_LOSSES, "met": false_losses <= TARGET_FALSE_LOSSES,
         "vehicles_really_silent_for_link_timeout": real_silences,
+        "backlog_saves": sum(r["backlog_saves"] for r in agent_results),
         "udp_rcvbuf_errors": None if udp_drops0 is None or udp_drops1 is None else udp_drops1 - udp_drops0,
         "max_message_age_s": max(r["max_message_age_s"] for r in agent_results),
         "max_heartbeat_age_s": max(r["max_heartbeat_age_s"] for r in agent_results),
@@ -282,6 +285,7 @@ def main() -> None:
           f"oldest message seen {result['max_message_age_s']} s (link_timeout {LINK_TIMEOUT:g} s), "
           f"longest real vehicle silence {result['max_vehicle_send_gap_s']} s, "
           f"PX4 offboard-loss failsafes {result['px4_offboard_failsafes']}, "
+          f"losses averted by reading the backlog {result['backlog_saves']}, "
           f"UDP receive-queue drops {result['udp_rcvbuf_errors']}", flush=True)
 
 
