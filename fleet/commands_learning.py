@@ -85,6 +85,7 @@ def assign(
         "conflict_free": float(result.conflict_free.mean()),
         "gap_percent_mean": float(gap.mean()), "exchanges_mean": float(result.exchanges.mean()),
         "exchanges_max": int(result.exchanges.max()), "out": str(out),
+        "holding": [np.flatnonzero(a < 0).tolist() for a in result.assignment],  # robots with no goal: they hold
     }
     if as_json:
         typer.echo(json.dumps(summary))
@@ -92,6 +93,11 @@ def assign(
         typer.echo(f"{method}: {inst.batch} instances of {inst.robots} robots, {seconds:.2f} s; "
                    f"conflict-free {100 * summary['conflict_free']:.1f} %, mean E {summary['gap_percent_mean']:.1f} %"
                    f" -> {out}")
+        holding = summary["holding"]
+        if any(holding):
+            shown = "; ".join(f"instance {b}: {', '.join(map(str, h)) or 'none'}" for b, h in enumerate(holding[:5]))
+            typer.echo(f"robots that hold (no goal; {inst.goals} goals for {inst.robots} robots): {shown}"
+                       + (f"; ... ({inst.batch - 5} more instances)" if inst.batch > 5 else ""))
 
 
 def dgnn_message_bytes(path: Path | None, robots: int) -> int:

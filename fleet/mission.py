@@ -209,8 +209,9 @@ class MissionProtocol:
             self.costs[kept] = 0.0
         round0 = None
         # Exchange 0 rides on the join unless the costs need the joins first: priorities, or fewer
-        # goals than robots (the hold columns count the participants).
-        if self.cls.early_message and not self._tiered() and len(self.goals.ids) >= len(self.expected):
+        # goals than the fleet has robots (the hold columns count the participants, and a robot
+        # not yet ready may still join).
+        if self.cls.early_message and not self._tiered() and len(self.goals.ids) >= len(self.plan.fleet_ids):
             # The method's exchange 0 needs nothing of the graph: it rides on the join.
             try:
                 self.robot = self._make_robot(self._context(provisional=True))
@@ -393,8 +394,8 @@ class MissionProtocol:
         neighbours stop waiting for it when its round timeout passes."""
         self.refusal = reason
         out.append(Note("warning", f"mission {self.goals.mission}: {reason}"))
-        ctx = RobotContext(self.index[self.me], len(self.participants), len(self.goals.ids),
-                           tuple(self.index[k] for k in self.neighbours), self.hops, 0)
+        ctx = padded_context(RobotContext(self.index[self.me], len(self.participants), len(self.goals.ids),
+                                          tuple(self.index[k] for k in self.neighbours), self.hops, 0))
         self.resolution = ResolutionRobot(ctx, self.costs, -1)
         self._decide(now, out)
 

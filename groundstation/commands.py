@@ -76,7 +76,9 @@ def send(
     if dry_run:
         notes = check_config(cfg)
         check_enough_goals(len(goals_in.ids), len(cfg.robots))
-        typer.echo(f"{file}: {len(goals_in.ids)} valid goals for fleet {cfg.fleet!r} ({len(cfg.robots)} robots); "
+        spare = len(cfg.robots) - len(goals_in.ids)
+        typer.echo(f"{file}: {len(goals_in.ids)} valid goals for fleet {cfg.fleet!r} ({len(cfg.robots)} robots"
+                   + (f"; with all of them flying, {spare} robots will hold" if spare > 0 else "") + "); "
                    + "; ".join(notes))
         return
     _send(cfg, lambda gs: (goals_in.ids, goals_in.positions, goals_in.priorities), timeout, ready_timeout, as_json,
@@ -251,6 +253,8 @@ def _print_result(result: dict) -> None:
             console.print("[yellow]still shared:[/yellow] " + "; ".join(
                 f"{g}: {', '.join(rs)}" for g, rs in result["conflicts_now"].items())
                 + " (the robots settle them when they come in range; `fleet status` shows their goals)")
+    if result.get("holding"):
+        console.print(f"holding (no goal left for them: {result['goals']} goals): " + ", ".join(result["holding"]))
     if result["missing"]:
         console.print("[red]missing:[/red] " + ", ".join(f"{r} ({why})" for r, why in result["missing"].items()))
 

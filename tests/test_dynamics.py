@@ -249,3 +249,50 @@ def test_fewer_goals_than_robots_a_holding_robot_takes_a_lost_robots_goal(tmp_pa
             mid, done = latest_replan(gs, g.mission, ids - {"r0"}, 15)
             after = {r: d.goal_id for r, d in done.items()}
     assert after["r3"] == "b" and sorted(v for v in after.values() if v) == ["a", "b"], after
+
+
+def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_is_back(tmp_path):
+    """Three agents flying simulated PX4s over MAVLink. r1's radio to its vehicle goes silent past
+    the autopilot's grace: its agent withdraws (state vehicle_lost with the reason), the others
+    re-plan its goal. The link comes back, the vehicle reports ok: r1 takes part again."""
+    from agent.vehicle_sim import DEFAULT_HOME, SimVehicle
+
+    homes = np.array([[0.0, 0.0, 0.0], [8.0, 0.0, 0.0], [16.0, 0.0, 0.0]])
+    sims = [SimVehicle(autopilot="px4", url="udpin:127.0.0.1:0", speed=10.0, climb_speed=6.0, heartbeat_hz=5.0,
+                       home=_home_at(DEFAULT_HOME, h)).start() for h in homes]
+    links = [{"kind": "mavlink", "url": s.agent_url, "system_id": 1, "origin": list(DEFAULT_HOME),
+              "offboard_prestream": 0.3, "takeoff_alt": 2.0, "speed_max": 10.0,
+              "link_timeout": 1.0, "link_lost_grace_s": 1.0, "goal_tolerance": 0.3} for s in sims]
+    ids = {"r0", "r1", "r2"}
+    try:
+        with launch(tmp_path, homes.tolist(), autopilot=links, round_timeout=2.0,
+                    geofence={"min": [-50, -50, 0], "max": [50, 50, 30]}) as fl:
+            with fl.ground_station(watch_state=True) as gs:
+                gs.wait_ready()
+                assert gs.wait(lambda: all(gs.states.get(r) is not None and gs.states[r].position is not None
+                                           for r in ids), 30), "vehicles connected"
+                g = gs.publish_goals(["a", "b", "c"], positions3(homes[:, :2] + [0.0, 6.0], 3.0))
+                rep = gs.collect(g, ids, 20)
+                assert rep["decided"] == 3
+                sims[1].drop_link(8.0)
+                lost = gs.wait(lambda: gs.states.get("r1") is not None and gs.states["r1"].status == "vehicle_lost",
+                               15)
+                assert lost, gs.states.get("r1")
+                assert "link" in gs.states["r1"].info["error"]
+                mid, done = latest_replan(gs, g.mission, {"r0", "r2"}, 15)
+                assert len({d.goal_id for d in done.values()}) == 2
+                # The radio is back: the vehicle is healthy again and r1 is re-planned in.
+                mid2, done2 = latest_replan(gs, g.mission, ids, 30)
+                assert mid2 != mid
+            assert "joined r1" in fl.log("r0") + fl.log("r2")
+            assert "vehicle lost" in fl.log("r1")
+    finally:
+        for s in sims:
+            s.stop()
+
+
+def _home_at(origin, offset):
+    """The geodetic home of a vehicle standing `offset` (ENU m) from the fleet origin."""
+    from agent.vehicle_sim import sim_home
+
+    return sim_home(origin, offset)

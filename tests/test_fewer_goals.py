@@ -257,9 +257,12 @@ def test_fleet_generate_and_assign_take_fewer_goals_than_robots(tmp_path):
         with np.load(out) as arrays:
             a = arrays["assignment"]
         assert a.shape == (3, 6) and ((a >= -1) & (a < 2)).all()
+        assert summary["holding"] == [np.flatnonzero(row < 0).tolist() for row in a]
         if method == "hungarian":
             np.testing.assert_array_equal(a, hungarian(inst.costs))
             assert summary["gap_percent_mean"] == 0.0
+            text = runner.invoke(app, ["assign", "-m", method, "--in", str(path), "--out", str(out)])
+            assert "robots that hold (no goal; 2 goals for 6 robots): instance 0: " in text.output
     bad = runner.invoke(app, ["generate", "--out", str(tmp_path / "none.npz"), "--robots", "4", "--goals", "0"])
     assert bad.exit_code != 0 and "at least 1 goal" in str(bad.exception)
 

@@ -56,7 +56,7 @@ def test_cli_refuses_bad_input_with_one_line(tmp_path):
     few = tmp_path / "few.csv"
     few.write_text("id,x,y\na,1,2\n")
     out = fleet_cli("goals", "send", few, "--config", CONFIGS / "fleet.yaml", "--dry-run")
-    assert out.returncode == 2 and "fewer goals (1) than robots (5)" in out.stderr
+    assert out.returncode == 0 and "1 valid goals" in out.stdout and "4 robots will hold" in out.stdout
     out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", tmp_path / "nope.yaml")
     assert out.returncode == 2 and "cannot read the fleet config" in out.stderr
     out = fleet_cli("agent", "start", "--config", CONFIGS / "fleet.yaml", "--id", "r9")
