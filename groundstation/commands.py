@@ -297,7 +297,8 @@ def status_row(rid: str, st, alive: bool, seen: float, now: float) -> dict:
     row.update({"vehicle": ap.get("state"), "vehicle_reason": ap.get("reason"), "arrived": ap.get("arrived"),
                 "health": ap.get("health"), "health_reason": ap.get("health_reason"),
                 "vehicle_error": ap.get("error"), "failsafe": failsafe, "battery_percent": ap.get("battery_percent"),
-                "connected": ap.get("connected"), "mode": ap.get("mode"), "armed": ap.get("armed")})
+                "connected": ap.get("connected"), "mode": ap.get("mode"), "armed": ap.get("armed"),
+                "replan": info.get("replan") if isinstance(info.get("replan"), dict) else None})
     return row
 
 
@@ -339,6 +340,15 @@ def _status_notes(r: dict) -> list[str]:
         notes.append(f"autopilot error: {vehicle_error}")
     if r.get("error"):
         notes.append(str(r["error"]))
+    rp = r.get("replan")
+    if rp:  # who took over what, and when
+        at = rp.get("decided_at")
+        when = time.strftime("%H:%M:%S", time.localtime(at)) if isinstance(at, int | float) else "?"
+        was = rp.get("previous_goal")
+        change = (f"kept {rp.get('goal')}" if was == rp.get("goal") else
+                  f"took {rp.get('goal') or 'no goal'} (had {was or 'none'})")
+        notes.append(f"re-plan {rp.get('generation')} of {rp.get('base')} ({rp.get('reason')}, proposed by "
+                     f"{rp.get('proposer')}): {change} at {when}")
     return notes
 
 

@@ -296,3 +296,21 @@ def _home_at(origin, offset):
     from agent.vehicle_sim import sim_home
 
     return sim_home(origin, offset)
+
+
+def test_fleet_status_says_who_took_over_what_and_when():
+    from rich.console import Console
+
+    from groundstation.commands import _status_table, status_row
+
+    at = time.time()
+    info = {"replan": {"base": "m1", "generation": 2, "reason": "lost r1", "proposer": "r0", "proposed_at": at,
+                       "decided_at": at, "previous_goal": "g0", "goal": "g1"}}
+    st = wire.State("f", "r2", at, (0.0, 0.0, 5.0), "flying", "m1-re2-0d0e09b1", 1, "g1", info)
+    row = status_row("r2", st, True, at, at)
+    assert row["replan"]["reason"] == "lost r1"
+    console = Console(record=True, width=250)
+    console.print(_status_table([row]))
+    text = console.export_text()
+    assert "r2: re-plan 2 of m1 (lost r1, proposed by r0): took g1 (had g0) at " + time.strftime(
+        "%H:%M:%S", time.localtime(at)) in text, text
