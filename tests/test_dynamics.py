@@ -314,3 +314,27 @@ def test_fleet_status_says_who_took_over_what_and_when():
     text = console.export_text()
     assert "r2: re-plan 2 of m1 (lost r1, proposed by r0): took g1 (had g0) at " + time.strftime(
         "%H:%M:%S", time.localtime(at)) in text, text
+
+
+def test_a_re_plan_cannot_send_the_fleet_anywhere_new(tmp_path):
+    """A proposal whose base mission is the standing one but whose goals differ is refused and
+    counted; the robots stay on their goals."""
+    robots = positions3(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
+    goal_pos = positions3(np.array([[0.0, 5.0], [10.0, 5.0], [20.0, 5.0]]), 5.0)
+    with launch(tmp_path, robots.tolist(), round_timeout=2.0) as fl:
+        with fl.ground_station(watch_state=True) as gs:
+            gs.wait_ready()
+            g = gs.publish_goals(["a", "b", "c"], goal_pos)
+            assert gs.collect(g, {"r0", "r1", "r2"}, 20)["decided"] == 3
+            forged_base = wire.GoalSet(g.fleet, g.mission, g.issued_at, g.ids, g.positions + [40.0, 40.0, 0.0])
+            forged = wire.Replan(g.fleet, "r0", forged_base, 7, "lost r9", (), time.time())
+            gs.session.put(wire.replan_key(g.fleet, "r0"), wire.encode(forged))
+
+            def counted() -> bool:
+                st = [gs.states.get(r) for r in ("r1", "r2")]
+                return all(s is not None and s.info["counters"]["invalid_by_reason"].get("mismatch", 0) >= 1
+                           for s in st)
+
+            assert gs.wait(counted, 10), {r: s.info["counters"] for r, s in gs.states.items()}
+            assert {gs.states[r].goal_id for r in ("r0", "r1", "r2")} == {"a", "b", "c"}
+            assert all(gs.states[r].mission == g.mission for r in ("r1", "r2"))
