@@ -639,7 +639,9 @@ class FaultRunner:
             rec["resumed_s"] = t
             return
         elif action == "reboot":
-            self.vehicles[self.index[rid]].reboot(f.duration)
+            vehicle = self.vehicles[self.index[rid]]
+            rec["altitude_m"] = round(float(vehicle.config.start_ned[2] - vehicle.position_ned[2]), 2)  # in flight?
+            vehicle.reboot(f.duration)
         rec["applied_s"], rec["applied_at"] = t, wall
 
     def close(self) -> None:
