@@ -23,6 +23,12 @@ NEIGHBOUR_MODES = ("all", "range", "list")
 # Two multicopters hovering at goals closer than this would touch, given a position error of a
 # few decimetres each; a fleet of small drones may lower it in its config.
 DEFAULT_GOAL_SEPARATION = 2.0
+# m from the fleet origin, on every axis: no radio link reaches farther, and the squared
+# distances of such goals (~1e12) stay well inside what every method computes in float32.
+COORDINATE_LIMIT = 1e6
+# s a goal set's or a command's issued_at may differ from the receiver's clock (fleet config
+# `clock_skew`): a message dated further ahead could pin the fleet, one older is a replay.
+DEFAULT_CLOCK_SKEW = 30.0
 # Endpoint protocols written host:port, whose port is checked here rather than by Zenoh at open.
 HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 # Where a Zenoh file named without a folder is found when it is not next to the fleet config:
@@ -120,6 +126,9 @@ class FleetConfig:
     # s a flying robot may hear no other robot of the fleet before it runs its autopilot's
     # failsafe (its radio is cut off); None: never. A fleet of one never triggers it.
     silence_failsafe: float | None = 30.0
+    # Messages signed and checked (agent.signing): needs `certs`; on by default when certs are set.
+    signing: bool = False
+    clock_skew: float = DEFAULT_CLOCK_SKEW  # s, see DEFAULT_CLOCK_SKEW
     path: Path | None = None
 
     @property
@@ -209,7 +218,7 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
               "round_timeout", "barrier_timeout", "state_period", "model", "zenoh", "certs", "geofence",
-              "goal_separation", "default_altitude", "reassign", "silence_failsafe",
+              "goal_separation", "default_altitude", "reassign", "silence_failsafe", "signing", "clock_skew",
               "schema"}
 
 
@@ -325,6 +334,13 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     silence = data.get("silence_failsafe", 30.0)
     if silence is not None:
         silence = _number(data, "silence_failsafe", 30.0, where)
+    certs = _path(base, data.get("certs"), "certs")
+    signing = data.get("signing", certs is not None)
+    if not isinstance(signing, bool):
+        raise ConfigError(f"{where}: signing must be true or false, got {signing!r}")
+    if signing and certs is None:
+        raise ConfigError(f"{where}: signing needs the fleet's keys: set certs (made by `fleet certs init`), "
+                          "or signing: false")
     return FleetConfig(
         fleet=fleet, robots=tuple(robots), neighbours=neighbours, ground_station=gs_id,
         ground_station_listen=_endpoints(gs.get("listen"), f"{where}: ground_station"), rounds=rounds,
@@ -333,9 +349,10 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
         state_period=_number(data, "state_period", 0.25, where),
         model=_path(base, data.get("model"), "model"), zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),
-        certs=_path(base, data.get("certs"), "certs"), geofence_min=fmin, geofence_max=fmax,
+        certs=certs, geofence_min=fmin, geofence_max=fmax,
         goal_separation=float(separation), default_altitude=default_altitude, reassign=reassign,
-        silence_failsafe=silence, path=path)
+        silence_failsafe=silence, signing=signing,
+        clock_skew=_number(data, "clock_skew", DEFAULT_CLOCK_SKEW, where), path=path)
 
 
 def _reassign(raw: Any, where: str) -> Reassign:
@@ -377,3 +394,17 @@ def load(path: str | Path) -> FleetConfig:
     except Exception as exc:  # yaml.YAMLError without importing yaml up front
         raise ConfigError(f"{path} is not valid YAML: {exc}") from None
     return from_dict(data, path.parent, path)
+
+
+def coordinates_error(ids, positions) -> str | None:
+    """Why a goal set's coordinates cannot be flown (None: they can): every coordinate finite and
+    within COORDINATE_LIMIT of the fleet origin. The ground station refuses such a set before
+    publishing it, and an agent that gets one anyway refuses it whole (an invalid goal invalidates
+    the goal set)."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(len(ids), -1)
+    bad = ~(np.isfinite(pos) & (np.abs(pos) <= COORDINATE_LIMIT)).all(axis=1)
+    if not bad.any():
+        return None
+    names = [str(ids[i]) for i in np.flatnonzero(bad)[:5]]
+    return (f"{int(bad.sum())} goal(s) beyond {COORDINATE_LIMIT:.0e} m of the fleet origin or not finite: "
+            f"{', '.join(names)}")
