@@ -3,8 +3,10 @@
 The fleet's Zenoh file (configs/zenoh-*.json5) sets the mode and transport; on top of it this
 adds the node's own listen endpoints, connects to every other node the fleet lists, and with a
 certificate folder switches on mTLS and the access control that lets only the ground station's
-certificate publish goal sets and fleet commands. No zenoh import at module level: `fleet --help`
-and the wire tests stay light.
+certificate publish goal sets and fleet commands. The access control is built here from the fleet
+config (fleet name, ground-station id): no shipped file names a fleet. A Zenoh file that brings
+access control of its own must keep robots off this fleet's ground-station keys, or the node
+refuses to start. No zenoh import at module level: `fleet --help` and the wire tests stay light.
 """
 
 from __future__ import annotations
@@ -46,6 +48,41 @@ def access_control(cfg: FleetConfig) -> dict:
     }
 
 
+def protects(acl: dict, cfg: FleetConfig) -> bool:
+    """Whether an access-control block keeps every certificate but the ground station's from putting
+    on this fleet's goal-set and command keys: a deny rule (ingress, put) over both keys applied to
+    the subject without attributes (which catches every peer no other subject names), or a
+    default deny that no rule opens for that subject. The block this module builds passes."""
+    import zenoh
+
+    if not isinstance(acl, dict) or not acl.get("enabled"):
+        return False
+    keys = [zenoh.KeyExpr(wire.goals_key(cfg.fleet)), zenoh.KeyExpr(wire.command_key(cfg.fleet))]
+    rules = {r.get("id"): r for r in acl.get("rules") or [] if isinstance(r, dict)}
+    catch_all = {s.get("id") for s in acl.get("subjects") or []  # Zenoh lists unset attributes as null
+                 if isinstance(s, dict) and not any(v for k, v in s.items() if k != "id")}
+
+    def covers(rule: dict) -> bool:
+        try:
+            exprs = [zenoh.KeyExpr(e) for e in rule.get("key_exprs") or []]
+        except Exception:
+            return False
+        return ("ingress" in (rule.get("flows") or ["ingress", "egress"])
+                and "put" in (rule.get("messages") or ["put"])
+                and all(any(e.includes(k) for e in exprs) for k in keys))
+
+    applied = [rules[r] for p in acl.get("policies") or [] if isinstance(p, dict)
+               and catch_all & set(p.get("subjects") or []) for r in p.get("rules") or [] if r in rules]
+    if any(r.get("permission") == "deny" and covers(r) for r in applied):
+        return True
+    opened = any(r.get("permission") == "allow" and any(
+        zenoh.KeyExpr(e).intersects(k) for e in r.get("key_exprs") or [] for k in keys) for r in applied)
+    return acl.get("default_permission") == "deny" and not opened
+
+
+SECURE_PROTOCOLS = ("tls", "quic")
+
+
 def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = None):
     """The zenoh.Config of `node` (a robot id or the ground station id)."""
     import zenoh
@@ -60,9 +97,12 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
             zc = zenoh.Config.from_file(str(path))
         else:
             zc = zenoh.Config.from_json5(json.dumps(DEFAULT_ZENOH))
+        none_asked = listen is not None and not listen
         if listen is None:
             listen = cfg.ground_station_listen if node == cfg.ground_station else cfg.robot(node).listen
-        if listen:
+        if listen or (none_asked and cfg.certs is not None):
+            # No listen endpoint asked for (an observer beside a running ground station): none, rather
+            # than Zenoh's default tcp/[::]:0, which a TLS-only transport refuses.
             zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
         connect = cfg.endpoints(exclude=node)
         if connect:
@@ -77,9 +117,18 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
                         "listen_certificate": str(cert), "listen_private_key": str(key),
                         "connect_certificate": str(cert), "connect_private_key": str(key)})
             zc.insert_json5("transport/link/tls", json.dumps(tls))
+            plain = [e for e in list(listen or ()) + connect if e.partition("/")[0] not in SECURE_PROTOCOLS]
+            if plain:
+                raise ConfigError(f"the fleet config has certs, but {node} would use {plain[0]}, which is not TLS: "
+                                  "give every listen endpoint as tls/host:port")
             acl = _get(zc, "access_control") or {}
             if not acl.get("enabled"):
                 zc.insert_json5("access_control", json.dumps(access_control(cfg)))
+            elif not protects(acl, cfg):
+                raise ConfigError(f"the access control in {path} does not keep robots off fleet {cfg.fleet}'s "
+                                  f"ground-station keys ({wire.ground_station_keys(cfg.fleet)}): remove it (the "
+                                  "agent builds one from the fleet config) or deny them to every certificate but "
+                                  f"{cfg.ground_station!r}")
     except ConfigError:
         raise
     except Exception as exc:  # zenoh raises ZError for a bad file or key
