@@ -6,6 +6,7 @@ The agent daemon uses only the ``Autopilot`` interface::
     autopilot.start()                          # connect, wait for the vehicle, request telemetry
     autopilot.go_to(np.array([30.0, 10.0, 8.0]))   # fleet frame, ENU metres; geofence-checked
     autopilot.status()                         # flat scalars (state, reason, error, ...), for `fleet status`
+    autopilot.health()                         # ("ok", None) / ("degraded", why) / ("lost", why): serve a goal?
     autopilot.close()
 
 ``go_to`` / ``hold`` / ``land`` / ``rtl`` / ``failsafe`` return at once: the MAVLink sequence (mode switch,
@@ -24,10 +25,12 @@ faster than ``speed_max`` (a "carrot" that is also kept close to the vehicle), a
 DO_CHANGE_SPEED; when nothing at all comes from the vehicle for ``link_timeout`` seconds (any message
 proves the link alive, not only the heartbeat), or the agent calls ``failsafe(reason)`` because the
 mission or ground station went silent, the configured ``failsafe_action`` (hold, land or rtl) is
-commanded. A link back within ``resume_timeout`` resumes the goal that stood, or one given meanwhile;
-telemetry is asked for again on every (re)connect. A sequence that fails leaves the vehicle commanded
-(failsafe action in the air, disarmed on the ground), never hovering unattended in GUIDED; ``status()``
-says which, and why (see ``docs/autopilot.md``). ``close()`` only stops this link: the vehicle then
+commanded. A link back within ``link_lost_grace_s`` (and ``resume_timeout``) resumes the goal that
+stood, or one given meanwhile; telemetry is asked for again on every (re)connect. A sequence that fails
+leaves the vehicle commanded (failsafe action in the air, disarmed on the ground), never hovering
+unattended in GUIDED; ``status()`` says which, and why, and ``health()`` whether the vehicle can still
+serve a goal (its contract, which the daemon relies on, is in ``MavlinkAutopilot.health`` and
+``docs/autopilot.md``). ``close()`` only stops this link: the vehicle then
 applies its own failsafe (PX4: offboard loss; ArduPilot: holds its last position target).
 
 The package is split the way MAVSDK splits its plugins, one module per concern:
