@@ -37,7 +37,8 @@ import time
 
 import numpy as np
 
-from agent.config import FleetConfig
+from agent import signing
+from agent.config import FleetConfig, coordinates_error
 from fleet import wire
 from fleet.mission import Decided, MissionProtocol, Note, Plan
 from fleet.resolve import RobotResolver
@@ -162,6 +163,13 @@ class Agent:
         self._live = None
         self._alone_since: float | None = None  # monotonic: since when no other robot is alive
         self.session = None
+        # Who sent what (agent.signing): None when the fleet does not sign (plain loopback).
+        self.keys = signing.load(cfg, robot_id)
+        self._goal_sigs: collections.OrderedDict[str, bytes] = collections.OrderedDict()  # mission -> gs signature
+        self._command_ids: collections.deque = collections.deque(maxlen=256)  # of the commands carried out
+        self._command_at = -math.inf  # issued_at of the last command carried out: older ones are replays
+        self._peer_time: dict[str, float] = {}  # robot -> `t` of its latest flight state (older: a replay)
+        self._refused: tuple[wire.GoalSet, str] | None = None  # a goal set refused whole, and why
 
     # ------------------------------------------------------------------ plumbing
 
@@ -178,7 +186,7 @@ class Agent:
 
     def _on_control(self, sample) -> None:
         """Goal sets and fleet commands: handled by the agent thread."""
-        self._push(("msg", str(sample.key_expr), sample.payload.to_bytes()))
+        self._push(("msg", str(sample.key_expr), sample.payload.to_bytes(), sample.attachment))
 
     def _on_mission(self, sample) -> None:
         """Joins, rounds, claims and decisions: decoded and filed here, on the zenoh thread."""
@@ -199,7 +207,10 @@ class Agent:
                 with self._wake:
                     self.counters.dropped["not_neighbour"] += 1
                 return
-            msg = wire.decode(key, sample.payload.to_bytes(), k)
+            payload = sample.payload.to_bytes()
+            if self.keys is not None:  # nothing is decoded before its sender is known
+                self.keys.check(key, payload, sample.attachment, k.robot)
+            msg = wire.decode(key, payload, k)
         except wire.WireError as exc:
             with self._wake:
                 self.counters.reject(exc.reason, key, str(exc))
@@ -219,7 +230,11 @@ class Agent:
             return
         key = str(sample.key_expr)
         try:
-            msg = wire.decode(key, sample.payload.to_bytes())
+            k = wire.parse_key(key)
+            payload = sample.payload.to_bytes()
+            if self.keys is not None:
+                self.keys.check(key, payload, sample.attachment, k.robot)
+            msg = wire.decode(key, payload, k)
         except wire.WireError as exc:
             with self._wake:
                 self.counters.reject(exc.reason, key, str(exc))
@@ -230,6 +245,15 @@ class Agent:
             if msg.robot not in self.fleet_ids or msg.fleet != self.cfg.fleet:
                 self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
                 return
+            # A claim is only as good as it is fresh: one from another clock era or older than the
+            # last one heard from that robot is a replay (a recorded "cost 0" would win every goal).
+            if abs(msg.time - time.time()) > self.cfg.clock_skew:
+                self.counters.reject("clock_skew", key, f"state dated {msg.time - time.time():+.0f} s from now")
+                return
+            if msg.time <= self._peer_time.get(msg.robot, -math.inf):
+                self.counters.dropped["stale_state"] += 1
+                return
+            self._peer_time[msg.robot] = msg.time
             self._peers[msg.robot] = (time.monotonic(), msg)  # no wake-up: the state tick reads it
 
     def _on_liveliness(self, sample) -> None:
@@ -261,35 +285,53 @@ class Agent:
 
     def _on_query(self, query) -> None:
         # The reply is a snapshot encoded by the agent thread: no state is read half-updated.
-        query.reply(wire.assignment_key(self.cfg.fleet, self.id), self.last_assignment)
+        key, payload = wire.assignment_key(self.cfg.fleet, self.id), self.last_assignment
+        query.reply(key, payload, attachment=None if self.keys is None else self.keys.sign(key, payload))
 
     def _on_current(self, query) -> None:
         standing = self._standing  # replaced whole, never changed in place: a consistent snapshot
         if standing is not None:  # as this robot's answer (the key names the sender)
-            query.reply(wire.current_key(self.cfg.fleet, self.id),
-                        wire.encode(dataclasses.replace(standing, robot=self.id)))
+            key = wire.current_key(self.cfg.fleet, self.id)
+            payload = wire.encode(dataclasses.replace(standing, robot=self.id))
+            query.reply(key, payload, attachment=None if self.keys is None else self.keys.sign(
+                key, payload, self._goal_sigs.get(standing.base.mission)))
 
     def _on_reply(self, reply) -> None:
         try:
-            self._push(("reply", reply.ok.payload.to_bytes()))
+            ok = reply.ok
+            self._push(("reply", str(ok.key_expr), ok.payload.to_bytes(), ok.attachment))
         except Exception:  # an error reply: nothing to learn from it
             pass
 
     def _publish(self, key: str, msg, realtime: bool = True) -> None:
         import zenoh
 
+        payload = wire.encode(msg)
+        base_sig = self._goal_sigs.get(msg.base.mission) if isinstance(msg, wire.Replan) else None
         if realtime:
-            self._put(key, wire.encode(msg))
-        else:  # state: best effort
-            self.session.put(key, wire.encode(msg), congestion_control=zenoh.CongestionControl.DROP,
-                             priority=zenoh.Priority.DATA_LOW)
+            self._put(key, payload, base_sig)
+        elif self._fits(key, payload):  # state: best effort
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP,
+                             priority=zenoh.Priority.DATA_LOW,
+                             attachment=None if self.keys is None else self.keys.attach(key, payload))
 
-    def _put(self, key: str, payload: bytes) -> None:
-        """Mission traffic: reliable, never dropped on congestion, sent at once."""
+    def _put(self, key: str, payload: bytes, base_sig: bytes | None = None) -> None:
+        """Mission traffic: reliable, never dropped on congestion, sent at once; signed when the fleet
+        signs (a re-plan carries its base goal set's signature by the ground station)."""
         import zenoh
 
+        if not self._fits(key, payload):
+            return
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
-                         priority=zenoh.Priority.REAL_TIME, express=True)
+                         priority=zenoh.Priority.REAL_TIME, express=True,
+                         attachment=None if self.keys is None else self.keys.attach(key, payload, base_sig))
+
+    def _fits(self, key: str, payload: bytes) -> bool:
+        # Every receiver refuses a message beyond the limit: better said here, once, than sent.
+        if len(payload) <= wire.MAX_PAYLOAD:
+            return True
+        log.error("not sent: %d bytes on %s exceed the %d-byte message limit", len(payload), key, wire.MAX_PAYLOAD)
+        return False
 
     def _pump(self, deadline: float, until=None) -> bool:
         """Handle what arrives until `until()` holds (True) or the monotonic deadline passes (False).
@@ -329,41 +371,91 @@ class Agent:
 
     def _handle(self, item) -> None:
         """Work queued for the agent thread: goal sets, commands, assignment replies."""
-        if item[0] == "reply":
-            self._catch_up(item[1])
-            return
-        _, key, payload = item
+        kind, key, payload, attachment = item
+        base_sig = None
         try:
+            sender = signing.sender_of(self.cfg, key)
+            if self.keys is not None:  # nothing is decoded before its sender is known
+                base_sig = self.keys.check(key, payload, attachment, sender)
+            if kind == "reply":
+                self._catch_up(payload, sender)
+                return
             msg = wire.decode(key, payload)
+            if isinstance(msg, wire.Replan) and self.keys is not None:
+                self.keys.check_base(msg.base, base_sig)  # the goals are the ground station's, as it sent them
         except wire.WireError as exc:
             with self._wake:
                 self.counters.reject(exc.reason, key, str(exc))
             return
         if isinstance(msg, wire.GoalSet):
             with self._wake:
+                if self.keys is not None:  # what its re-plans carry along (verified above)
+                    self._keep_signature(msg.mission, signing.Keyring.signature_of(attachment))
                 self._on_goals(msg)
+            self._refuse_pending()
         elif isinstance(msg, wire.Replan):
             with self._wake:
+                if self.keys is not None:
+                    self._keep_signature(msg.base.mission, base_sig)
                 self._on_replan(msg)
+            self._refuse_pending()
         elif isinstance(msg, wire.Command):
             self._on_command(msg)
         else:
             with self._wake:
                 self.counters.reject("mismatch", key, "not a goal set or command")
 
-    def _on_goals(self, goals: wire.GoalSet) -> None:
+    def _keep_signature(self, mission: str, sig: bytes | None) -> None:
+        """The ground station's signature of a goal set, for the re-plans of it (under the lock)."""
+        if sig is not None:
+            self._goal_sigs[mission] = sig
+            self._goal_sigs.move_to_end(mission)
+            while len(self._goal_sigs) > 64:
+                self._goal_sigs.popitem(last=False)
+
+    def _on_goals(self, goals: wire.GoalSet) -> bool:
+        """Take a goal set (under the lock); False when it is refused or not newer."""
         if goals.fleet != self.cfg.fleet:
             self.counters.reject("foreign", "goals", f"fleet {goals.fleet}")
-            return
+            return False
+        # A goal set dated ahead of our clock would stay the newest until then and pin the fleet; one
+        # dated long ago is a replay. A re-plan keeps its base's date (re-plans are ordered by
+        # generation), so only a base dated ahead is refused.
+        skew = goals.issued_at - time.time()
+        if skew > self.cfg.clock_skew or (goals.base is None and skew < -self.cfg.clock_skew):
+            self.counters.reject("clock_skew", "goals", f"goal set {goals.mission} issued {skew:+.1f} s from this "
+                                                        f"robot's clock (clock_skew {self.cfg.clock_skew:g} s)")
+            log.warning("refused goal set %s: issued %+.1f s from this robot's clock (clock_skew %g s): is a clock "
+                        "wrong?", goals.mission, skew, self.cfg.clock_skew)
+            return False
         if goals.order <= self._last_order:
             self.counters.dropped["stale_goals"] += 1
             log.info("ignored goal set %s: not newer than %s", goals.mission, self._last_order[1])
-            return
+            return False
+        why = coordinates_error(goals.ids, goals.positions)
+        if why is not None:  # one bad goal invalidates the set: the robot takes no part and says why
+            self._last_order = goals.order
+            self._refused = (goals, f"goal set {goals.mission} refused: {why}")
+            return False
         self._last_order = goals.order
         self._pending = goals
         # The mission it starts takes the robots ready now: every cause of a re-plan seen so far is served.
         now = time.monotonic()
         self._triggers = [t for t in self._triggers if t[0] > now]
+        return True
+
+    def _refuse_pending(self) -> None:
+        """A goal set refused whole (agent thread, not under the lock): hold, and the state says why."""
+        refused, self._refused = self._refused, None
+        if refused is None:
+            return
+        log.error("%s", refused[1])
+        self.counters.dropped["refused_goals"] += 1
+        if self.mission is None:  # a running mission goes on: the set refused does not supersede it
+            self.status, self.refusal = "goal_refused", refused[1]
+            self.goal, self.goal_id, self._flight = None, None, None
+            self._hold_here()
+            self._next_state = 0.0
 
     def _on_replan(self, replan: wire.Replan) -> None:
         """A robot's proposal to re-assign the standing goals (under the lock)."""
@@ -392,6 +484,21 @@ class Agent:
     def _on_command(self, cmd: wire.Command) -> None:
         if cmd.robots is not None and self.id not in cmd.robots:
             return
+        skew = cmd.issued_at - time.time()
+        with self._wake:
+            if abs(skew) > self.cfg.clock_skew:
+                self.counters.reject("clock_skew", "command", f"{cmd.command} ({cmd.id}) issued {skew:+.1f} s from "
+                                                              f"this robot's clock")
+                return
+            # A recorded command played again (the same id, or older than the last one carried out)
+            # would undo what the ground station asked since.
+            if cmd.id in self._command_ids or cmd.issued_at <= self._command_at:
+                self.counters.dropped["replayed_command"] += 1
+                log.warning("refused fleet command %s (%s): a replay (not newer than the last one)", cmd.command,
+                            cmd.id)
+                return
+            self._command_ids.append(cmd.id)
+            self._command_at = cmd.issued_at
         log.info("fleet command %s (%s)", cmd.command, cmd.id)
         try:
             getattr(self.autopilot, cmd.command)()
@@ -577,10 +684,12 @@ class Agent:
             except Exception as exc:
                 log.error("withdrawing the ready token: %s", exc)
 
-    def _catch_up(self, payload: bytes) -> None:
-        """A reply of another agent's assignment queryable: adopt our own goal of the last mission."""
+    def _catch_up(self, payload: bytes, replier: str) -> None:
+        """A reply of another agent's assignment queryable (`replier`, whom its key names and, when
+        the fleet signs, who signed it): adopt our own goal of the last mission."""
         try:
             reply = wire.decode_assignment(payload)
+            signing.check_assignment(reply, replier, self.fleet_ids)
         except wire.WireError as exc:
             self.counters.reject(exc.reason, "assignment reply", str(exc))
             return
@@ -748,7 +857,9 @@ class Agent:
         try:
             self.autopilot.go_to(goal_pos)
             # A link that is down or starting keeps the goal and flies it when the vehicle is back.
-            waiting = (self.autopilot.status() or {}).get("state") in ("link_lost", "connecting")
+            health = getattr(self.autopilot, "health", None)
+            waiting = ((self.autopilot.status() or {}).get("state") in ("link_lost", "connecting")
+                       or (health is not None and health()[0] == "degraded"))
             self.status = "waiting_link" if waiting else "flying"
         except Exception as exc:
             log.error("autopilot refused the goal: %s", exc)

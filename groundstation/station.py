@@ -22,7 +22,8 @@ import time
 
 import numpy as np
 
-from agent.config import FleetConfig, endpoint_port
+from agent import signing
+from agent.config import FleetConfig, coordinates_error, endpoint_port
 from agent.transport import zenoh_config, zenoh_error
 from fleet import wire
 from fleet.errors import FleetError
@@ -55,8 +56,12 @@ class GroundStation:
         self.done: dict[str, dict[str, wire.Done]] = collections.defaultdict(dict)
         self.joins: dict[str, dict[str, wire.Join]] = collections.defaultdict(dict)
         self.invalid = 0
+        self.invalid_by_reason: collections.Counter = collections.Counter()
         self.session = None
         self._decls: list = []
+        self.keys = signing.load(cfg, cfg.ground_station)  # None: the fleet does not sign
+        self._members = set(cfg.robot_ids)
+        self._issued = 0.0  # issued_at of our last goal set or command: each later one is strictly later
 
     def __enter__(self) -> GroundStation:
         self.session = self._open()
@@ -103,10 +108,17 @@ class GroundStation:
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = wire.decode(key, sample.payload.to_bytes())
-        except wire.WireError:
+            k = wire.parse_key(key)
+            if k.robot not in self._members:  # decisions of ids outside the fleet are no decisions
+                raise wire.WireError("unknown_sender", f"robot {k.robot!r} is not in the fleet")
+            payload = sample.payload.to_bytes()
+            if self.keys is not None:
+                self.keys.check(key, payload, sample.attachment, k.robot)
+            msg = wire.decode(key, payload, k)
+        except wire.WireError as exc:
             with self._cond:
                 self.invalid += 1
+                self.invalid_by_reason[exc.reason] += 1
             return
         with self._cond:
             if isinstance(msg, wire.Done):
@@ -149,17 +161,52 @@ class GroundStation:
     def _put(self, key: str, payload: bytes) -> None:
         import zenoh
 
+        if len(payload) > wire.MAX_PAYLOAD:  # every agent would refuse it: say so, send nothing
+            raise FleetError(f"the message on {key} is {len(payload)} bytes; agents accept at most "
+                             f"{wire.MAX_PAYLOAD} (1 MiB): send fewer goals")
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
-                         priority=zenoh.Priority.REAL_TIME, express=True)
+                         priority=zenoh.Priority.REAL_TIME, express=True,
+                         attachment=None if self.keys is None else self.keys.attach(key, payload))
+
+    def _issued_at(self) -> float:
+        """Now, and strictly after our last message: the agents refuse a command that is not newer
+        than the last they carried out (a replay), and keep the newest goal set."""
+        self._issued = max(time.time(), self._issued + 1e-6)
+        return self._issued
+
+    def _reply(self, reply):
+        """A query reply's sample, or None when it is an error or its sender cannot be verified."""
+        ok = reply.ok
+        if ok is None:
+            return None
+        key, payload = str(ok.key_expr), ok.payload.to_bytes()
+        try:
+            sender = signing.sender_of(self.cfg, key)
+            if sender not in self._members:
+                raise wire.WireError("unknown_sender", f"{sender!r} is not in the fleet")
+            base_sig = None if self.keys is None else self.keys.check(key, payload, ok.attachment, sender)
+        except wire.WireError as exc:
+            with self._cond:
+                self.invalid += 1
+                self.invalid_by_reason[exc.reason] += 1
+            return None
+        return key, payload, sender, base_sig
 
     def publish_goals(self, ids: list[str], positions: np.ndarray, mission: str | None = None,
                       priorities=None) -> wire.GoalSet:
         positions = np.asarray(positions, dtype=np.float64)
+        if len(ids) != len(positions) or positions.ndim != 2 or positions.shape[1] != 3:
+            raise FleetError(f"{len(ids)} goal ids for positions of shape {positions.shape}: one [x, y, z] per goal")
+        if not 0 < len(ids) <= wire.MAX_GOALS:
+            raise FleetError(f"{len(ids)} goals; a goal set has 1 to {wire.MAX_GOALS}")
+        why = coordinates_error(ids, positions)
+        if why is not None:
+            raise FleetError(f"goal set refused: {why}")
         check_geofence(self.cfg, ids, positions)
         from groundstation.goals import check_message_size
 
         check_message_size(self.cfg.fleet, list(ids), positions)
-        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), time.time(), tuple(ids), positions,
+        goals = wire.GoalSet(self.cfg.fleet, mission or new_mission_id(), self._issued_at(), tuple(ids), positions,
                              None if priorities is None else np.asarray(priorities, dtype=np.int64))
         self._put(wire.goals_key(self.cfg.fleet), wire.encode(goals))
         return goals
@@ -255,9 +302,16 @@ class GroundStation:
         try:
             replies = self.session.get(wire.assignment_key(self.cfg.fleet), timeout=timeout)
             for reply in replies:
+                got = self._reply(reply)
+                if got is None:
+                    continue
                 try:
-                    rep = wire.decode_assignment(reply.ok.payload.to_bytes())
-                except Exception:
+                    rep = wire.decode_assignment(got[1])
+                    signing.check_assignment(rep, got[2], self._members)
+                except Exception as exc:  # a reply that does not parse, or not its sender's: not ours to trust
+                    with self._cond:
+                        self.invalid += 1
+                        self.invalid_by_reason[getattr(exc, "reason", "schema")] += 1
                     continue
                 if mission is not None and rep["mission"] != mission:
                     continue
@@ -273,9 +327,14 @@ class GroundStation:
         best = None
         try:
             for reply in self.session.get(wire.current_key(self.cfg.fleet), timeout=timeout):
+                got = self._reply(reply)
+                if got is None:  # an error reply, or one whose sender cannot be verified
+                    continue
                 try:
-                    msg = wire.decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
-                except Exception:  # an error reply, or a reply that does not parse: not ours to trust
+                    msg = wire.decode(got[0], got[1])
+                    if self.keys is not None and isinstance(msg, wire.Replan):
+                        self.keys.check_base(msg.base, got[3])  # goals that we signed, as we signed them
+                except Exception:  # a reply that does not parse: not ours to trust
                     continue
                 if isinstance(msg, wire.Replan) and msg.fleet == self.cfg.fleet and msg.robot in (
                         set(self.cfg.robot_ids) | {self.cfg.ground_station}):
@@ -287,7 +346,7 @@ class GroundStation:
         return None if best is None else best[1]
 
     def send_command(self, command: str, robots: list[str] | None) -> wire.Command:
-        cmd = wire.Command(self.cfg.fleet, command, None if robots is None else tuple(robots), time.time(),
+        cmd = wire.Command(self.cfg.fleet, command, None if robots is None else tuple(robots), self._issued_at(),
                            secrets.token_hex(4))
         self._put(wire.command_key(self.cfg.fleet), wire.encode(cmd))
         return cmd
