@@ -716,7 +716,8 @@ class Agent:
                          if v is None or isinstance(v, bool | int | float | str)}
         except Exception as exc:
             pos, ap_status = None, {"error": str(exc)[:200]}
-        if self.status == "waiting_link" and ap_status.get("state") not in ("link_lost", "connecting"):
+        if (self.status == "waiting_link" and ap_status.get("state") not in ("link_lost", "connecting")
+                and ap_status.get("health", "ok") != "degraded"):
             self.status = "flying"  # the link is back and flies the goal it kept
         with self._wake:
             info = {"autopilot": ap_status, "counters": self.counters.as_info(), "timings": self.last_timings}
