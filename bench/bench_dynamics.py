@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -67,12 +68,18 @@ def kill_runs(args, ks) -> list[dict]:
         r["killed"] = f"r{k}"
         runs.append(r)
         took = [x for x in r.get("reassignments", []) if x.get("from") == f"r{k}"]
-        print(f"  kill:r{k}@2  "
+        applied = next((f.get("applied_s") for f in r.get("faults", []) if f["kind"] == "kill"), None)
+        r["load"] = os.getloadavg()[0]  # the host is shared: a pause in the setpoints may be its doing
+        gaps = r.get("setpoint_gaps") or {}
+        worst = max(gaps.items(), key=lambda kv: kv[1]["max_gap_s"], default=None)
+        print(f"  kill:r{k}@2 (applied at {applied} s, lost: {r.get('lost')})  "
               + (r["failed"] if "failed" in r else
                  f"served {len(r['goals_served'])}/{args.goals}, re-plans {len(r['replans'])}, "
                  + (f"its goal to {took[0]['to']} {took[0].get('after_detection_s')} s after detection"
                     if took else "its goal: " + ("none held" if r["assignment"][k] < 0 else "not re-assigned"))
-                 + (f", errors: {r['errors']}" if r["errors"] else "") + f"  ({r['wall_s']:.0f} s)"), flush=True)
+                 + (f", longest setpoint gap {worst[1]['max_gap_s']:.3f} s ({worst[0]})" if worst else "")
+                 + (f", errors: {r['errors']}" if r["errors"] else "")
+                 + f"  ({r['wall_s']:.0f} s, load {r['load']:.1f})"), flush=True)
     return runs
 
 

@@ -552,7 +552,9 @@ def _agent_state(st) -> tuple[str, str | None]:
 def _dead_agents(fl, killed=()) -> str | None:
     """An agent that exited on its own (not one the demo killed): what its log says last."""
     for rid, proc in fl.procs.items():
-        if rid not in killed and proc.poll() is not None:
+        # poll() first: the fault thread names a robot killed before it kills it, so one that is dead
+        # by our hand is in `killed` by the time poll() sees it (the other order races with it).
+        if proc.poll() is not None and rid not in killed:
             tail = fl.log(rid).strip().splitlines()[-5:]
             return f"agent {rid} exited with code {proc.returncode}: " + " | ".join(tail)
     return None
