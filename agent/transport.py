@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import re
+import stat
 
 from agent.certs import CA_CERT, cert_paths
 from agent.config import ConfigError, FleetConfig
@@ -112,6 +113,9 @@ def zenoh_config(cfg: FleetConfig, node: str, listen: tuple[str, ...] | None = N
             for p in (cfg.certs / CA_CERT, cert, key):
                 if not p.exists():
                     raise ConfigError(f"missing {p}: create the fleet's certificates with `fleet certs init`")
+            mode = stat.S_IMODE(key.stat().st_mode)
+            if mode & 0o077:  # as ssh: a private key others can read is no proof of who holds it
+                raise ConfigError(f"{key} is readable by others (mode {mode:o}): chmod 600 {key}")
             tls = {k: v for k, v in (_get(zc, "transport/link/tls") or {}).items() if v is not None}
             tls.update({"root_ca_certificate": str(cfg.certs / CA_CERT), "enable_mtls": True,
                         "listen_certificate": str(cert), "listen_private_key": str(key),

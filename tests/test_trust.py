@@ -186,6 +186,13 @@ def test_keys_are_the_owners_and_certificates_chain_to_the_fleet_ca(pki, tmp_pat
             signing.Keyring(pki, "r1")
     finally:
         os.chmod(key, 0o600)
+    tls_key = pki.certs / "r1.key"
+    os.chmod(tls_key, 0o644)
+    try:
+        with pytest.raises(fleet_config.ConfigError, match="readable by others"):
+            transport.zenoh_config(pki, "r1")
+    finally:
+        os.chmod(tls_key, 0o600)
     # A signing certificate of another CA (another fleet's, or made up) is refused at start.
     other = tmp_path / "other"
     certs.init(other, "other", ["r2"], "gs")
