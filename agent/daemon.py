@@ -434,8 +434,7 @@ class Agent:
             return False
         why = coordinates_error(goals.ids, goals.positions)
         if why is not None:  # one bad goal invalidates the set: the robot takes no part and says why
-            self._last_order = goals.order
-            self._refused = (goals, f"goal set {goals.mission} refused: {why}")
+            self._refused = (goals, f"goal set {goals.mission} refused: {why}")  # and it orders nothing
             return False
         self._last_order = goals.order
         self._pending = goals

@@ -188,7 +188,8 @@ def plain_attacks(workdir: Path, rng) -> list[tuple[str, bool]]:
                 time.sleep(1.5)
                 st = states(fl)
                 alive = all(p.poll() is None for p in fl.procs.values())
-                out.append((name, alive and all(s.status == "goal_refused" and s.mission == mid for s in st.values())))
+                out.append((name, alive and all(s.status == "goal_refused" and (s.mission == mid or mid in s.info.get(
+                    "error", "")) for s in st.values())))
             atk.put(wire.goals_key(fleet), wire.encode(wire.GoalSet(fleet, "m2100", 4102444800.0,
                                                                     tuple(f"g{j}" for j in range(N)), layout(rng)[1])))
             time.sleep(0.5)

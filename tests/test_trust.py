@@ -330,7 +330,8 @@ def test_a_goal_beyond_every_bound_is_refused_with_the_reason(plain):
         gs.session.put(wire.goals_key(fl.cfg.fleet), wire.encode(bad))  # sent past the station's checks
         seen = wait_until(lambda: (lambda st: st if all(s.status == "goal_refused" for s in st.values()) else None)(
             states(fl, 0.2)), 15, "every agent refusing the goal set")
-        assert all("beyond" in s.info.get("error", "") and s.mission == "mfar" for s in seen.values()), seen
+        assert all("goal set mfar refused" in s.info.get("error", "") and "beyond" in s.info["error"]
+                   for s in seen.values()), seen
         with pytest.raises(Exception, match="beyond 1e\\+06 m"):
             gs.publish_goals(["g0", "g1", "g2"], far)  # the ground station refuses it itself
         g, rep = mission(gs, 3)
