@@ -875,49 +875,51 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             goals = gs.publish_goals(goal_ids, plan.goal_pos)
             wall0 = goals.issued_at
             runner = FaultRunner(faults, fl, gs, vehicles, ids, t_assign).start()
-            timeout = cfg.barrier_timeout + (10 + 2 * n) * cfg.round_timeout + 2.0
+            try:
+                timeout = cfg.barrier_timeout + (10 + 2 * n) * cfg.round_timeout + 2.0
 
-            def replanned(r: str) -> bool:  # a loss during the assignment: the survivors re-plan at once
-                st = gs.states.get(r)
-                rp = st.info.get("replan") if st is not None and isinstance(st.info, dict) else None
-                return isinstance(rp, dict) and rp.get("base") == goals.mission and st.status not in BUSY
+                def replanned(r: str) -> bool:  # a loss during the assignment: the survivors re-plan at once
+                    st = gs.states.get(r)
+                    rp = st.info.get("replan") if st is not None and isinstance(st.info, dict) else None
+                    return isinstance(rp, dict) and rp.get("base") == goals.mission and st.status not in BUSY
 
-            def undecided() -> list[str]:
-                """Who the assignment still waits for: not a robot a fault hit, gone, or sitting it out."""
-                done_now, joins = gs.done[goals.mission], gs.joins[goals.mission]
-                hit = {rec["robot"] for rec in runner.records if "applied_s" in rec}
-                return [r for r in ids if r not in done_now and not replanned(r) and r not in hit
-                        and r in gs.ready and not (r in joins and joins[r].sit_out)]
+                def undecided() -> list[str]:
+                    """Who the assignment still waits for: not a robot a fault hit, gone, or sitting it out."""
+                    done_now, joins = gs.done[goals.mission], gs.joins[goals.mission]
+                    hit = {rec["robot"] for rec in runner.records if "applied_s" in rec}
+                    return [r for r in ids if r not in done_now and not replanned(r) and r not in hit
+                            and r in gs.ready and not (r in joins and joins[r].sit_out)]
 
-            gs.wait(lambda: not undecided(), timeout)
-            late = undecided()
-            report = gs.collect(goals, set(gs.done[goals.mission]) & set(ids), 0.0)  # the report of those in
-            seconds["assign"] = time.monotonic() - t_assign
-            done = dict(gs.done[goals.mission])
-            if late:
-                dead = _dead_agents(fl, runner.killed)
-                raise FleetFailed(f"no decision from {', '.join(late)} within {timeout:.0f} s"
-                                  + (f"; {dead}" if dead else ""))
-            # Killed or stopped before they decided, or their decision superseded by a re-plan.
-            out["undecided"] = [r for r in ids if r not in done]
-            assignment = np.array([done[r].goal if r in done else -1 for r in ids], dtype=np.int64)
-            positions = np.array([done[r].position if r in done else gs.states[r].position for r in ids],
-                                 dtype=np.float64)
-            summary, costs, adjacency = _assignment_summary(ids, goal_ids, done, positions, plan.goal_pos,
-                                                            assignment, cfg, report)
-            out.update(summary)
-            out["robot_pos"] = positions.round(4).tolist()
-            if opts.save_instance is not None:
-                _save_instance(opts.save_instance, costs, adjacency, positions, plan.goal_pos, plan.comm_range)
-                out["instance"] = str(opts.save_instance)
+                gs.wait(lambda: not undecided(), timeout)
+                late = undecided()
+                report = gs.collect(goals, set(gs.done[goals.mission]) & set(ids), 0.0)  # the report of those in
+                seconds["assign"] = time.monotonic() - t_assign
+                done = dict(gs.done[goals.mission])
+                if late:
+                    dead = _dead_agents(fl, runner.killed)
+                    raise FleetFailed(f"no decision from {', '.join(late)} within {timeout:.0f} s"
+                                      + (f"; {dead}" if dead else ""))
+                # Killed or stopped before they decided, or their decision superseded by a re-plan.
+                out["undecided"] = [r for r in ids if r not in done]
+                assignment = np.array([done[r].goal if r in done else -1 for r in ids], dtype=np.int64)
+                positions = np.array([done[r].position if r in done else gs.states[r].position for r in ids],
+                                     dtype=np.float64)
+                summary, costs, adjacency = _assignment_summary(ids, goal_ids, done, positions, plan.goal_pos,
+                                                                assignment, cfg, report)
+                out.update(summary)
+                out["robot_pos"] = positions.round(4).tolist()
+                if opts.save_instance is not None:
+                    _save_instance(opts.save_instance, costs, adjacency, positions, plan.goal_pos, plan.comm_range)
+                    out["instance"] = str(opts.save_instance)
 
-            flight = _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, goals, assignment,
-                          positions, rows, view, t_assign, wall0)
-            seconds["fly"] = flight.pop("fly_s")
-            seconds["total"] = time.monotonic() - t0
-            out.update(flight)
-            _flown_summary(out, costs, assignment, ids, goal_ids)
-            runner.close()
+                flight = _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, goals, assignment,
+                              positions, rows, view, t_assign, wall0)
+                seconds["fly"] = flight.pop("fly_s")
+                seconds["total"] = time.monotonic() - t0
+                out.update(flight)
+                _flown_summary(out, costs, assignment, ids, goal_ids)
+            finally:  # no fault may fall on a fleet that is stopping
+                runner.close()
             t_stop = time.monotonic()
         # Leaving the blocks stopped the agents (SIGTERM) and closed the ground station's session.
     finally:
