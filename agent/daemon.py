@@ -1058,7 +1058,10 @@ class Agent:
                 if self.status == "starting":
                     self.status = "idle"
                 log.info("robot %s ready (fleet %s, %d robots alive)", self.id, fleet, len(self.alive_robots))
-                session.get(wire.assignment_key(fleet), self._on_reply, timeout=1.0)
+                # Every reply, unconsolidated: Zenoh would otherwise keep one per key, and a forged
+                # reply on a robot's key could shut out that robot's own.
+                session.get(wire.assignment_key(fleet), self._on_reply, timeout=1.0,
+                            consolidation=zenoh.ConsolidationMode.NONE)
                 while True:
                     if self._pending is not None:
                         try:

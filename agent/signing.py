@@ -181,7 +181,7 @@ class Keyring:
         digest = self._digest(self._me, ckey, payload)
         if ckey != key:  # addressed to one neighbour
             return self._head(b"A") + self._addressed(key.split("/")[4], digest)
-        if k.kind in ("state", "done"):  # heard by the ground station only
+        if ckey.split("/", 4)[3] in ("state", "done"):  # heard by the ground station only (not flight/)
             return self._head(b"A") + self._addressed(self.ground_station, digest)
         return self._head(b"V") + b"".join(self._zero if n == self.node else self._tag(n, digest) for n in self.order)
 

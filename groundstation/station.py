@@ -298,9 +298,12 @@ class GroundStation:
 
     def query_assignment(self, mission: str | None = None, timeout: float = 1.0) -> dict:
         """{robot: Done-like entry} from the agents' assignment queryables (the last mission)."""
+        import zenoh
+
         out: dict = {}
         try:
-            replies = self.session.get(wire.assignment_key(self.cfg.fleet), timeout=timeout)
+            replies = self.session.get(wire.assignment_key(self.cfg.fleet), timeout=timeout,
+                                       consolidation=zenoh.ConsolidationMode.NONE)  # a forged reply shuts none out
             for reply in replies:
                 got = self._reply(reply)
                 if got is None:
@@ -324,9 +327,12 @@ class GroundStation:
     def query_current(self, timeout: float = 1.0) -> wire.Replan | None:
         """The fleet's standing mission (the newest any agent serves): the ground station's goal set
         it started from, the re-plan generation and the goals done; None when no robot flies one."""
+        import zenoh
+
         best = None
         try:
-            for reply in self.session.get(wire.current_key(self.cfg.fleet), timeout=timeout):
+            for reply in self.session.get(wire.current_key(self.cfg.fleet), timeout=timeout,
+                                          consolidation=zenoh.ConsolidationMode.NONE):
                 got = self._reply(reply)
                 if got is None:  # an error reply, or one whose sender cannot be verified
                     continue

@@ -153,6 +153,12 @@ def test_tags_and_signatures_name_their_sender_and_cover_key_and_payload(pki):
     forged = att[:3] + bytes([2]) + b"r2" + att[4 + 2:]
     with pytest.raises(signing.SignatureError, match="bad_signature"):
         r1.check(wire.round_key(pki.fleet, "m1", 1, "r2"), payload, forged, "r2")
+    # A claim in flight is for every robot; a state and a decision for the ground station only.
+    for k, readers in ((wire.flight_key(pki.fleet, "r0"), (r1, gs)), (wire.state_key(pki.fleet, "r0"), (gs,)),
+                       (wire.done_key(pki.fleet, "m1", "r0"), (gs,))):
+        a = r0.attach(k, payload)
+        for reader in readers:
+            reader.check(k, payload, a, "r0")
     # Addressed to r1 (to/r1/...): r1 checks it, nobody else can.
     to_r1 = wire.round_key(pki.fleet, "m1", 1, "r0", to="r1")
     att1 = r0.attach(to_r1, payload)
@@ -404,6 +410,7 @@ def test_claims_in_flight_spoken_for_other_robots_are_refused(secure):
         gs.wait_ready()
         g, rep = mission(gs, 4)
     assert_right(rep, 4)
+    before = {r: reasons(s).get("bad_signature", 0) for r, s in states(fl, 0.1).items()}
     # Each robot's goal claimed at cost 0 by a neighbour that "stands on it" (r2 claims g0 and g1
     # in turn, r1 claims g2): before the fix they gave their goals up.
     t_end, k = time.monotonic() + 3.0, 0
@@ -418,6 +425,8 @@ def test_claims_in_flight_spoken_for_other_robots_are_refused(secure):
     for rid, s in st.items():
         assert s.status == "flying" and s.goal_id == f"g{int(rid[1:])}", (rid, s.status, s.goal_id)
     assert reasons(st["r1"]).get("wrong_signer", 0) >= 1
+    # The robots' own claims in flight (1 Hz, tagged for every robot) all verified meanwhile.
+    assert all(reasons(s).get("bad_signature", 0) == before[r] for r, s in st.items()), (before, st)
 
 
 def test_an_assignment_reply_spoken_for_another_robot_is_refused(secure):
