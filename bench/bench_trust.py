@@ -470,6 +470,7 @@ def cost_of_signing(workdir: Path, blocks: int, missions: int) -> dict:
     rng = np.random.default_rng(3)
     pos = np.c_[rng.uniform(0, 30, (N, 2)), np.zeros(N)]
     got = {True: {"assign": [], "cpu": []}, False: {"assign": [], "cpu": []}}
+    honest_refused = 0  # messages of this attack-free fleet that a receiver refused: must be none
     for b in range(blocks):
         for signing in (True, False) if b % 2 == 0 else (False, True):
             wd = workdir / f"cost-{b}-{int(signing)}"
@@ -492,11 +493,13 @@ def cost_of_signing(workdir: Path, blocks: int, missions: int) -> dict:
                     cpu1 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
                     # Per mission and agent; the state ticks between missions are included alike.
                     got[signing]["cpu"].append(1000 * statistics.mean(cpu1[r] - cpu0[r] for r in cpu0) / max(done, 1))
+                    honest_refused += gs.invalid
+                honest_refused += sum(s.info["counters"]["invalid"] for s in states(fl, 1.5).values())
     med = {s: statistics.median(v["assign"]) for s, v in got.items()}
     cpu = {s: statistics.mean(v["cpu"]) for s, v in got.items()}
     return {"assign_ms_signed": med[True], "assign_ms_unsigned": med[False], "ratio": med[True] / med[False],
             "cpu_ms_signed": cpu[True], "cpu_ms_unsigned": cpu[False], "cpu_ratio": cpu[True] / cpu[False],
-            "missions_per_mode": len(got[True]["assign"])}
+            "missions_per_mode": len(got[True]["assign"]), "honest_refused": honest_refused}
 
 
 # ---------------------------------------------------------------------------- private keys
@@ -594,6 +597,8 @@ def main() -> None:
         fuzz["wrong"] == 0)
     row(f"whole N = {N} assignment, signed / unsigned (median {cost['assign_ms_signed']:.1f} / "
         f"{cost['assign_ms_unsigned']:.1f} ms)", f"{cost['ratio']:.2f}", "<= 1.25", cost["ratio"] <= 1.25)
+    row("honest messages refused in the attack-free fleets (agents and ground station)",
+        str(cost["honest_refused"]), "0", cost["honest_refused"] == 0)
     row(f"agent CPU per mission, signed / unsigned ({cost['cpu_ms_signed']:.1f} / {cost['cpu_ms_unsigned']:.1f} ms)",
         f"{cost['cpu_ratio']:.2f}", "(info)", True)
     row(f"private key files mode 0600 ({keys['keys']} files)", "yes" if keys["all_0600"] else "NO", "yes",
