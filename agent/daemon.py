@@ -126,7 +126,8 @@ class Agent:
         self.alive_robots: set[str] = set()
         self.mission: MissionProtocol | None = None
         self._pending: wire.GoalSet | None = None
-        self._last_order: tuple[float, str] = (-math.inf, "")  # newest goal set seen
+        self._last_order: tuple = (-math.inf, "")  # newest goal set seen (wire.GoalSet.order)
+        self._last_mission: str | None = None  # its mission id (a re-plan's own, not its base's)
         self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
         self._early: dict[str, list] = collections.OrderedDict()
         self._early_seen: dict[str, float] = {}
@@ -162,6 +163,7 @@ class Agent:
         self._ready_token = None
         self._live = None
         self._alone_since: float | None = None  # monotonic: since when no other robot is alive
+        self._rejoin = False  # it sat a mission out for want of a position: offer itself again when it has one
         self.session = None
         # Who sent what (agent.signing): None when the fleet does not sign (plain loopback).
         self.keys = signing.load(cfg, robot_id)
@@ -359,6 +361,7 @@ class Agent:
                     continue
             if now >= self._next_state:
                 self._check_vehicle()
+                self._check_rejoin()
                 self._check_silence(now)
                 self._check_queue()
                 self._settle_in_flight()
@@ -430,13 +433,13 @@ class Agent:
             return False
         if goals.order <= self._last_order:
             self.counters.dropped["stale_goals"] += 1
-            log.info("ignored goal set %s: not newer than %s", goals.mission, self._last_order[1])
+            log.info("ignored goal set %s: not newer than %s", goals.mission, self._last_mission)
             return False
         why = coordinates_error(goals.ids, goals.positions)
         if why is not None:  # one bad goal invalidates the set: the robot takes no part and says why
             self._refused = (goals, f"goal set {goals.mission} refused: {why}")  # and it orders nothing
             return False
-        self._last_order = goals.order
+        self._last_order, self._last_mission = goals.order, goals.mission
         self._pending = goals
         # The mission it starts takes the robots ready now: every cause of a re-plan seen so far is served.
         now = time.monotonic()
@@ -624,6 +627,22 @@ class Agent:
             return
         self._maybe_replan(done=(self.goal_id,), reason=f"done {self.goal_id}")
 
+    def _check_rejoin(self) -> None:
+        """A robot that sat a mission out without a position, and has one now, withdraws and declares
+        its ready token again: the others see it join and re-plan with it."""
+        if not self._rejoin or self.mission is not None or self._pending is not None or self.vehicle_lost:
+            return
+        try:
+            pos = self.autopilot.position_enu()
+        except Exception:
+            return
+        if pos is None or not np.isfinite(np.asarray(pos, dtype=np.float64)).all():
+            return
+        self._rejoin = False
+        log.info("vehicle position back: offering this robot to the fleet again")
+        self._set_ready(False)
+        self._set_ready(True)
+
     def _check_silence(self, now: float) -> None:
         """The failsafe of a robot cut off from its fleet: flying, and no other robot alive for
         `silence_failsafe` s. It takes part again in the re-plan that its return starts."""
@@ -728,7 +747,7 @@ class Agent:
             info["replan"] = self.replan_info
         if self.status == "vehicle_lost" and self.vehicle_lost:
             info["error"] = self.vehicle_lost[:256]
-        mission = self.mission.goals.mission if self.mission else self._last_order[1] or None
+        mission = self.mission.goals.mission if self.mission else self._last_mission
         cost = None  # our claim in flight: only for the goal of the mission the state names
         f = self._flight
         if f is not None and self.mission is None and self.status == "flying" and f[0] == mission:
@@ -882,8 +901,10 @@ class Agent:
         with self._wake:
             goals, self._pending = self._pending, None
             now = time.monotonic()
-            m = self.mission = MissionProtocol(self.id, goals, self.plan, self.ready_robots & self.fleet_ids, now,
-                                               time.time() - now)
+            ready = self.ready_robots & self.fleet_ids
+            if goals.proposer in self.fleet_ids:  # its proposer takes part, whatever this robot's view of the fleet
+                ready = ready | {goals.proposer}
+            m = self.mission = MissionProtocol(self.id, goals, self.plan, ready, now, time.time() - now)
             self.counters.missions += 1
             # The join goes out before anything of this mission is read. Every agent is subscribed
             # since it declared ready, so one still finishing an older mission kept the messages of
@@ -925,6 +946,8 @@ class Agent:
             self.status, self.refusal = ("goal_refused", m.refusal) if m.refusal else ("sat_out", None)
             if m.refusal:
                 self._hold_here()
+            elif self.vehicle_lost is None:
+                self._rejoin = True  # no position yet (a vehicle rebooting): offered again once it has one
             return
         while m.result is None:
             deadline = m.deadline()
@@ -967,6 +990,7 @@ class Agent:
 
     def _decided(self, m: MissionProtocol, done: wire.Done) -> None:
         t = self.last_timings = dict(done.timings)
+        self._rejoin = False
         with self._wake:
             self._last_goals = m.goals
             g = m.goals

@@ -238,7 +238,7 @@ def test_fewer_goals_than_robots_a_holding_robot_takes_a_lost_robots_goal(tmp_pa
     goal_pos = positions3(np.array([[1.0, 1.0], [9.0, 9.0]]), 5.0)
     ids = {"r0", "r1", "r2", "r3"}
     with launch(tmp_path, robots.tolist(), round_timeout=2.0) as fl:
-        with fl.ground_station() as gs:
+        with fl.ground_station(watch_state=True) as gs:
             gs.wait_ready()
             g = gs.publish_goals(["a", "b"], goal_pos)
             rep = gs.collect(g, ids, 20)
@@ -248,6 +248,15 @@ def test_fewer_goals_than_robots_a_holding_robot_takes_a_lost_robots_goal(tmp_pa
             fl.kill("r0")
             mid, done = latest_replan(gs, g.mission, ids - {"r0"}, 15)
             after = {r: d.goal_id for r, d in done.items()}
+            # The robots flying the re-plan's goals name it, and claim their goals in flight (what
+            # settles a conflict the re-plan left).
+            taker = next(r for r, goal in after.items() if goal == "a")
+
+            def claiming() -> bool:
+                st = gs.states.get(taker)
+                return st is not None and st.mission == mid and st.cost is not None and st.goal_id == "a"
+
+            assert gs.wait(claiming, 5), gs.states.get(taker)
     assert after["r3"] == "b" and sorted(v for v in after.values() if v) == ["a", "b"], after
 
 
