@@ -44,6 +44,9 @@ model: null            # model file; null = the one shipped with the package
 # Relative to this file; a bare name not found here is the project's configs/ file of that name.
 zenoh: zenoh-loopback.json5
 # certs: certs         # mTLS + access control: `fleet certs init --config configs/fleet.yaml`
+# signing: true        # with certs (the default then): every message's sender checked (docs/protocol.md)
+# clock_skew: 30       # s: goal sets and commands dated further from this robot's clock are refused
+# silence_failsafe: 30 # s a flying robot may hear no other robot before it runs its failsafe (null: never)
 #                      # (and use tls/ endpoints in listen)
 geofence: {min: [-50, -50, 0], max: [50, 50, 30]}
 goal_separation: 2.0   # m: a goal set with two goals closer than this is refused
