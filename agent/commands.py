@@ -122,7 +122,11 @@ def certs_init(
     if days < 1:
         raise FleetError("--days must be at least 1")
     written = certs.init(out, name, ids, gs, hosts=host, days=days, force=force)
+    signing = {p.stem: {"certificate": str(c), "key": str(k)}
+               for p in written for c, k in [certs.sign_paths(out, p.stem)] if c.exists()}
     if as_json:
-        typer.echo(json.dumps({"ca": str(out / certs.CA_CERT), "certificates": {p.stem: str(p) for p in written}}))
+        typer.echo(json.dumps({"ca": str(out / certs.CA_CERT), "certificates": {p.stem: str(p) for p in written},
+                               "signing": signing}))
         return
-    typer.echo(f"CA {out / certs.CA_CERT}; {len(written)} certificates: " + ", ".join(p.stem for p in written))
+    typer.echo(f"CA {out / certs.CA_CERT}; {len(written)} certificates: " + ", ".join(p.stem for p in written)
+               + (f"; signing keys (mode 0600) and certificates for {len(signing)} nodes" if signing else ""))

@@ -401,6 +401,9 @@ def test_certs_init_prints_json(tmp_path):
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
     assert Path(got["ca"]).is_file() and set(got["certificates"]) == {"a", "b", "ground-station"}
+    assert set(got["signing"]) == {"a", "b", "ground-station"}
+    for entry in got["signing"].values():  # the private signing keys are the owner's alone
+        assert Path(entry["certificate"]).is_file() and Path(entry["key"]).stat().st_mode & 0o777 == 0o600
 
 
 def test_a_command_the_agent_refuses_fails_at_once_with_its_reason(tmp_path):
