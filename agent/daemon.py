@@ -455,6 +455,7 @@ class Agent:
         self.counters.dropped["refused_goals"] += 1
         if self.mission is None:  # a running mission goes on: the set refused does not supersede it
             self.status, self.refusal = "goal_refused", refused[1]
+            self._last_mission = refused[0].mission  # the state names the goal set it refused
             self.goal, self.goal_id, self._flight = None, None, None
             self._hold_here()
             self._next_state = 0.0

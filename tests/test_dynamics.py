@@ -340,10 +340,9 @@ def test_a_re_plan_cannot_send_the_fleet_anywhere_new(tmp_path):
             gs.session.put(wire.replan_key(g.fleet, "r0"), wire.encode(forged))
 
             def counted() -> bool:
-                st = [gs.states.get(r) for r in ("r1", "r2")]
-                return all(s is not None and s.info["counters"]["invalid_by_reason"].get("mismatch", 0) >= 1
-                           for s in st)
+                st = [gs.states.get(r) for r in ("r0", "r1", "r2")]
+                return all(s is not None and s.mission == g.mission and s.info["counters"]["invalid_by_reason"].get(
+                    "mismatch", 0) >= 1 for s in st)
 
             assert gs.wait(counted, 10), {r: s.info["counters"] for r, s in gs.states.items()}
             assert {gs.states[r].goal_id for r in ("r0", "r1", "r2")} == {"a", "b", "c"}
-            assert all(gs.states[r].mission == g.mission for r in ("r1", "r2"))

@@ -198,10 +198,12 @@ def test_the_report_counts_only_the_fleet_members(tmp_path):
         cfg = fleet_config.load(two)
         ids, pos = load_goals(SQUARE)
         with GroundStation(cfg, listen=()) as gs:
-            gs.wait(lambda: {"r0", "r1", "r2"} <= gs.ready, 20)
+            gs.wait(lambda: {"r0", "r1"} <= gs.ready, 20)
             goals = gs.publish_goals(ids, pos)
-            # Every decision is in, the outsider's too, before the report is made.
-            assert gs.wait(lambda: {"r0", "r1", "r2"} <= set(gs.done[goals.mission]), 20)
+            # The outsider decides too (it runs the other config), but its messages are dropped on arrival.
+            assert gs.wait(lambda: {"r0", "r1"} <= set(gs.done[goals.mission]), 20)
+            time.sleep(0.5)
+            assert "r2" not in gs.done[goals.mission]
             result = gs.collect(goals, {"r0", "r1"}, 5)
         assert result["robots"] == 2 and result["decided"] == 2, result
         assert [r["robot"] for r in result["assignment"]] == ["r0", "r1"]

@@ -213,7 +213,8 @@ def test_a_goal_set_no_robot_can_price_kills_nobody(tmp_path, method):
                 return all(s.status == "goal_refused" and s.mission == "mbad" for s in seen.values())
 
             wait_until(refused, 20, "every agent refusing the goal set")
-            assert all("not finite" in s.info.get("error", "") for s in seen.values()), seen
+            assert all("beyond 1e+06 m of the fleet origin or not finite: b" in s.info.get("error", "")
+                       for s in seen.values()), seen
             g, rep = run_mission(gs, positions3(np.array([[1.0, 1.0], [5.0, 1.0], [9.0, 1.0]])), fl.cfg.robot_ids)
     assert rep["decided"] == n and not rep["conflicts"]
     assert all(p.poll() is None or p.returncode == 0 for p in fl.procs.values())
