@@ -898,7 +898,7 @@ class Agent:
             pos = None  # it sits out: no vehicle to fly a goal with
         with self._wake:
             goals = self._pending
-        keep = self._kept_goal(goals)
+        keep, current = self._kept_goal(goals)
         with self._wake:
             goals, self._pending = self._pending, None
             now = time.monotonic()
@@ -910,7 +910,7 @@ class Agent:
             # The join goes out before anything of this mission is read. Every agent is subscribed
             # since it declared ready, so one still finishing an older mission kept the messages of
             # this one until now (`_early`).
-            out = m.start(pos, now, keep)
+            out = m.start(pos, now, keep, current)
             for _key, msg in self._early.pop(goals.mission, []):
                 self._early_count -= 1
                 m.receive(msg, now)
@@ -932,15 +932,16 @@ class Agent:
                 if self.mission is m:
                     self.mission = None
 
-    def _kept_goal(self, goals: wire.GoalSet) -> str | None:
-        """The goal this robot keeps in a new mission under the `arrived: keep` policy: the one it is
-        at, when the new goal set has it (same id, same place)."""
+    def _kept_goal(self, goals: wire.GoalSet) -> tuple[str | None, str | None]:
+        """(kept, current) for a new mission: the goal this robot flies to when the new goal set has
+        it (same id, same place), kept under the `arrived: keep` policy once it is there."""
         last = self._last_goals
-        if (self.cfg.reassign.arrived != "keep" or self.goal is None or last is None or self.goal_id not in goals.ids
-                or not np.allclose(goals.positions[goals.ids.index(self.goal_id)], last.positions[self.goal])
-                or not self._arrived()):
-            return None
-        return self.goal_id
+        if (self.goal is None or last is None or self.goal_id not in goals.ids
+                or not np.allclose(goals.positions[goals.ids.index(self.goal_id)], last.positions[self.goal])):
+            return None, None
+        if self.cfg.reassign.arrived == "keep" and self._arrived():
+            return self.goal_id, None
+        return None, self.goal_id
 
     def _run(self, m: MissionProtocol) -> None:
         if m.phase == "sat_out":

@@ -181,16 +181,21 @@ class MissionProtocol:
         self.method_exchanges = 0
         self.result: wire.Done | None = None
         self.refusal: str | None = None  # why this robot took no part, when it could not
+        self.current: str | None = None  # the goal it flies to, kept if it hears nobody (`start`)
+        self.alone_keeps = False
 
     # ------------------------------------------------------------------ events in
 
-    def start(self, position, now: float, keep: str | None = None) -> list:
+    def start(self, position, now: float, keep: str | None = None, current: str | None = None) -> list:
         """The robot's position (None: it has none, and sits the mission out) -> the join.
 
         `keep`: the id of a goal this robot is at and keeps (the fleet's policy for robots already
         at their goals in a re-plan): its own costs make every other goal dearer than any
-        assignment, so every method leaves it there unless it must move."""
+        assignment, so every method leaves it there unless it must move. `current`: the goal it
+        flies to now, kept the same way if it turns out to hear nobody (it cannot learn whether a
+        cheaper goal is free, and the one it has was its own in the last plan)."""
         self.phase_started = now
+        self.current = current if keep is None else None
         if position is None or not np.isfinite(np.asarray(position, dtype=np.float64)).all():
             self.phase = "sat_out"
             return [wire.Join(self.fleet, self.goals.mission, self.me, None, True),
@@ -204,9 +209,7 @@ class MissionProtocol:
             return [wire.Join(self.fleet, self.goals.mission, self.me, None, True), Note("warning", self.refusal)]
         self.raw_costs = self.costs.copy()
         if keep is not None and keep in self.goals.ids:
-            kept = self.goals.ids.index(keep)
-            self.costs = self.costs + KEEP_FACTOR * (1.0 + float(self.costs.max()))
-            self.costs[kept] = 0.0
+            self._keep(keep)
         round0 = None
         # Exchange 0 rides on the join unless the costs need the joins first: priorities, or fewer
         # goals than the fleet has robots (the hold columns count the participants, and a robot
@@ -319,8 +322,11 @@ class MissionProtocol:
         self.index = {r: i for i, r in enumerate(self.participants)}
         if self._tiered():
             self.costs = self.costs + self._priority_penalty(positions)
-        self.barrier_ms = 1000 * (now - self.phase_started)
         sent = self.robot is not None  # exchange 0 went out with the join
+        self.alone_keeps = (not self.neighbours and self.current in self.goals.ids and len(self.participants) > 1)
+        if self.alone_keeps:  # alone in the graph: it stays on its goal rather than guess at another
+            out.append(Note("info", f"mission {self.goals.mission}: no neighbour heard, keeping goal {self.current}"))
+        self.barrier_ms = 1000 * (now - self.phase_started)
         try:
             ctx = self._context()
             if sent:
@@ -380,7 +386,7 @@ class MissionProtocol:
 
     def _end_phase(self, now: float, out: list) -> None:
         if self.phase == "round":
-            self.choice = self.robot.decision()
+            self.choice = self.goals.ids.index(self.current) if self.alone_keeps else self.robot.decision()
             self.method_exchanges = self.robot.exchanges_used()
             budget = resolution_budget(len(self.participants), self.method_exchanges, self.plan.exchanges_max)
             self.resolution = ResolutionRobot(dataclasses.replace(self._context(), rounds=budget), self.costs,
@@ -424,6 +430,11 @@ class MissionProtocol:
         out.append(Decided(self.result))
 
     # ------------------------------------------------------------------ helpers
+
+    def _keep(self, goal_id: str) -> None:
+        kept = self.goals.ids.index(goal_id)
+        self.costs = self.costs + KEEP_FACTOR * (1.0 + float(self.costs.max()))
+        self.costs[kept] = 0.0
 
     def _tiered(self) -> bool:
         """Goals of several priorities, more than the robots can serve: the method then sees a

@@ -37,7 +37,7 @@ class Network:
 
     def __init__(self, inst, b, method, weights, *, rounds=None, round_timeout=1.0, barrier_timeout=2.0,
                  exchanges_max=None, lose=None, duplicate=False, shuffle_seed=None, dies=None, never_joins=(),
-                 mission="m1", priorities=None, keeps=None):
+                 mission="m1", priorities=None, keeps=None, currents=None):
         n, m = inst.costs.shape[1:]
         self.ids = [f"r{i}" for i in range(n)]
         index = {r: i for i, r in enumerate(self.ids)}
@@ -46,6 +46,7 @@ class Network:
                                   np.c_[inst.goal_pos[b], np.full(m, 5.0)],
                                   None if priorities is None else np.asarray(priorities, dtype=np.int64))
         self.keeps = keeps or {}  # robot -> the goal id it is at and keeps
+        self.currents = currents or {}  # robot -> the goal id it flies to
         self.positions = {r: (*inst.robot_pos[b, i], 0.0) for i, r in enumerate(self.ids)}
         self.plan = Plan(tuple(self.ids), method, rounds or ROUNDS.get(method, 5),
                          lambda a, c, pa, pc: bool(adjacency[index[a], index[c]]), barrier_timeout, round_timeout,
@@ -91,7 +92,7 @@ class Network:
     def run(self, limit=120.0):
         for r, p in self.protocols.items():
             if r not in self.never_joins:
-                self.handle(r, p.start(self.positions[r], self.now, self.keeps.get(r)))
+                self.handle(r, p.start(self.positions[r], self.now, self.keeps.get(r), self.currents.get(r)))
         live = [r for r in self.ids if r not in self.never_joins]
         while self.now < limit:
             while self.queue and self.queue[0][0] <= self.now:
@@ -367,3 +368,18 @@ def test_higher_priorities_are_served_first_when_goals_outnumber_robots(method, 
         penalty = np.where(np.asarray(prio) == 2, 0.0, 1e9)
         best = _optimum_rows(costs + penalty[None])
         assert sorted(a.tolist()) == sorted(best.values())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_robot_that_hears_nobody_keeps_the_goal_it_flies_to(method, weights):
+    """In a re-plan, a robot alone in the mission graph cannot learn whether a cheaper goal is free:
+    it stays on the goal it had rather than its cheapest; robots that hear others re-plan as usual."""
+    inst, _ = generate(1, 5, density=1.0, seed=23)
+    inst.adjacency[0, 0, 1:] = inst.adjacency[0, 1:, 0] = False  # r0 hears nobody
+    alone = Network(inst, 0, method, weights).run()  # without a goal of its own: what the method picks
+    current = next(g for g in range(5) if g != alone.assignment()[0])
+    net = Network(inst, 0, method, weights, currents={"r0": f"g{current}", "r1": "g0"}).run()
+    assert net.assignment()[0] == current
+    assert any("no neighbour heard, keeping goal" in n.text for n in net.notes)
+    # r1 hears the others: its current goal does not bind it.
+    assert net.assignment()[1:].tolist() == alone.assignment()[1:].tolist()
