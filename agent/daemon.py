@@ -290,6 +290,32 @@ class Agent:
         key, payload = wire.assignment_key(self.cfg.fleet, self.id), self.last_assignment
         query.reply(key, payload, attachment=None if self.keys is None else self.keys.sign(key, payload))
 
+    def _already_running(self, session, live) -> bool:
+        """Whether an agent with this id runs already. Only a token counts (a query that times out
+        under load answers with an error reply). With signing a token proves nothing (any fleet
+        certificate may declare one): the running agent must also answer on its assignment key,
+        signed with this id's key, which no other node holds."""
+        if not any(reply.ok is not None for reply in live.get(wire.alive_key(self.cfg.fleet, self.id), timeout=0.3)):
+            return False
+        if self.keys is None:
+            return True
+        import zenoh
+
+        key = wire.assignment_key(self.cfg.fleet, self.id)
+        for reply in session.get(key, timeout=1.0, consolidation=zenoh.ConsolidationMode.NONE,
+                                 allowed_destination=zenoh.Locality.REMOTE):  # not our own queryable
+            ok = reply.ok
+            if ok is None:
+                continue
+            try:
+                self.keys.check(str(ok.key_expr), ok.payload.to_bytes(), ok.attachment, self.id)
+            except wire.WireError:
+                continue
+            return True
+        log.warning("a liveliness token of %s is on the network but nobody answers for it with its key: "
+                    "a forged token, starting", self.id)
+        return False
+
     def _on_current(self, query) -> None:
         standing = self._standing  # replaced whole, never changed in place: a consistent snapshot
         if standing is not None:  # as this robot's answer (the key names the sender)
@@ -1067,8 +1093,7 @@ class Agent:
                          live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
             queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
             current = session.declare_queryable(wire.current_key(fleet, self.id), self._on_current)
-            # Only a token counts: a query that times out under load answers with an error reply.
-            if any(reply.ok is not None for reply in live.get(wire.alive_key(fleet, self.id), timeout=0.3)):
+            if self._already_running(session, live):
                 from fleet.errors import FleetError
 
                 raise FleetError(f"agent {self.id} is already running (its liveliness token is on the network)")

@@ -516,6 +516,24 @@ def test_malformed_payloads_on_every_key_kind_signed_or_not_kill_nothing(secure)
     assert sum(got.values()) >= 100 and {"unsigned", "wrong_signer"} <= set(got), got
 
 
+def test_a_forged_liveliness_token_cannot_keep_a_robot_from_starting(secure):
+    """Any fleet certificate may declare `alive/r2`; with signing, a restarting r2 asks for a reply
+    signed with its own key before it believes another r2 runs, and starts."""
+    fl, att = secure
+    fl.kill("r2")
+    wait_until(lambda: not list(att.session.liveliness().get(wire.alive_key(fl.cfg.fleet, "r2"), timeout=1)), 15,
+               "r2's token to go")
+    token = att.session.liveliness().declare_token(wire.alive_key(fl.cfg.fleet, "r2"))
+    try:
+        time.sleep(0.5)
+        fl.start("r2")
+        fl.wait_ready(["r2"], timeout=30)
+    finally:
+        token.undeclare()
+    assert "nobody answers for it with its key: a forged token" in fl.log("r2")
+    alive(fl)
+
+
 def test_agents_stop_cleanly_after_the_attacks(secure):
     fl, _ = secure
     codes = fl.stop()
