@@ -46,7 +46,10 @@ from fleet.resolve import RobotResolver
 log = logging.getLogger("fleet.agent")
 
 MAX_EARLY = 4096  # messages kept for missions whose goal set has not arrived yet
-SIT_OUT_GRACE = 0.3  # s: a mission we hear of but never got the goal set of is sat out after this
+# s: a mission we hear of but never got the goal set of is sat out after this (50 agents on two
+# cores deliver one goal set over several hundred ms: a shorter grace sat robots out of missions
+# whose goal set was merely late).
+SIT_OUT_GRACE = 1.0
 
 
 # A robot addresses its exchanges to each neighbour (one put each) when it has fewer than this share
@@ -68,8 +71,10 @@ FLIGHT_PERIOD = 1.0
 
 # s a robot waits per rank (its place among the ready robots, fleet order) before it proposes a
 # re-plan itself: the first ready robot proposes after `reassign.delay`, the next only if no
-# proposal came from it by then (it may have been lost too), and so on.
+# proposal came from it by then (it may have been lost too), and so on; from RANK_MAX on they all
+# wait the same (a fleet of 50 must not wait 15 s), and the newest proposal wins.
 RANK_DELAY = 0.3
+RANK_MAX = 4
 
 
 class Superseded(Exception):
@@ -158,12 +163,16 @@ class Agent:
         self._standing_participants: frozenset[str] = frozenset()
         self._replans: dict[str, wire.Replan] = {}  # re-plan mission id -> its proposal (pending or running)
         self._triggers: list[tuple[float, str]] = []
+        # Robots whose ready token this agent saw go (and not come back): a robot it never saw ready
+        # is not lost (at 50 agents a first view of the fleet can miss a token that others have).
+        self._departed: set[str] = set()
         self.replan_info: dict | None = None  # state info `replan`: the re-plan this robot flies
         self.vehicle_lost: str | None = None  # why this robot withdrew from the fleet (its vehicle)
         self._ready_token = None
         self._live = None
         self._alone_since: float | None = None  # monotonic: since when no other robot is alive
         self._rejoin = False  # it sat a mission out for want of a position: offer itself again when it has one
+        self._sat_out: collections.deque = collections.deque(maxlen=64)  # missions it sat out unseen
         self.session = None
         # Who sent what (agent.signing): None when the fleet does not sign (plain loopback).
         self.keys = signing.load(cfg, robot_id)
@@ -270,6 +279,8 @@ class Agent:
             m = self.mission if group is self.ready_robots else None
             if sample.kind == zenoh.SampleKind.PUT:
                 group.add(robot)
+                if group is self.ready_robots:
+                    self._departed.discard(robot)
                 if m is not None:
                     m.joined(robot)
                 if (group is self.ready_robots and robot != self.id and self._standing is not None
@@ -280,6 +291,7 @@ class Agent:
                 if m is not None:
                     m.left(robot)
                 if group is self.ready_robots and robot != self.id:
+                    self._departed.add(robot)
                     log.info("robot %s left (liveliness token gone)", robot)
                     if robot in self._standing_participants and self.cfg.reassign.on_loss:
                         self._triggers.append((time.monotonic(), f"lost {robot}"))
@@ -447,6 +459,12 @@ class Agent:
         if goals.fleet != self.cfg.fleet:
             self.counters.reject("foreign", "goals", f"fleet {goals.fleet}")
             return False
+        if goals.mission in self._sat_out:
+            # The others took our sit-out and do not wait for us: running it now would be a mission
+            # of our own. The re-plan our rejoin starts takes us in instead.
+            self.counters.dropped["sat_out_late"] += 1
+            log.info("goal set %s came after this robot sat it out", goals.mission)
+            return False
         # A goal set dated ahead of our clock would stay the newest until then and pin the fleet; one
         # dated long ago is a replay. A re-plan keeps its base's date (re-plans are ordered by
         # generation), so only a base dated ahead is refused.
@@ -590,6 +608,8 @@ class Agent:
                     self.counters.dropped["sat_out"] += 1
         for mission in sit_out:
             log.info("sitting out mission %s: its goal set did not reach this agent", mission)
+            self._sat_out.append(mission)
+            self._rejoin = True  # once the others decided, it offers itself again (a re-plan takes it in)
             self._publish(wire.join_key(self.cfg.fleet, mission, self.id),
                           wire.Join(self.cfg.fleet, mission, self.id, None, True))
 
@@ -604,7 +624,7 @@ class Agent:
         """When this robot proposes a re-plan for the causes seen (under the lock); None: nothing to do."""
         if not self._triggers or self._standing is None or self.vehicle_lost is not None:
             return None
-        return self._triggers[0][0] + self.cfg.reassign.delay + RANK_DELAY * self._rank()
+        return self._triggers[0][0] + self.cfg.reassign.delay + RANK_DELAY * min(self._rank(), RANK_MAX)
 
     def _replan_due(self) -> bool:
         due = self._replan_due_at()
@@ -1031,7 +1051,7 @@ class Agent:
                 "previous_goal": self.goal_id, "goal": done.goal_id}
             # Robots lost while this mission ran: their goals are re-assigned next.
             for r in m.participants:
-                if r not in self.ready_robots and r != self.id and self.cfg.reassign.on_loss:
+                if r in self._departed and r != self.id and self.cfg.reassign.on_loss:
                     self._triggers.append((time.monotonic(), f"lost {r}"))
             self._record_assignment(done.mission, self.id, done.goal, done.cost, m.goals)
             for robot, claim in m.final["resolve"].items():  # neighbours that decided before us
