@@ -15,6 +15,11 @@ from fleet.errors import FleetError
 goals_app = typer.Typer(help="Goal sets: validate and send them to the fleet.", no_args_is_help=True)
 DEFAULT_CONFIG = Path("configs/fleet.yaml")
 CONFIG_HELP = "the fleet config (YAML or JSON)"
+# Options every goals command shares (typer reads them as metadata: one object serves them all).
+CONFIG_OPTION = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP)
+TIMEOUT_OPTION = typer.Option(None, help="s to wait for every decision (default from the config)")
+READY_TIMEOUT_OPTION = typer.Option(5.0, help="s to wait for the fleet's agents to be ready")
+JSON_OPTION = typer.Option(False, "--json", help="print the result as JSON")
 
 
 def register(app: typer.Typer) -> None:
@@ -50,9 +55,9 @@ def check_config(cfg) -> list[str]:
 @goals_app.command("send")
 def send(
     file: Path = typer.Argument(..., help="goals: YAML, JSON or CSV with id, x, y[, z] in the fleet frame"),
-    config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
-    timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
-    ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
+    config: Path = CONFIG_OPTION,
+    timeout: float | None = TIMEOUT_OPTION,
+    ready_timeout: float = READY_TIMEOUT_OPTION,
     dry_run: bool = typer.Option(False, "--dry-run", help="check the goal file and the fleet config, send nothing"),
     as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
     follow: float = typer.Option(0.0, "--follow", help="s to watch conflicts left at decision time being settled "
@@ -88,10 +93,10 @@ def send(
 @goals_app.command("add")
 def add(
     file: Path = typer.Argument(..., help="goals to add: YAML, JSON or CSV with id, x, y[, z][, priority]"),
-    config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
-    timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
-    ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
-    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+    config: Path = CONFIG_OPTION,
+    timeout: float | None = TIMEOUT_OPTION,
+    ready_timeout: float = READY_TIMEOUT_OPTION,
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """Add goals to the mission the fleet flies: the goals it has plus these, under a new mission id.
 
@@ -124,10 +129,10 @@ def add(
 @goals_app.command("remove")
 def remove(
     goal_ids: list[str] = typer.Argument(..., help="ids of the goals to take out of the mission"),
-    config: Path = typer.Option(DEFAULT_CONFIG, "--config", "-c", help=CONFIG_HELP),
-    timeout: float | None = typer.Option(None, help="s to wait for every decision (default from the config)"),
-    ready_timeout: float = typer.Option(5.0, help="s to wait for the fleet's agents to be ready"),
-    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+    config: Path = CONFIG_OPTION,
+    timeout: float | None = TIMEOUT_OPTION,
+    ready_timeout: float = READY_TIMEOUT_OPTION,
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """Take goals out of the mission the fleet flies (the rest under a new mission id): robots whose
     goal is gone take a goal left unserved, or hold. Exit codes as `goals send`."""
