@@ -40,6 +40,7 @@ import numpy as np
 from agent import signing
 from agent.config import FleetConfig, coordinates_error
 from fleet import wire
+from fleet.methods.per_robot import unpad
 from fleet.mission import Decided, MissionProtocol, Note, Plan
 from fleet.resolve import RobotResolver
 
@@ -131,7 +132,7 @@ class Agent:
         self.alive_robots: set[str] = set()
         self.mission: MissionProtocol | None = None
         self._pending: wire.GoalSet | None = None
-        self._last_order: tuple = (-math.inf, "")  # newest goal set seen (wire.GoalSet.order)
+        self._last_order: tuple = (-math.inf, "", 0, "")  # newest goal set seen (wire.GoalSet.order)
         self._last_mission: str | None = None  # its mission id (a re-plan's own, not its base's)
         self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
         self._early: dict[str, list] = collections.OrderedDict()
@@ -647,7 +648,7 @@ class Agent:
                     return
                 reason = ", ".join(dict.fromkeys(r for _, r in self._triggers))
             self._triggers = []
-            generation = max(standing.generation, self._last_order[2] if len(self._last_order) > 2 else 0) + 1
+            generation = max(standing.generation, self._last_order[2]) + 1
             replan = wire.Replan(self.cfg.fleet, self.id, standing.base, generation, reason[:64],
                                  tuple(dict.fromkeys(standing.done + done)), time.time())
             if len(replan.done) >= len(replan.base.ids):
@@ -831,8 +832,8 @@ class Agent:
         queryable (under the lock)."""
         if mission != self._table_mission:
             self._table_mission, self._assignment_table = mission, {}
-        if goal >= len(goals.ids):  # a hold column (fewer goals than robots): it holds
-            goal, cost = -1, math.inf
+        goal = unpad(goal, len(goals.ids))  # a hold column (fewer goals than robots): it holds
+        cost = math.inf if goal < 0 else cost
         pos = [float(v) for v in goals.positions[goal]] if goal >= 0 else None
         self._assignment_table[robot] = {"goal": goal, "goal_id": goals.ids[goal] if goal >= 0 else None,
                                          "cost": cost, "goal_pos": pos}

@@ -47,6 +47,7 @@ from fleet.methods.per_robot import (
     padded_goals,
     resolution_budget,
     shared_start,
+    unpad,
 )
 
 # A kept goal's robot prices every other goal at this many times (1 + its dearest cost) more.
@@ -410,8 +411,7 @@ class MissionProtocol:
         self._deadline = None
         m = len(self.goals.ids)
         goal, _ = self.resolution.resolver.claim()
-        goal = -1 if goal >= m else goal  # a hold column: this robot holds
-        self.choice = -1 if self.choice >= m else self.choice
+        goal, self.choice = unpad(goal, m), unpad(self.choice, m)  # a hold column: this robot holds
         # What the goal costs to fly to (the method may have seen penalties for a kept goal or priorities).
         cost = float(self.raw_costs[goal]) if goal >= 0 else float("inf")
         scores = self.robot.scores()[:m] if hasattr(self.robot, "scores") else np.zeros(0)

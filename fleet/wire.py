@@ -283,7 +283,8 @@ class Replan:
     proposed_at: float = 0.0  # unix s at the proposer (for the record: order is by generation)
 
     def goals(self) -> GoalSet:
-        keep = [i for i, g in enumerate(self.base.ids) if g not in set(self.done)]
+        done = set(self.done)
+        keep = [i for i, g in enumerate(self.base.ids) if g not in done]
         b = self.base
         return GoalSet(self.fleet, replan_mission(b.mission, self.generation, self.robot), b.issued_at,
                        tuple(b.ids[i] for i in keep), b.positions[keep],

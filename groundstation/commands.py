@@ -145,7 +145,8 @@ def remove(
         if unknown:
             raise FleetError(f"no goal {', '.join(unknown[:5])} in the mission the fleet flies "
                              f"(its goals: {', '.join(ids[:10])}{' ...' if len(ids) > 10 else ''})")
-        keep = [i for i, g in enumerate(ids) if g not in set(goal_ids)]
+        gone = set(goal_ids)
+        keep = [i for i, g in enumerate(ids) if g not in gone]
         if not keep:
             raise FleetError("that removes every goal of the mission: use `fleet hold --all` or `fleet land --all`")
         return [ids[i] for i in keep], pos[keep], None if prio is None else prio[keep]
@@ -175,7 +176,8 @@ def _current_goals(gs):
                     "(use `fleet goals send`)", err=True, fg=typer.colors.RED)
         raise typer.Exit(1)
     b = current.base
-    keep = [i for i, g in enumerate(b.ids) if g not in set(current.done)]
+    done = set(current.done)
+    keep = [i for i, g in enumerate(b.ids) if g not in done]
     return ([b.ids[i] for i in keep], b.positions[keep], None if b.priorities is None else b.priorities[keep])
 
 

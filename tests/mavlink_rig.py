@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 import pytest
 
 from agent.autopilot import MavlinkAutopilot
@@ -58,3 +59,13 @@ class Rig:
     def __exit__(self, *exc) -> None:
         for thing in reversed(self.made):
             thing.close() if isinstance(thing, MavlinkAutopilot) else thing.stop()
+
+
+def state_is(ap, *states):
+    """Predicate for wait_until: the autopilot link's state is one of `states`."""
+    return lambda: ap.status()["state"] in states
+
+
+def fly_to(ap, goal):
+    ap.go_to(np.array(goal, dtype=float))
+    wait_until(state_is(ap, "at_goal"), f"at_goal {goal}", status=ap.status)

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from mavlink_rig import FAST_SIM, Rig, wait_until
+from mavlink_rig import FAST_SIM, wait_until
 
 from agent.autopilot import (
     AutopilotConfig,
@@ -24,12 +24,6 @@ from agent.autopilot import (
 )
 from agent.vehicle_sim import DEFAULT_HOME, SimVehicle, sim_home
 from fleet.errors import FleetError
-
-
-@pytest.fixture
-def rig():
-    with Rig() as r:
-        yield r.make
 
 
 def state_is(ap, *states):

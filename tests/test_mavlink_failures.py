@@ -9,27 +9,12 @@ import time
 
 import numpy as np
 import pytest
-from mavlink_rig import FAST_SIM, Rig, wait_until
+from mavlink_rig import FAST_SIM, fly_to, state_is, wait_until
 
 from agent.autopilot import AutopilotError, MavlinkAutopilot
 from agent.vehicle_sim import SimVehicle
 
 MSG_LOCAL_POSITION_NED = 32
-
-
-@pytest.fixture
-def rig():
-    with Rig() as r:
-        yield r.make
-
-
-def state_is(ap, *states):
-    return lambda: ap.status()["state"] in states
-
-
-def fly_to(ap, goal):
-    ap.go_to(np.array(goal, dtype=float))
-    wait_until(state_is(ap, "at_goal"), f"at_goal {goal}", status=ap.status)
 
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])

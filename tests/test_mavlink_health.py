@@ -6,27 +6,16 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
-from mavlink_rig import Rig, wait_until
+from mavlink_rig import fly_to as rig_fly_to
+from mavlink_rig import state_is, wait_until
 
 from agent.autopilot import AutopilotConfig, AutopilotError, KinematicAutopilot
 from agent.static_link import StaticAutopilot
 
 
-@pytest.fixture
-def rig():
-    with Rig() as r:
-        yield r.make
-
-
-def state_is(ap, *states):
-    return lambda: ap.status()["state"] in states
-
-
 def fly_to(ap, goal):
-    ap.go_to(np.array(goal, dtype=float))
-    wait_until(state_is(ap, "at_goal"), f"at_goal {goal}", status=ap.status)
+    rig_fly_to(ap, goal)
     assert ap.health() == ("ok", None)
 
 

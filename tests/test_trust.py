@@ -11,6 +11,7 @@ unsigned, kill nothing. The keyring itself is tested without processes first.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -181,24 +182,25 @@ def test_tags_and_signatures_name_their_sender_and_cover_key_and_payload(pki):
         r1.check_base(goals, None)
 
 
+@contextlib.contextmanager
+def readable(path, mode: int):
+    """A private key at `mode` for the block, then back at 0600."""
+    os.chmod(path, mode)
+    try:
+        yield
+    finally:
+        os.chmod(path, 0o600)
+
+
 def test_keys_are_the_owners_and_certificates_chain_to_the_fleet_ca(pki, tmp_path):
     modes = signing.key_files(pki.certs)
     assert modes and all(m == 0o600 for m in modes.values()), modes
     assert {"r0.sign.key", "ground-station.sign.key", "ca.key"} <= set(modes)
-    key = pki.certs / "r1.sign.key"
-    os.chmod(key, 0o640)
-    try:
-        with pytest.raises(fleet_config.ConfigError, match="readable by others.*chmod 600"):
-            signing.Keyring(pki, "r1")
-    finally:
-        os.chmod(key, 0o600)
-    tls_key = pki.certs / "r1.key"
-    os.chmod(tls_key, 0o644)
-    try:
-        with pytest.raises(fleet_config.ConfigError, match="readable by others"):
-            transport.zenoh_config(pki, "r1")
-    finally:
-        os.chmod(tls_key, 0o600)
+    with readable(pki.certs / "r1.sign.key", 0o640), pytest.raises(fleet_config.ConfigError,
+                                                                   match="readable by others.*chmod 600"):
+        signing.Keyring(pki, "r1")
+    with readable(pki.certs / "r1.key", 0o644), pytest.raises(fleet_config.ConfigError, match="readable by others"):
+        transport.zenoh_config(pki, "r1")
     # A signing certificate of another CA (another fleet's, or made up) is refused at start.
     other = tmp_path / "other"
     certs.init(other, "other", ["r2"], "gs")
