@@ -203,8 +203,11 @@ def test_a_quick_reboot_unseen_by_the_link_is_seen_by_the_boot_clock(rig):
     time.sleep(1.0)  # a boot clock well past the 1 s that tells a reboot from reordered packets
     sim.reboot(0.3)
     wait_until(lambda: ap.telemetry.boots == 1, "the reboot seen", status=ap.status)
-    wait_until(state_is(ap, "at_goal"), "the goal resumed after the reboot", status=ap.status)
     booted = sim.first_event("booted").t
+    # The link may still say at_goal from before the reboot: wait for the vehicle to be armed anew.
+    wait_until(lambda: [e for e in sim.events("armed") if e.t > booted], "armed again after the reboot",
+               status=ap.status)
+    wait_until(state_is(ap, "at_goal"), "the goal resumed after the reboot", status=ap.status)
     assert ap.status()["link_losses"] == 0 and [e for e in sim.events("armed") if e.t > booted]
     assert ap.health() == ("ok", None)
 
