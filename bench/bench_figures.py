@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,8 +21,10 @@ from pathlib import Path
 import numpy as np
 
 
-def fleet(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "fleet.cli", *args], check=True)
+def fleet(*args: str, threads: int = 1) -> None:
+    # One torch/BLAS thread per child unless told otherwise: the figures run beside other work.
+    env = os.environ | {k: str(threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    subprocess.run([sys.executable, "-m", "fleet.cli", *args], check=True, env=env)
 
 
 def main() -> None:
@@ -31,6 +34,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--test-graphs", type=int, default=300)
     ap.add_argument("--rounds", default="1,3,5,8,10")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of each training and evaluation")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     budget = ["--graphs", str(args.graphs), "--epochs", str(args.epochs), "--cost", "uniform", "--robots", "10"]
@@ -39,13 +43,14 @@ def main() -> None:
     for name, (variant, rounds) in runs.items():
         path = args.out / f"{name}.npz"
         if not path.exists():
-            fleet("train", "--variant", variant, "--rounds", str(rounds), "--out", str(path), *budget)
+            fleet("train", "--variant", variant, "--rounds", str(rounds), "--out", str(path), *budget,
+                  "--threads", str(args.threads), threads=args.threads)
     summary = {}
     for name in runs:
         res = args.out / f"eval-{name}"
         if not (res / "results.json").exists():
             fleet("eval", "--checkpoint", str(args.out / f"{name}.npz"), "--robots", "10", "--graphs",
-                  str(args.test_graphs), "--out", str(res), "--json")
+                  str(args.test_graphs), "--out", str(res), "--json", threads=args.threads)
         cells = json.loads((res / "results.json").read_text())["cells"]
         summary[name] = cells
     print("\nFig. 4: test F1 (%) at N = 10 per density bin, paper variant, for each L: the paper's F1 (s > 0.5) /"
