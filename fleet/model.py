@@ -83,6 +83,40 @@ def neighbour_max(dense: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
     return top
 
 
+# Floats of the gathered neighbour messages [B, robots i, K, N, F] one inference chunk of `attend` holds.
+ATTEND_FLOATS = 2e7
+
+
+def neighbour_slots(kept: torch.Tensor, adjacency: torch.Tensor, goals: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For robot i's a-th kept goal j and every robot k: idx [B, N(i), K, N(k)], the slot of goal j
+    in k's kept list (K where k does not keep it), and heard bool [B, N, K, N]: k is linked to i
+    (i itself included: the adjacency has self-loops) and keeps j, so i has H_kj in this round."""
+    b, n, k = kept.shape
+    slots = torch.arange(k, device=kept.device).expand(b, n, k)
+    slot_of = torch.full((b, n, goals), k, dtype=torch.long, device=kept.device).scatter_(2, kept, slots)
+    idx = torch.gather(slot_of.transpose(1, 2), 1, kept.reshape(b, n * k, 1).expand(b, n * k, n)).reshape(b, n, k, n)
+    return idx, (idx < k) & adjacency[:, :, None, :]
+
+
+def attend(query: torch.Tensor, h_edges: torch.Tensor, idx: torch.Tensor, heard: torch.Tensor) -> torch.Tensor:
+    """Attention over the robots robot i hears about each of its goals: sum_k softmax_k(q_ij . H_kj /
+    sqrt F) H_kj over the heard k, [B, N, K, F]. query [B, N, K, F] is i's own; h_edges [B, N, K, F]
+    what each robot published. Without autograd it runs over chunks of robots i (bounded memory)."""
+    b, n, k, f = h_edges.shape
+    hpad = torch.cat([h_edges, h_edges.new_zeros(b, n, 1, f)], 2).reshape(b, n * (k + 1), f)
+    base = (torch.arange(n, device=idx.device) * (k + 1))[None, None, None, :]
+    bi = torch.arange(b, device=idx.device)[:, None]
+    step = n if torch.is_grad_enabled() else max(1, int(ATTEND_FLOATS // max(1, b * k * n * f)))
+    outs = []
+    for s in range(0, n, step):
+        sl = slice(s, s + step)
+        g = hpad[bi, (base + idx[:, sl]).reshape(b, -1)].reshape(b, -1, k, n, f)  # [B, n_i, K, N(k), F]
+        logit = (g @ query[:, sl, :, :, None])[..., 0] / f ** 0.5  # [B, n_i, K, N(k)]
+        att = torch.softmax(logit.masked_fill(~heard[:, sl], float("-inf")), -1)
+        outs.append((att[..., None, :] @ g)[..., 0, :])
+    return torch.cat(outs, 1)
+
+
 def layer_norm(x: torch.Tensor) -> torch.Tensor:
     """Parameter-free layer norm of each vector (one robot's own h, over its F features): no
     statistic is shared between robots, edges or instances."""
@@ -124,6 +158,8 @@ class Layer(nn.Module):
         self.ac3 = mlp(2 * f, f, f, ml)
         self.gc = mlp(f + cfg.acc_width, f, f, ul)
         self.eu = mlp(3 * f, f, f, ul)
+        if cfg.aggregate == "meanatt":
+            self.att = nn.Linear(f, f, bias=False)  # robot i's query from its own edge embedding
 
 
 class DGNNGA(nn.Module):
@@ -161,6 +197,8 @@ class DGNNGA(nn.Module):
         if cfg.aggregate == "meanmax":
             # -inf where robot k is not heard or does not keep goal j: [B, N(i), N(k), M, 1].
             absent = (adjacency[:, :, :, None] & (present[:, None] > 0)).logical_not()[..., None]
+        if cfg.aggregate == "meanatt":
+            att_idx, att_heard = neighbour_slots(kept, adjacency, m)
         if cfg.compare_costs:
             compare = self._compare(kept_costs, kept, adjacency, present)
         for layer in self.layers:
@@ -176,6 +214,8 @@ class DGNNGA(nn.Module):
             if cfg.aggregate == "meanmax":
                 top = neighbour_max(dense, absent)  # [B, N, M, F]
                 parts.append(torch.gather(top, 2, slot_index))
+            elif cfg.aggregate == "meanatt":
+                parts.append(attend(layer.att(he), h_edges, att_idx, att_heard))
             if cfg.compare_costs:
                 parts.append(compare)
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).

@@ -22,7 +22,10 @@ class ModelConfig:
     message_linear: bool = False  # ablation MFLinear: phi_ac1, phi_ac3 are one linear layer
     update_linear: bool = False  # ablation UFLinear: phi_ac2, phi_gc, phi_eu are one linear layer
     edge_features: str = "cost"  # "cost": c_ij / cost_scale (paper); "local": scale-free row features
-    aggregate: str = "mean"  # ACC aggregation: "mean" (paper) or "meanmax"
+    # ACC aggregation: "mean" (paper); "meanmax" (mean and max over the neighbours); "meanatt" (mean
+    # and attention: robot i weighs what each neighbour published for goal j by a softmax of
+    # (W_q h_ij^e) . H_kj, computed from its own edge embedding and the message, no extra bytes)
+    aggregate: str = "mean"
     compare_costs: bool = False  # ACC messages also carry log-costs; receivers compare with their own
     cost_scale: float = 1.0  # fleet-wide constant dividing costs for edge_features="cost"
     residual: bool = False  # h <- h + phi(...) for h^r, h^g, h^e in every layer (deeper stacks train)
@@ -31,8 +34,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.edge_features not in ("cost", "local"):
             raise ValueError(f"edge_features must be 'cost' or 'local', got {self.edge_features!r}")
-        if self.aggregate not in ("mean", "meanmax"):
-            raise ValueError(f"aggregate must be 'mean' or 'meanmax', got {self.aggregate!r}")
+        if self.aggregate not in ("mean", "meanmax", "meanatt"):
+            raise ValueError(f"aggregate must be 'mean', 'meanmax' or 'meanatt', got {self.aggregate!r}")
         if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
             raise ValueError(f"invalid model configuration {self}")
 
@@ -46,7 +49,7 @@ class ModelConfig:
 
     @property
     def acc_width(self) -> int:
-        return self.features * (2 if self.aggregate == "meanmax" else 1) + self.compare_inputs
+        return self.features * (1 if self.aggregate == "mean" else 2) + self.compare_inputs
 
     def message_bytes(self) -> int:
         """Upper bound of one round message on the wire: per kept goal its id, log-cost and embedding
@@ -80,6 +83,10 @@ VARIANTS: dict[str, ModelConfig] = {
     # faster in every team size in our trials; per-vector layer norm (norm=True) trained slower.
     # Message: 8 x (32 + 2) x 4 + 100 = 1188 B per round.
     "fleet-res": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
+                             residual=True),
+    # fleet-res with attention over the neighbours beside the mean (issue 8, session 3): the mean
+    # averages away the one neighbour whose claim on a goal matters; the same 1188 B message.
+    "fleet-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True,
                              residual=True),
 }
 

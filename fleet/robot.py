@@ -66,10 +66,13 @@ class Weights:
         self.dec = self._mlp("dec", (cfg.features,))
         f = cfg.features
         # The inputs of each phi, in fleet.model's order: gc reads h^g, then each ACC part.
-        acc = (f,) * (2 if cfg.aggregate == "meanmax" else 1) + ((cfg.compare_inputs,) if cfg.compare_costs else ())
+        acc = (f,) * (1 if cfg.aggregate == "mean" else 2) + ((cfg.compare_inputs,) if cfg.compare_costs else ())
         inputs = {"ac1": (f, f), "ac2": (f, f), "ac3": (f, f), "gc": (f, *acc), "eu": (f, f, f)}
         self.layers = [{name: self._mlp(f"layers.{i}.{name}", widths) for name, widths in inputs.items()}
                        for i in range(cfg.rounds)]
+        if cfg.aggregate == "meanatt":  # the query matrix, transposed for x @ w
+            for i, layer in enumerate(self.layers):
+                layer["att"] = np.asarray(self._w[f"layers.{i}.att.weight"]).T.copy()
 
     def _mlp(self, prefix: str, widths: tuple[int, ...]):
         w = self._w
@@ -158,6 +161,7 @@ class RobotDGNN:
         d = len(received)
         hears = np.zeros((d, k), dtype=bool)
         nbr_lc = np.zeros((d, k))
+        self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)))
         if not d:
             return hears, np.zeros((k, f)), nbr_lc
         try:
@@ -190,7 +194,24 @@ class RobotDGNN:
         pick = np.zeros((k, ours.size), dtype=emb.dtype)
         pick[where, np.arange(ours.size)] = 1.0
         h_sum = pick @ emb[ours]  # [K, F]
+        self._heard_entries = (where, emb[ours])  # for the attention (meanatt)
         return hears, h_sum, nbr_lc
+
+    def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
+        """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
+        neighbours that keep it (fleet.model.attend), from the entries `_heard` matched."""
+        where, emb = self._heard_entries
+        f = own_h.shape[1]
+        own_l = (query * own_h).sum(-1) / np.sqrt(f)  # [K]
+        nbr_l = (query[where] * emb).sum(-1) / np.sqrt(f)  # [E]
+        top = own_l.copy()
+        np.maximum.at(top, where, nbr_l)
+        own_w, nbr_w = np.exp(own_l - top), np.exp(nbr_l - top[where])
+        total = own_w.copy()
+        np.add.at(total, where, nbr_w)
+        out = own_w[:, None] * own_h
+        np.add.at(out, where, nbr_w[:, None] * emb)
+        return out / total[:, None]
 
     def _neighbour_max(self, received: Sequence[RoundMessage], own_h: np.ndarray) -> np.ndarray:
         """meanmax: per kept goal, the max of our H and of the neighbours that keep it."""
@@ -215,6 +236,8 @@ class RobotDGNN:
         parts = [(own_h + h_sum) / (1.0 + hears.sum(0))[:, None]]
         if cfg.aggregate == "meanmax":
             parts.append(self._neighbour_max(received, own_h))
+        elif cfg.aggregate == "meanatt":
+            parts.append(self._attend(self.he @ layer["att"], own_h))
         if cfg.compare_costs:
             parts.append(comparison_features(self.lc, nbr_lc.T, hears.T, d))
         msg = apply(layer["ac1"], self.hg, self.he)

@@ -265,7 +265,14 @@ def init_weights(model: DGNNGA, path: str | Path) -> dict:
 
     state = model.state_dict()
     source = read_model_file(path)
-    given = source.weights
+    given = dict(source.weights)
+    f = model.cfg.features
+    if source.config.aggregate == "mean" and model.cfg.aggregate != "mean" and source.config.features == f:
+        # From a mean model to meanmax / meanatt: phi_gc reads [h^g, mean, extra, compare]; the new
+        # part's input columns start at zero, so the warm start computes what the source model did.
+        for key in [k for k in given if k.endswith(("gc.0.weight", "gc.weight"))]:
+            w = np.asarray(given[key])
+            given[key] = np.concatenate([w[:, :2 * f], np.zeros((w.shape[0], f), w.dtype), w[:, 2 * f:]], 1)
     taken = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in given.items()
              if k in state and tuple(state[k].shape) == v.shape}
     if not any(k.startswith("enc.") for k in taken) or not any(k.startswith("dec.") for k in taken):

@@ -162,9 +162,14 @@ def test_unknown_config_key_is_rejected():
         ModelConfig.from_dict({"features": 8, "colour": "red"})
 
 
-def test_training_and_inference_paths_agree():
-    """neighbour_max has a memory-lean inference path; both must compute the same thing."""
-    model = make_model(VARIANTS["fleet"], seed=5)
+@pytest.mark.parametrize("variant", ["fleet", "meanmax-res-norm", "fleet-att"])
+def test_training_and_inference_paths_agree(variant, monkeypatch):
+    """neighbour_max and attend have memory-lean inference paths (attend: over chunks of robots,
+    here forced to 2 robots a chunk); both must compute the same thing."""
+    import fleet.model
+
+    monkeypatch.setattr(fleet.model, "ATTEND_FLOATS", 2 * 3 * 8 * 9 * 32)
+    model = make_model(ALL_CONFIGS[variant], seed=5)
     inst, _ = generate(3, 9, cost="uniform", density=0.4, seed=2)
     kept = torch.from_numpy(keep_edges(inst.costs, model.cfg.edges_per_robot))
     args = (torch.from_numpy(inst.costs), torch.from_numpy(inst.adjacency), kept)
@@ -205,3 +210,21 @@ def test_a_neighbour_message_that_does_not_fit_is_refused():
     for msg in bad:
         with pytest.raises(ValueError):
             robots[0].step([robots[2].message(), msg])
+
+
+@pytest.mark.parametrize("aggregate", ["meanmax", "meanatt"])
+def test_warm_start_from_a_mean_model_computes_the_same(aggregate, tmp_path):
+    """--init from a mean model to meanmax / meanatt: the new ACC part starts with zero weight in
+    phi_gc, so the widened model computes the source's logits (and then learns to use the part)."""
+    import dataclasses
+
+    from fleet.train import init_weights
+
+    base = ModelConfig(**{**VARIANTS["fleet"].to_dict(), "rounds": 2})
+    source = make_model(base, seed=4).float()
+    to_model_file(source).save(tmp_path / "src.npz")
+    widened = DGNNGA(dataclasses.replace(base, aggregate=aggregate)).eval()
+    init_weights(widened, tmp_path / "src.npz")
+    inst, _ = generate(2, 7, cost="sqdist", density=0.5, seed=6)
+    np.testing.assert_allclose(batched_logits(widened.double(), inst), batched_logits(source.double(), inst),
+                               atol=1e-6)
