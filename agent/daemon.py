@@ -68,6 +68,8 @@ def addressed(neighbours: int, participants: int) -> bool:
 # at 50 drones the state rate (4 Hz) would make this the fleet's largest traffic (~10k messages/s);
 # robots that meet in flight close a few metres per second, so 1 Hz settles them in time.
 FLIGHT_PERIOD = 1.0
+MAIL_WAKE = 64  # unread mission messages that wake the agent thread whatever it waits for
+MAX_MAIL = 4096  # beyond this, mission messages are dropped unread (a flood)
 
 
 # s a robot waits per rank (its place among the ready robots, fleet order) before it proposes a
@@ -152,7 +154,8 @@ class Agent:
         self._hear_last: frozenset[str] = frozenset()  # its neighbours
         self._next_state = 0.0
         self._next_flight = 0.0
-        self._until = None  # what the agent thread waits for (evaluated under the lock)
+        self._mail: collections.deque = collections.deque()  # mission messages not read yet: (key, payload, attachment)
+        self._awaiting = None  # (phase, mission, exchange, robots) the agent thread waits for, while it waits
         # The goal being flown: (mission id, goal set, its RobotResolver with what it lost), so that
         # conflicts left after the resolution rounds are settled when the robots meet on the way.
         self._flight: tuple[str, wire.GoalSet, RobotResolver] | None = None
@@ -201,40 +204,66 @@ class Agent:
         self._push(("msg", str(sample.key_expr), sample.payload.to_bytes(), sample.attachment))
 
     def _on_mission(self, sample) -> None:
-        """Joins, rounds, claims and decisions: decoded and filed here, on the zenoh thread."""
+        """Joins, exchanges and claims, on the zenoh thread: filed unread for the agent thread, which
+        reads what came in one go (`_read_mail`). It is woken only when, from the key alone, the
+        last message it waits for is in: one wake-up per exchange, not one per message."""
         key = str(sample.key_expr)
         if self.drop_rate and self._loss.random() < self.drop_rate:
             self.counters.dropped["drill"] += 1  # the fault drill's lossy radio
             return
-        try:
-            k = wire.parse_key(key)
-            self.counters.received[k.kind] += 1  # an int add under the GIL: what the observer test counts
-            if k.to is not None and k.to != self.id:
-                raise wire.WireError("mismatch", f"addressed to {k.to}")
-            m = self.mission
-            hear = None if m is None else m.hear
-            if (hear is not None and k.mission == m.goals.mission and k.kind in ("round", "claim")
-                    and k.robot not in hear and k.robot in self.fleet_ids):
-                # A participant we do not hear in this mission's graph: dropped before decoding.
-                with self._wake:
-                    self.counters.dropped["not_neighbour"] += 1
-                return
-            payload = sample.payload.to_bytes()
-            if self.keys is not None:  # nothing is decoded before its sender is known
-                self.keys.check(key, payload, sample.attachment, k.robot)
-            msg = wire.decode(key, payload, k)
-        except wire.WireError as exc:
-            with self._wake:
-                self.counters.reject(exc.reason, key, str(exc))
-            return
-        if not isinstance(msg, wire.Join | wire.Exchange | wire.Done):
-            with self._wake:
-                self.counters.reject("mismatch", key, "not a mission message")
-            return
+        peek = wire.peek_key(key)
         with self._wake:
-            self._on_mission_message(key, msg)
-            if self._until is not None and self._until():
+            m, wait = self.mission, self._awaiting
+            if peek is not None:
+                phase, mission, exchange, sender = peek
+                self.counters.received["claim" if phase == "resolve" else phase] += 1
+                if (m is not None and m.hear is not None and phase != "join" and mission == m.goals.mission
+                        and sender not in m.hear and sender in self.fleet_ids):
+                    # A participant we do not hear in this mission's graph: dropped unread.
+                    self.counters.dropped["not_neighbour"] += 1
+                    return
+            if len(self._mail) >= MAX_MAIL:
+                self.counters.dropped["mail_overflow"] += 1
+                return
+            self._mail.append((key, sample.payload.to_bytes(), sample.attachment))
+            if wait is None:
+                if m is None or len(self._mail) >= MAIL_WAKE:
+                    self._wake.notify()  # between missions nothing is batched
+                return
+            if peek is not None and peek[:3] == wait[:3] and peek[3] in wait[3]:
+                wait[3].discard(peek[3])
+                if not wait[3]:
+                    self._wake.notify()
+            elif len(self._mail) >= MAIL_WAKE:
                 self._wake.notify()
+
+    def _read_mail(self) -> None:
+        """Decode and file the mission messages the zenoh threads left (agent thread). Decoding
+        happens outside the lock; the messages are filed under it, in arrival order."""
+        with self._wake:
+            if not self._mail:
+                return
+            mail, self._mail = self._mail, collections.deque()
+        read, rejected = [], []
+        for key, payload, attachment in mail:
+            try:
+                k = wire.parse_key(key)
+                if k.to is not None and k.to != self.id:
+                    raise wire.WireError("mismatch", f"addressed to {k.to}")
+                if self.keys is not None:  # nothing is decoded before its sender is known
+                    self.keys.check(key, payload, attachment, k.robot)
+                msg = wire.decode(key, payload, k)
+                if not isinstance(msg, wire.Join | wire.Exchange | wire.Done):
+                    raise wire.WireError("mismatch", "not a mission message")
+            except wire.WireError as exc:
+                rejected.append((exc.reason, key, str(exc)))
+                continue
+            read.append((key, msg))
+        with self._wake:
+            for reason, key, detail in rejected:
+                self.counters.reject(reason, key, detail)
+            for key, msg in read:
+                self._on_mission_message(key, msg)
 
     def _on_state(self, sample) -> None:
         """Other robots' claims in flight (flight/*): kept for settling conflicts (read on the state tick)."""
@@ -377,9 +406,11 @@ class Agent:
     def _pump(self, deadline: float, until=None) -> bool:
         """Handle what arrives until `until()` holds (True) or the monotonic deadline passes (False).
 
-        `until` is evaluated under the lock, also by the zenoh threads. Raises Superseded when a
-        newer goal set arrived during a mission, Stopped on stop()."""
+        `until` is evaluated under the lock, after the mission mail is read; while it waits in a
+        mission, the zenoh threads wake it when the messages it awaits are in (`_on_mission`).
+        Raises Superseded when a newer goal set arrived during a mission, Stopped on stop()."""
         while True:
+            self._read_mail()
             while self._inbox:
                 self._handle(self._inbox.popleft())
             if self._stop.is_set():
@@ -391,12 +422,13 @@ class Agent:
                     return True
                 now = time.monotonic()
                 if now < deadline and now < self._next_state:
-                    if not self._inbox:
-                        self._until = until
+                    if not self._inbox and not self._mail:
+                        wait = None if self.mission is None else self.mission.awaiting()
+                        self._awaiting = None if wait is None else (wait[0], self.mission.goals.mission, *wait[1:])
                         try:
                             self._wake.wait(min(deadline, self._next_state) - now)
                         finally:
-                            self._until = None
+                            self._awaiting = None
                     continue
             if now >= self._next_state:
                 self._check_vehicle()

@@ -292,6 +292,17 @@ class MissionProtocol:
             return all(self._heard(self.phase, n) or self._gone(n) for n in self.neighbours)
         return False
 
+    def awaiting(self) -> tuple[str, int, set[str]] | None:
+        """What `poll` waits for, as (phase, exchange, robots whose message is still missing), or
+        None. An I/O layer that files messages unread can tell from a key alone whether the last
+        one it waits for is in, and only then read them all (the set is the caller's to shrink)."""
+        if self.phase == "join":
+            return "join", 0, {r for r in self.expected if r not in self.joins and r in self.ready}
+        if self.phase in ("round", "resolve"):
+            return self.phase, self.exchange, {n for n in self.neighbours
+                                               if not (self._heard(self.phase, n) or self._gone(n))}
+        return None
+
     def poll(self, now: float) -> list:
         """Advance as far as the messages received (and the clock) allow; returns what to publish
         (wire messages), Notes, and at the end one Decided."""

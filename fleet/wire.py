@@ -197,6 +197,30 @@ def parse_key(key: str) -> Key:
     return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd), None if to is None else _robot(to))
 
 
+_PEEK_PHASE = {"round": "round", "resolve": "resolve", "join": "join"}
+
+
+def peek_key(key: str) -> tuple[str, str, int, str] | None:
+    """(phase, mission, exchange, sender) of a mission key, or None: a quick look, no validation.
+
+    For the agent's receive path, which files messages raw and must tell from the key alone whether
+    one completes what it waits for; `parse_key` and `decode` judge the message when it is read.
+    The phase is the protocol's ("join", "round", "resolve"); a join's exchange is 0."""
+    parts = key.split("/")
+    if len(parts) > 7 and parts[3] == "to":
+        del parts[3:5]
+    if len(parts) < 7 or parts[3] != "mission":
+        return None
+    phase = _PEEK_PHASE.get(parts[5])
+    if phase is None:
+        return None
+    if phase == "join":
+        return (phase, parts[4], 0, parts[6]) if len(parts) == 7 else None
+    if len(parts) != 8 or not parts[6].isdigit():
+        return None
+    return phase, parts[4], int(parts[6]), parts[7]
+
+
 def _robot(segment: str) -> str:
     if not _ID.fullmatch(segment):
         raise WireError("bad_key", f"sender segment {segment!r}")

@@ -447,3 +447,19 @@ def test_fleet_assign_takes_a_byte_budget(tmp_path):
         # A FleetError: the command line prints it as one line (fleet.cli.main), never a traceback.
         assert run.exit_code != 0 and isinstance(run.exception, FleetError), run.output
         assert "msg-bytes" in str(run.exception) or "msg_bytes" in str(run.exception)
+
+
+def test_the_agents_lean_assignment_solver_is_scipys():
+    """fleet.lsap loads scipy's compiled linear_sum_assignment without scipy.optimize (49 MB per
+    agent): it must be the same function, with the same answers and the same refusal."""
+    import scipy.optimize
+
+    from fleet.lsap import linear_sum_assignment
+
+    rng = np.random.default_rng(0)
+    for shape in ((1, 1), (5, 5), (7, 12), (12, 7)):
+        costs = rng.uniform(0, 10, shape)
+        for got, want in zip(linear_sum_assignment(costs), scipy.optimize.linear_sum_assignment(costs), strict=True):
+            assert np.array_equal(got, want)
+    with pytest.raises(ValueError):
+        linear_sum_assignment(np.array([[np.inf, np.inf], [1.0, np.inf]]))

@@ -173,6 +173,26 @@ def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
         assert received.get("claim", 0) <= 2 * (n + 1) and received.get("done", 0) == 0, (rid, received, res_rounds)
 
 
+def test_an_exchange_goes_on_as_soon_as_its_last_message_is_in(tmp_path):
+    """The agent files mission messages unread and is woken when, from their keys, the last one it
+    waits for is in. With no state tick to fall back on (state_period 30 s) and a 5 s round
+    timeout, a missed wake-up would make every exchange last 5 s; each lasts milliseconds."""
+    n = 5
+    ids = [f"r{i}" for i in range(n)]
+    rng = np.random.default_rng(8)
+    with launch(tmp_path, positions3(rng.uniform(0, 10, (n, 2))).tolist(), round_timeout=5.0, method="dhba",
+                state_period=30.0) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            for _ in range(2):
+                g, rep = run_mission(gs, positions3(rng.uniform(0, 10, (n, 2))), ids)
+                assert rep["decided"] == n
+                for rid in ids:
+                    t = gs.done[g.mission][rid].timings
+                    assert t["timeouts"] == 0 and t["barrier_ms"] < 1000, (rid, t)
+                    assert max(t["rounds_ms"]) < 1000 and t["total_ms"] < 3000, (rid, t)
+
+
 def test_a_second_agent_with_a_running_id_refuses_to_start(tmp_path):
     """A second `fleet agent start --id r0`: its listen port is taken (one line), and without a
     listen port of its own (it connects out to r1) the running agent's liveliness token says it."""

@@ -71,6 +71,24 @@ def test_every_message_round_trips(key, msg):
     assert wire.message_key(msg) == key if isinstance(msg, wire.Join | wire.Exchange | wire.Done) else True
 
 
+def test_a_peek_at_a_mission_key_agrees_with_its_parse():
+    """The agent files mission messages unread and wakes on what their keys say (wire.peek_key):
+    for every mission key, broadcast or addressed, the peek names the parse's phase, mission,
+    exchange and sender; other keys and junk peek as None (they are judged when read)."""
+    phase = {"join": "join", "round": "round", "claim": "resolve"}
+    for key, msg in messages():
+        keys = [key] + ([wire.message_key(msg, to="r9")] if isinstance(msg, wire.Exchange) else [])
+        for k in keys:
+            parsed = wire.parse_key(k)
+            if parsed.kind in phase:
+                assert wire.peek_key(k) == (phase[parsed.kind], parsed.mission, parsed.round or 0, parsed.robot), k
+            else:
+                assert wire.peek_key(k) is None, k
+    for junk in ("", "fleet", "fleet/v2/demo/mission/m1/round/x/r1", "fleet/v2/demo/mission/m1/join",
+                 "fleet/v2/demo/to/r1/mission/m1/join/r2/extra", "fleet/v2/demo/mission/m1/vote/1/r1"):
+        assert wire.peek_key(junk) is None, junk
+
+
 def test_keys_are_versioned_and_scoped():
     assert wire.round_key("demo", "m1", 3, "r1") == "fleet/v2/demo/mission/m1/round/3/r1"
     k = wire.parse_key("fleet/v2/demo/mission/m1/resolve/2/r7")

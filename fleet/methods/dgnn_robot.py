@@ -42,7 +42,7 @@ class DGNNRobot(RobotMethod):
         if msg["emb"].shape != (k, cfg.features) or msg["lc"].shape != (k,):
             raise MessageError("shape", f"embedding {msg['emb'].shape}, the model has K x F = {k} x {cfg.features}")
         goals = msg["goals"]
-        if goals.min() < 0 or goals.max() >= self.ctx.goals or np.unique(goals).size != k:
+        if goals.min() < 0 or goals.max() >= self.ctx.goals or len(set(goals.tolist())) != k:
             raise MessageError("range", "kept goal indices must be distinct goals of this goal set")
         if not np.isfinite(msg["emb"]).all() or not np.isfinite(msg["lc"]).all():
             raise MessageError("not_finite", "embedding or log-costs not finite")

@@ -48,9 +48,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances, hops
+from fleet.lsap import linear_sum_assignment
 from fleet.methods import Choice, Method
 from fleet.methods._common import check_budget, fields_bound, known_exchanges, run_until_fixed
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod

@@ -35,9 +35,9 @@ import functools
 from collections.abc import Mapping
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances
+from fleet.lsap import linear_sum_assignment
 from fleet.methods import Choice, Method
 from fleet.methods._common import (
     check_budget,

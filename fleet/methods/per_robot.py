@@ -29,6 +29,7 @@ the wire layer can validate any method's messages by the same code (`check_messa
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -232,37 +233,45 @@ class RobotMethod:
 
 # ---------------------------------------------------------------------------- validation
 
+@functools.cache
+def _schema(cls: type[RobotMethod]) -> tuple[frozenset, tuple]:
+    """A method's fields as checked per message: (names, ((name, kind, dtype or None, shape), ...))."""
+    fields = dict(cls.fields)
+    if cls.fixed_point:
+        fields["changed"] = Field("int")
+    rows = tuple((name, f.kind, None if f.kind in ("int", "float") else np.dtype(f.kind), f.shape)
+                 for name, f in fields.items())
+    return frozenset(fields), rows
+
+
 def check_message(cls: type[RobotMethod], msg: Any, robots: int, goals: int) -> Message:
     """Validate a decoded message against a method's field schema; raises MessageError."""
     if not isinstance(msg, dict):
         raise MessageError("schema", "a method message is a map")
-    fields = dict(cls.fields)
-    if cls.fixed_point:
-        fields["changed"] = Field("int")
-    extra = set(msg) - set(fields)
-    if extra:
-        raise MessageError("schema", f"unknown field(s) {sorted(extra)} for {cls.name}")
+    names, rows = _schema(cls)
+    if msg.keys() - names:
+        raise MessageError("schema", f"unknown field(s) {sorted(msg.keys() - names)} for {cls.name}")
     bounds = {"M": goals, "N": robots, "K": goals}
-    for name, f in fields.items():
+    for name, kind, dtype, shape in rows:
         if name not in msg:
             raise MessageError("schema", f"missing field {name!r} for {cls.name}")
         v = msg[name]
-        if f.kind == "int":
+        if kind == "int":
             if not isinstance(v, int | np.integer) or isinstance(v, bool):
                 raise MessageError("schema", f"{name} must be an integer")
-        elif f.kind == "float":
+        elif kind == "float":
             if not isinstance(v, float | int | np.floating) or isinstance(v, bool) or np.isnan(v):
                 raise MessageError("schema", f"{name} must be a number")
         else:
-            if not isinstance(v, np.ndarray) or v.dtype != np.dtype(f.kind) or v.ndim != len(f.shape):
-                raise MessageError("shape", f"{name} must be a {len(f.shape)}-D {f.kind} tensor")
-            for size, want in zip(v.shape, f.shape, strict=True):
+            if not isinstance(v, np.ndarray) or v.dtype != dtype or v.ndim != len(shape):
+                raise MessageError("shape", f"{name} must be a {len(shape)}-D {kind} tensor")
+            for size, want in zip(v.shape, shape, strict=True):
                 if isinstance(want, int):
                     if size != want:
                         raise MessageError("shape", f"{name} has size {size}, expected {want}")
                 elif want in bounds and size > bounds[want]:
                     raise MessageError("shape", f"{name} has size {size} > {want} = {bounds[want]}")
-            if v.dtype.kind == "f" and np.isnan(v).any():
+            if dtype.kind == "f" and np.isnan(v).any():
                 raise MessageError("not_finite", f"{name} has NaN")
     return msg
 
