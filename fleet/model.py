@@ -83,38 +83,32 @@ def neighbour_max(dense: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
     return top
 
 
-# Floats of the gathered neighbour messages [B, robots i, K, N, F] one inference chunk of `attend` holds.
-ATTEND_FLOATS = 2e7
-
-
-def neighbour_slots(kept: torch.Tensor, adjacency: torch.Tensor, goals: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """For robot i's a-th kept goal j and every robot k: idx [B, N(i), K, N(k)], the slot of goal j
-    in k's kept list (K where k does not keep it), and heard bool [B, N, K, N]: k is linked to i
-    (i itself included: the adjacency has self-loops) and keeps j, so i has H_kj in this round."""
+def neighbour_slots(kept: torch.Tensor, adjacency: torch.Tensor, goals: int) -> tuple[torch.Tensor, ...]:
+    """Who robot i hears about each of its kept goals, as a list of E entries (b, i, a, k, slot):
+    robot k is linked to i (i itself included: the adjacency has self-loops), keeps i's a-th goal,
+    at position `slot` of its own kept list. Also each entry's segment (b, i, a) as one index."""
     b, n, k = kept.shape
     slots = torch.arange(k, device=kept.device).expand(b, n, k)
     slot_of = torch.full((b, n, goals), k, dtype=torch.long, device=kept.device).scatter_(2, kept, slots)
     idx = torch.gather(slot_of.transpose(1, 2), 1, kept.reshape(b, n * k, 1).expand(b, n * k, n)).reshape(b, n, k, n)
-    return idx, (idx < k) & adjacency[:, :, None, :]
+    bb, ii, aa, kk = ((idx < k) & adjacency[:, :, None, :]).nonzero(as_tuple=True)
+    return bb, ii, aa, kk, idx[bb, ii, aa, kk], (bb * n + ii) * k + aa
 
 
-def attend(query: torch.Tensor, h_edges: torch.Tensor, idx: torch.Tensor, heard: torch.Tensor) -> torch.Tensor:
+def attend(query: torch.Tensor, h_edges: torch.Tensor, entries: tuple[torch.Tensor, ...]) -> torch.Tensor:
     """Attention over the robots robot i hears about each of its goals: sum_k softmax_k(q_ij . H_kj /
-    sqrt F) H_kj over the heard k, [B, N, K, F]. query [B, N, K, F] is i's own; h_edges [B, N, K, F]
-    what each robot published. Without autograd it runs over chunks of robots i (bounded memory)."""
+    sqrt F) H_kj over the heard k (`neighbour_slots`), [B, N, K, F]. query [B, N, K, F] is i's own,
+    h_edges [B, N, K, F] what each robot published. Sparse: only the entries heard are touched."""
     b, n, k, f = h_edges.shape
-    hpad = torch.cat([h_edges, h_edges.new_zeros(b, n, 1, f)], 2).reshape(b, n * (k + 1), f)
-    base = (torch.arange(n, device=idx.device) * (k + 1))[None, None, None, :]
-    bi = torch.arange(b, device=idx.device)[:, None]
-    step = n if torch.is_grad_enabled() else max(1, int(ATTEND_FLOATS // max(1, b * k * n * f)))
-    outs = []
-    for s in range(0, n, step):
-        sl = slice(s, s + step)
-        g = hpad[bi, (base + idx[:, sl]).reshape(b, -1)].reshape(b, -1, k, n, f)  # [B, n_i, K, N(k), F]
-        logit = (g @ query[:, sl, :, :, None])[..., 0] / f ** 0.5  # [B, n_i, K, N(k)]
-        att = torch.softmax(logit.masked_fill(~heard[:, sl], float("-inf")), -1)
-        outs.append((att[..., None, :] @ g)[..., 0, :])
-    return torch.cat(outs, 1)
+    bb, ii, aa, kk, slot, seg = entries
+    g = h_edges[bb, kk, slot]  # [E, F]
+    logit = (g * query[bb, ii, aa]).sum(-1) / f ** 0.5
+    # Softmax per segment; the shift by the segment's max is a constant for autograd's purposes.
+    top = logit.new_full((b * n * k,), float("-inf")).scatter_reduce(0, seg, logit.detach(), "amax")
+    w = torch.exp(logit - top[seg])
+    total = logit.new_zeros(b * n * k).index_add(0, seg, w)  # >= the entry of robot i itself
+    out = g.new_zeros(b * n * k, f).index_add(0, seg, w[:, None] * g)
+    return (out / total[:, None]).reshape(b, n, k, f)
 
 
 def layer_norm(x: torch.Tensor) -> torch.Tensor:
@@ -198,7 +192,7 @@ class DGNNGA(nn.Module):
             # -inf where robot k is not heard or does not keep goal j: [B, N(i), N(k), M, 1].
             absent = (adjacency[:, :, :, None] & (present[:, None] > 0)).logical_not()[..., None]
         if cfg.aggregate == "meanatt":
-            att_idx, att_heard = neighbour_slots(kept, adjacency, m)
+            entries = neighbour_slots(kept, adjacency, m)
         if cfg.compare_costs:
             compare = self._compare(kept_costs, kept, adjacency, present)
         for layer in self.layers:
@@ -215,7 +209,7 @@ class DGNNGA(nn.Module):
                 top = neighbour_max(dense, absent)  # [B, N, M, F]
                 parts.append(torch.gather(top, 2, slot_index))
             elif cfg.aggregate == "meanatt":
-                parts.append(attend(layer.att(he), h_edges, att_idx, att_heard))
+                parts.append(attend(layer.att(he), h_edges, entries))
             if cfg.compare_costs:
                 parts.append(compare)
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).

@@ -84,10 +84,13 @@ VARIANTS: dict[str, ModelConfig] = {
     # Message: 8 x (32 + 2) x 4 + 100 = 1188 B per round.
     "fleet-res": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
                              residual=True),
-    # fleet-res with attention over the neighbours beside the mean (issue 8, session 3): the mean
-    # averages away the one neighbour whose claim on a goal matters; the same 1188 B message.
-    "fleet-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True,
-                             residual=True),
+    # Attention over the neighbours beside the mean (issue 8, session 3): the mean averages away the
+    # one neighbour whose claim on a goal matters; the same 1188 B message. "fleet-att" is "fleet"
+    # with it (so that it warm-starts from a fleet model, computing the same at first), and
+    # "fleet-res-att" is "fleet-res" with it.
+    "fleet-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True),
+    "fleet-res-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True,
+                                 residual=True),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

@@ -161,7 +161,7 @@ class RobotDGNN:
         d = len(received)
         hears = np.zeros((d, k), dtype=bool)
         nbr_lc = np.zeros((d, k))
-        self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)))
+        self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)), np.zeros((k, 0)))
         if not d:
             return hears, np.zeros((k, f)), nbr_lc
         try:
@@ -194,24 +194,19 @@ class RobotDGNN:
         pick = np.zeros((k, ours.size), dtype=emb.dtype)
         pick[where, np.arange(ours.size)] = 1.0
         h_sum = pick @ emb[ours]  # [K, F]
-        self._heard_entries = (where, emb[ours])  # for the attention (meanatt)
+        self._heard_entries = (where, emb[ours], pick)  # for the attention (meanatt)
         return hears, h_sum, nbr_lc
 
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
-        neighbours that keep it (fleet.model.attend), from the entries `_heard` matched."""
-        where, emb = self._heard_entries
+        neighbours that keep it (fleet.model.attend), from the entries `_heard` matched. The softmax
+        is shifted by our own logit (always present; float64 keeps exp in range)."""
+        where, emb, pick = self._heard_entries
         f = own_h.shape[1]
         own_l = (query * own_h).sum(-1) / np.sqrt(f)  # [K]
-        nbr_l = (query[where] * emb).sum(-1) / np.sqrt(f)  # [E]
-        top = own_l.copy()
-        np.maximum.at(top, where, nbr_l)
-        own_w, nbr_w = np.exp(own_l - top), np.exp(nbr_l - top[where])
-        total = own_w.copy()
-        np.add.at(total, where, nbr_w)
-        out = own_w[:, None] * own_h
-        np.add.at(out, where, nbr_w[:, None] * emb)
-        return out / total[:, None]
+        nbr_w = np.exp((query[where] * emb).sum(-1) / np.sqrt(f) - own_l[where])  # [E]
+        total = 1.0 + pick @ nbr_w
+        return (own_h + pick @ (nbr_w[:, None] * emb)) / total[:, None]
 
     def _neighbour_max(self, received: Sequence[RoundMessage], own_h: np.ndarray) -> np.ndarray:
         """meanmax: per kept goal, the max of our H and of the neighbours that keep it."""

@@ -163,12 +163,8 @@ def test_unknown_config_key_is_rejected():
 
 
 @pytest.mark.parametrize("variant", ["fleet", "meanmax-res-norm", "fleet-att"])
-def test_training_and_inference_paths_agree(variant, monkeypatch):
-    """neighbour_max and attend have memory-lean inference paths (attend: over chunks of robots,
-    here forced to 2 robots a chunk); both must compute the same thing."""
-    import fleet.model
-
-    monkeypatch.setattr(fleet.model, "ATTEND_FLOATS", 2 * 3 * 8 * 9 * 32)
+def test_training_and_inference_paths_agree(variant):
+    """neighbour_max has a memory-lean inference path; both must compute the same thing."""
     model = make_model(ALL_CONFIGS[variant], seed=5)
     inst, _ = generate(3, 9, cost="uniform", density=0.4, seed=2)
     kept = torch.from_numpy(keep_edges(inst.costs, model.cfg.edges_per_robot))
