@@ -34,12 +34,18 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--test-graphs", type=int, default=300)
     ap.add_argument("--rounds", default="1,3,5,8,10")
+    ap.add_argument("--skip-missing", action="store_true", help="only the models already trained: no training")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each training and evaluation")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     budget = ["--graphs", str(args.graphs), "--epochs", str(args.epochs), "--cost", "uniform", "--robots", "10"]
-    runs = {f"paper-L{r}": ("paper", int(r)) for r in args.rounds.split(",")}
+    # Training order: L <= 5, then the ablations (at L = 5), then the deeper stacks (the longest).
+    rounds = [int(r) for r in args.rounds.split(",")]
+    runs = {f"paper-L{r}": ("paper", r) for r in rounds if r <= 5}
     runs.update({v: (v, 5) for v in ("paper-mflinear", "paper-uflinear", "paper-mfulinear")})
+    runs.update({f"paper-L{r}": ("paper", r) for r in rounds if r > 5})
+    if args.skip_missing:  # figures from the trainings done so far (a partial full-budget run)
+        runs = {name: v for name, v in runs.items() if (args.out / f"{name}.npz").exists()}
     for name, (variant, rounds) in runs.items():
         path = args.out / f"{name}.npz"
         if not path.exists():
