@@ -184,11 +184,14 @@ def agents(n: int, method: str, missions: int, workdir: Path) -> dict:
 
     degree = adjacency.sum(1) - 1
     per_exchange, excess = [], []
-    # Round messages of a mission: every exchange but (dgnn) the one that rides on the joins.
-    sent = max(1.0, statistics.mean(exchanges) - (1 if robot_method(method).early_message else 0)) if exchanges else 1
+    # Round messages a neighbour sends per mission: every exchange but (dgnn) the one that rides on
+    # the joins, plus the final message of a method stopped at its fixed point.
+    cls = robot_method(method)
+    sent = max(1.0, statistics.mean(exchanges) - (1 if cls.early_message else 0) + (1 if cls.fixed_point else 0)) \
+        if exchanges else 1
     for i, r in enumerate(ids):
         got = states[r].info["counters"].get("received", {}).get("round", 0) if r in states else 0
-        per = got / (sent * len(assign)) if assign else float("nan")
+        per = got / (sent * missions) if assign else float("nan")  # every mission sent: incomplete ones too
         per_exchange.append(per)
         excess.append(per - (degree[i] + 1))
     return {"round_ms": statistics.median(rounds_ms) if rounds_ms else float("nan"),

@@ -384,10 +384,17 @@ class ResolutionRobot(RobotMethod):
         return self.resolver.step({k: (int(m["goal"]), float(m["cost"])) for k, m in received.items()})
 
     def fixed_now(self, received: Mapping[int, Message]) -> bool:
-        # Every robot of a clique hears all the others: if their claims are distinct goals, nobody
-        # loses one and nobody changes, which is the fixed point `fleet.resolve.resolve` stops at.
-        goals = [self.resolver.choice] + [int(m["goal"]) for m in received.values()]
-        return self.ctx.hops <= 1 and min(goals) >= 0 and len(set(goals)) == len(goals)
+        # A robot that keeps its goal through an exchange keeps it for good. It loses a goal only to
+        # a neighbour that claims it too; a neighbour that changes its claim takes a goal that none
+        # of its neighbours claimed in that exchange, so never this one, which it heard claimed. So
+        # the robot stops now and its final claim stands (its decision cannot change), instead of
+        # confirming the fixed point over the graph's diameter: the resolution's exchanges follow
+        # the conflicts, not the graph. Every robot's decision is the one `fleet.resolve.resolve`
+        # reaches, and the last robot to change still counts every round (`exchanges_used`).
+        goal, cost = self.resolver.claim()
+        return goal >= 0 and not any(
+            int(m["goal"]) == goal and (float(m["cost"]) < cost or (float(m["cost"]) == cost and k < self.ctx.robot))
+            for k, m in received.items())
 
     def decision(self) -> int:
         return self.resolver.choice
