@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
 import typer
 
+from agent.run import parse_exit_after
 from fleet.errors import FleetError
 
 agent_app = typer.Typer(help="The agent daemon that runs on each drone.", no_args_is_help=True)
@@ -43,53 +45,22 @@ def start(
 ) -> None:
     """Run this robot's agent: join every mission the ground station starts, until SIGTERM."""
     from agent import config as fleet_config
-    from agent.daemon import plan_from_config, serve
-    from agent.static_link import make_autopilot
-    from agent.transport import zenoh_config
 
     level = getattr(logging, log_level.upper(), None)
     if not isinstance(level, int):
         raise FleetError(f"unknown log level {log_level!r}")
     if not 0.0 <= drop_rate < 1.0:
         raise FleetError(f"--drop-rate must be in [0, 1), got {drop_rate}")
+    parse_exit_after(exit_after)
     cfg = fleet_config.load(config)
     rid = _robot_id(cfg, robot_id)
-    logging.basicConfig(level=level, stream=sys.stderr,
-                        format=f"%(asctime)s {rid} %(levelname)s %(message)s")
-    plan = plan_from_config(cfg)
-    zc = zenoh_config(cfg, rid)
-    autopilot = make_autopilot(cfg.robot(rid).autopilot, rid)
-    import zenoh
-
-    try:
-        serve(cfg, rid, zc, autopilot, plan, _exit_after(exit_after), drop_rate)
-    except zenoh.ZError as exc:  # the session did not open: a port in use, an address of another machine
-        raise listen_error(cfg, rid, exc) from None
-
-
-def _exit_after(text: str | None) -> tuple[str, int] | None:
-    if text is None:
-        return None
-    phase, _, exchange = text.partition(":")
-    if phase not in ("round", "resolve") or not exchange.isdigit():
-        raise FleetError(f"--exit-after must be round:K or resolve:K, got {text!r}")
-    return phase, int(exchange)
-
-
-def listen_error(cfg, rid: str, exc: BaseException) -> FleetError:
-    """One line for a session that did not open. Checked after Zenoh tried rather than by binding a
-    socket first: Zenoh's own rules decide (a pre-check refused ports Zenoh would have taken)."""
-    from agent.transport import zenoh_error
-
-    text = zenoh_error(exc)
-    listen = ", ".join(cfg.robot(rid).listen) or "its listen endpoint"
-    if "os error 98" in text or "address already in use" in text.lower():
-        return FleetError(f"robot {rid}: {listen} is in use: is agent {rid} already running? "
-                          "(or another program holds that port)")
-    if "os error 99" in text or "cannot assign requested address" in text.lower():
-        return FleetError(f"robot {rid}: this machine has none of the addresses of {listen}: "
-                          "is --id right for this drone?")
-    return FleetError(f"robot {rid}: Zenoh: {text}")
+    # The daemon runs for hours in a fresh interpreter (same pid: signals and supervisors still
+    # reach it) without the command line's imports: typer brings pydantic, 10 MB of memory in
+    # every agent process, 500 MB for 50 simulated drones on one machine.
+    argv = [sys.executable, "-m", "agent.run", str(config), rid, log_level, exit_after or "", repr(drop_rate)]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, argv)
 
 
 @certs_app.command("init")
@@ -130,3 +101,4 @@ def certs_init(
         return
     typer.echo(f"CA {out / certs.CA_CERT}; {len(written)} certificates: " + ", ".join(p.stem for p in written)
                + (f"; signing keys (mode 0600) and certificates for {len(signing)} nodes" if signing else ""))
+

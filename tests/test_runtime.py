@@ -398,7 +398,9 @@ def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):
     with launch(tmp_path, [[0, 0, 0], [3, 0, 0]], model=model) as fl:
         pid = fl.procs["r0"].pid
         rss = int(next(line for line in open(f"/proc/{pid}/status") if line.startswith("VmRSS")).split()[1])
-        assert rss / 1024 < 150
+        # Issue 13's budget per agent: the daemon runs without the command line's imports (typer's
+        # pydantic) and without scipy.optimize (fleet.lsap); either would take it past 80 MB.
+        assert rss / 1024 < 80
         codes = fl.stop()
     assert codes == {"r0": 0, "r1": 0}
 
