@@ -374,11 +374,24 @@ def fleet_geofence(plan: Plan, altitude: float) -> tuple[list[float], list[float
     return [-plan.reach, -plan.reach, 0.0], [plan.reach, plan.reach, altitude + FENCE_HEADROOM]
 
 
+def sim_rates(robots: int) -> dict[str, float]:
+    """Physics, telemetry and setpoint rates (Hz) of the built-in vehicles for a fleet of this size.
+
+    Every built-in vehicle is a thread of the demo's one process, so beyond 10 vehicles the rates
+    come down to keep that process at what 10 vehicles at the full rates cost it: at 50, 10 Hz
+    physics and 4 Hz telemetry and setpoints (PX4 needs >= 2 Hz of setpoints). At the full rates
+    50 vehicles starve each other: some never send a position and the demo stops at its start."""
+    share = min(1.0, 10.0 / robots)
+    return {"physics_hz": max(10.0, 50.0 * share), "telemetry_hz": max(4.0, 20.0 * share),
+            "setpoint_hz": max(4.0, 20.0 * share)}
+
+
 def autopilot_entry(url: str, system_id: int, autopilot: str, opts: DemoOptions, plan: Plan, origin) -> dict:
     """The agent's MavlinkAutopilot config for one vehicle, as a real drone's would be: the fleet
     origin, no home_offset (learnt from the vehicle), a geofence around the arena."""
     lo, hi = fleet_geofence(plan, opts.altitude)
-    return {"kind": "mavlink", "url": url, "system_id": system_id, "autopilot": autopilot,
+    rate = {} if opts.external else {"setpoint_hz": sim_rates(opts.robots)["setpoint_hz"]}
+    return {"kind": "mavlink", "url": url, "system_id": system_id, "autopilot": autopilot, **rate,
             "origin": list(origin), "takeoff_alt": opts.altitude, "speed_max": opts.speed,
             "goal_tolerance": ARRIVAL_TOLERANCE,
             # SITL on a loaded host can take a while to say its first word; the built-in ones do not.
@@ -409,11 +422,13 @@ def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:
     autopilot = opts.autopilot or "px4"
     scheme = "udpin" if autopilot == "px4" else "tcpin"
     vehicles = []
+    rates = sim_rates(opts.robots)
     try:
         for i, pos in enumerate(plan.robot_pos):
             vehicles.append(SimVehicle(autopilot=autopilot, instance=i, url=f"{scheme}:127.0.0.1:0",
                                        home=sim_home(origin, pos), speed=opts.speed,
-                                       climb_speed=CLIMB_FRACTION * opts.speed).start())
+                                       climb_speed=CLIMB_FRACTION * opts.speed, physics_hz=rates["physics_hz"],
+                                       telemetry_hz=rates["telemetry_hz"]).start())
     except BaseException:
         for v in vehicles:
             v.stop()

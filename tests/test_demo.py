@@ -300,3 +300,22 @@ def test_demo_flies_external_vehicles():
     finally:
         for s in sims:
             s.stop()
+
+
+def test_the_built_in_vehicles_slow_down_only_beyond_ten():
+    """The demo's vehicles are threads of one process: up to 10 they run at the simulator's and the
+    agents' own rates; beyond, slower, but never below what PX4 needs (2 Hz of setpoints) nor with
+    a physics step longer than the arrival tolerance at the demo's speed."""
+    from agent.autopilot.config import AutopilotConfig
+    from agent.vehicle_sim import SimVehicleConfig
+    from groundstation.demo import ARRIVAL_TOLERANCE, sim_rates
+
+    sim = SimVehicleConfig()
+    for n in (2, 5, 10):
+        assert sim_rates(n) == {"physics_hz": sim.physics_hz, "telemetry_hz": sim.telemetry_hz,
+                                "setpoint_hz": AutopilotConfig.setpoint_hz}
+    for n in (20, 50, 200):
+        rates = sim_rates(n)
+        assert rates["setpoint_hz"] >= 2.0 and rates["telemetry_hz"] >= 2.0
+        assert 5.0 / rates["physics_hz"] <= ARRIVAL_TOLERANCE
+    assert sim_rates(50)["physics_hz"] < sim.physics_hz
