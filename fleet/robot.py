@@ -200,13 +200,16 @@ class RobotDGNN:
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
         neighbours that keep it (fleet.model.attend), from the entries `_heard` matched. The softmax
-        is shifted by our own logit (always present; float64 keeps exp in range)."""
+        is shifted by each goal's largest logit, as the batched model does (exp stays <= 1)."""
         where, emb, pick = self._heard_entries
         f = own_h.shape[1]
         own_l = (query * own_h).sum(-1) / np.sqrt(f)  # [K]
-        nbr_w = np.exp((query[where] * emb).sum(-1) / np.sqrt(f) - own_l[where])  # [E]
-        total = 1.0 + pick @ nbr_w
-        return (own_h + pick @ (nbr_w[:, None] * emb)) / total[:, None]
+        nbr_l = (query[where] * emb).sum(-1) / np.sqrt(f)  # [E]
+        top = own_l.copy()
+        np.maximum.at(top, where, nbr_l)
+        own_w, nbr_w = np.exp(own_l - top), np.exp(nbr_l - top[where])
+        total = own_w + pick @ nbr_w
+        return (own_w[:, None] * own_h + pick @ (nbr_w[:, None] * emb)) / total[:, None]
 
     def _neighbour_max(self, received: Sequence[RoundMessage], own_h: np.ndarray) -> np.ndarray:
         """meanmax: per kept goal, the max of our H and of the neighbours that keep it."""
