@@ -226,16 +226,12 @@ class Agent:
                 self.counters.dropped["mail_overflow"] += 1
                 return
             self._mail.append((key, sample.payload.to_bytes(), sample.attachment))
-            if wait is None:
-                if m is None or len(self._mail) >= MAIL_WAKE:
-                    self._wake.notify()  # between missions nothing is batched
-                return
-            if peek is not None and peek[:3] == wait[:3] and peek[3] in wait[3]:
+            if wait is not None and peek is not None and peek[:3] == wait[:3] and peek[3] in wait[3]:
                 wait[3].discard(peek[3])
                 if not wait[3]:
                     self._wake.notify()
-            elif len(self._mail) >= MAIL_WAKE:
-                self._wake.notify()
+            elif (wait is None and m is None) or len(self._mail) >= MAIL_WAKE:
+                self._wake.notify()  # between missions nothing is batched
 
     def _read_mail(self) -> None:
         """Decode and file the mission messages the zenoh threads left (agent thread). Decoding
@@ -423,8 +419,7 @@ class Agent:
                 now = time.monotonic()
                 if now < deadline and now < self._next_state:
                     if not self._inbox and not self._mail:
-                        wait = None if self.mission is None else self.mission.awaiting()
-                        self._awaiting = None if wait is None else (wait[0], self.mission.goals.mission, *wait[1:])
+                        self._awaiting = None if self.mission is None else self.mission.awaiting()
                         try:
                             self._wake.wait(min(deadline, self._next_state) - now)
                         finally:

@@ -29,17 +29,11 @@ def _register_all() -> None:
     group (pyproject.toml): the agent and the ground station plug in without the core importing them."""
     from importlib.metadata import entry_points
 
-    plugins = sorted(entry_points(group="fleet.commands"), key=lambda e: e.name)
-    if sys.argv[1:2] == ["agent"] and any(ep.name == "agent" for ep in plugins):
-        # `fleet agent ...` runs on every drone, 50 processes on one machine in a simulation: it
-        # loads the agent's commands alone (the others, the demo above all, cost ~9 MB of memory).
-        plugins = [ep for ep in plugins if ep.name == "agent"]
-    else:
-        from fleet import commands_learning, commands_sim
+    from fleet import commands_learning, commands_sim
 
-        commands_learning.register(app)
-        commands_sim.register(app)
-    for ep in plugins:
+    commands_learning.register(app)
+    commands_sim.register(app)
+    for ep in sorted(entry_points(group="fleet.commands"), key=lambda e: e.name):
         ep.load()(app)
 
 

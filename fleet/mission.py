@@ -286,21 +286,20 @@ class MissionProtocol:
 
     def can_advance(self) -> bool:
         """Whether `poll` would make progress now (what the I/O layer waits for, under its lock)."""
-        if self.phase == "join":
-            return all(r in self.joins or r not in self.ready for r in self.expected)
-        if self.phase in ("round", "resolve"):
-            return all(self._heard(self.phase, n) or self._gone(n) for n in self.neighbours)
-        return False
+        wait = self.awaiting()
+        return wait is not None and not wait[3]
 
-    def awaiting(self) -> tuple[str, int, set[str]] | None:
-        """What `poll` waits for, as (phase, exchange, robots whose message is still missing), or
-        None. An I/O layer that files messages unread can tell from a key alone whether the last
-        one it waits for is in, and only then read them all (the set is the caller's to shrink)."""
+    def awaiting(self) -> tuple[str, str, int, set[str]] | None:
+        """What `poll` waits for, as (phase, mission, exchange, robots whose message is still
+        missing), or None: the fields of `wire.peek_key`, so an I/O layer that files messages unread
+        can tell from a key alone whether the last one it waits for is in, and only then read them
+        all (the set is the caller's to shrink)."""
+        mission = self.goals.mission
         if self.phase == "join":
-            return "join", 0, {r for r in self.expected if r not in self.joins and r in self.ready}
+            return "join", mission, 0, {r for r in self.expected if r not in self.joins and r in self.ready}
         if self.phase in ("round", "resolve"):
-            return self.phase, self.exchange, {n for n in self.neighbours
-                                               if not (self._heard(self.phase, n) or self._gone(n))}
+            return self.phase, mission, self.exchange, {n for n in self.neighbours
+                                                        if not (self._heard(self.phase, n) or self._gone(n))}
         return None
 
     def poll(self, now: float) -> list:
