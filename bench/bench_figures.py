@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--rounds", default="1,3,5,8,10")
     ap.add_argument("--skip-missing", action="store_true", help="only the models already trained: no training")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each training and evaluation")
+    ap.add_argument("--resume", action="store_true", help="continue a training cut short from its checkpoint")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     budget = ["--graphs", str(args.graphs), "--epochs", str(args.epochs), "--cost", "uniform", "--robots", "10"]
@@ -50,7 +51,7 @@ def main() -> None:
         path = args.out / f"{name}.npz"
         if not path.exists():
             fleet("train", "--variant", variant, "--rounds", str(rounds), "--out", str(path), *budget,
-                  "--threads", str(args.threads), threads=args.threads)
+                  "--threads", str(args.threads), *(["--resume"] if args.resume else []), threads=args.threads)
     summary = {}
     for name in runs:
         res = args.out / f"eval-{name}"
