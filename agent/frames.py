@@ -13,8 +13,11 @@ Three frames, always named in variables and functions:
   pymap3d treats it as an ellipsoid height. That is harmless as long as every origin uses the same
   kind of altitude: only differences of altitude enter the local frames.
 
-Conversions between the two local frames go through geodetic coordinates with pymap3d, so the tangent
-planes of origins kilometres apart are handled exactly instead of by a flat shift.
+Both local frames are rigid frames of Earth-centred Cartesian coordinates (ECEF), so a point goes from
+one to the other by one rotation and one shift, built once per vehicle origin from pymap3d's ECEF
+origins: the tangent planes of origins kilometres apart are handled exactly instead of by a flat
+shift, and without the iterative geodetic solution a detour through latitude and longitude costs
+(about 0.1 ms a point, several times a tick on the agent's telemetry and setpoint paths).
 """
 
 from __future__ import annotations
@@ -133,6 +136,11 @@ class VehicleFrame:
     def __init__(self, fleet: FleetFrame, vehicle_origin: GeodeticPoint):
         self.fleet = fleet
         self.vehicle_origin = vehicle_origin
+        # fleet ENU = rotation @ local NED + shift (ECEF: x = R_ned v + o_vehicle = R_enu u + o_fleet).
+        r_ned, o_vehicle = _ecef_axes(vehicle_origin, "ned")
+        r_enu, o_fleet = _ecef_axes(fleet.origin, "enu")
+        self._ned_to_enu = r_enu.T @ r_ned
+        self._ned_to_enu_shift = r_enu.T @ (o_vehicle - o_fleet)
 
     @classmethod
     def from_home_offset(cls, fleet: FleetFrame, home_offset_enu) -> VehicleFrame:
@@ -157,14 +165,28 @@ class VehicleFrame:
 
     def fleet_enu_to_local_ned(self, point_enu) -> np.ndarray:
         """A point of the fleet frame -> this vehicle's LOCAL_NED (what SET_POSITION_TARGET_LOCAL_NED wants)."""
-        return self.geodetic_to_local_ned(self.fleet.enu_to_geodetic(point_enu))
+        u = _as_vec3(point_enu, "fleet ENU point").reshape(3)
+        return self._ned_to_enu.T @ (u - self._ned_to_enu_shift)
 
     def local_ned_to_fleet_enu(self, point_ned) -> np.ndarray:
         """A point of this vehicle's LOCAL_NED (what LOCAL_POSITION_NED reports) -> the fleet frame."""
-        return self.fleet.geodetic_to_enu(self.local_ned_to_geodetic(point_ned))
+        v = _as_vec3(point_ned, "vehicle LOCAL_NED point").reshape(3)
+        return self._ned_to_enu @ v + self._ned_to_enu_shift
 
     def __repr__(self) -> str:
         return f"VehicleFrame(fleet={self.fleet!r}, vehicle_origin={self.vehicle_origin})"
+
+
+def _ecef_axes(origin: GeodeticPoint, axes: str) -> tuple[np.ndarray, np.ndarray]:
+    """The local frame at `origin` as ECEF: (3x3 matrix whose columns are its axes, the origin's ECEF
+    point), for axes "enu" (east, north, up) or "ned" (north, east, down)."""
+    lat, lon = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    east = np.array([-math.sin(lon), math.cos(lon), 0.0])
+    north = np.array([-math.sin(lat) * math.cos(lon), -math.sin(lat) * math.sin(lon), math.cos(lat)])
+    up = np.array([math.cos(lat) * math.cos(lon), math.cos(lat) * math.sin(lon), math.sin(lat)])
+    columns = (east, north, up) if axes == "enu" else (north, east, -up)
+    point = np.array([float(c) for c in pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m)])
+    return np.stack(columns, axis=1), point
 
 
 def origin_from_positions(local_ned, global_point: GeodeticPoint) -> GeodeticPoint:

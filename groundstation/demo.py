@@ -564,6 +564,13 @@ def _agent_state(st) -> tuple[str, str | None]:
     return (st.status if state == "idle" else state), error
 
 
+def _not_ready_why(robot: str, ready: set[str], states: dict) -> str | None:
+    """What the ground station has not seen of an agent it waits for; None when it is ready."""
+    missing = [what for what, gone in (("no ready token", robot not in ready), ("no state", robot not in states),
+                                       ("no position", robot in states and states[robot].position is None)) if gone]
+    return ", ".join(missing) or None
+
+
 def _dead_agents(fl, killed=()) -> str | None:
     """An agent that exited on its own (not one the demo killed): what its log says last."""
     for rid, proc in fl.procs.items():
@@ -873,7 +880,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                 if dead:
                     raise FleetFailed(dead)
                 if time.monotonic() > deadline:
-                    late = [r for r in ids if r not in ready or r not in st or st[r].position is None]
+                    late = [f"{r} ({why})" for r in ids if (why := _not_ready_why(r, ready, st))]
                     logs = f"logs in {workdir}/logs" if opts.workdir else "--workdir DIR keeps the agents' logs"
                     raise FleetFailed(f"agents not ready with a vehicle position after {deadline - t_ready:.0f} s: "
                                      f"{', '.join(late)} ({logs})")

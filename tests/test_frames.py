@@ -107,3 +107,20 @@ def test_bad_vectors_are_clear_errors():
         enu_to_ned([1.0, 2.0])
     with pytest.raises(FrameError, match="finite"):
         FleetFrame(ORIGIN).enu_to_geodetic([0.0, float("inf"), 0.0])
+
+
+@pytest.mark.parametrize("home", [GeodeticPoint(47.3990, 8.5470, 490.0),  # a few hundred metres away
+                                  GeodeticPoint(47.52, 8.71, 420.0),       # 17 km away, 68 m lower
+                                  GeodeticPoint(-33.9, 151.2, 30.0)])      # another continent
+def test_vehicle_frame_maps_equal_the_geodetic_path(home):
+    """The one-rotation maps between LOCAL_NED and the fleet frame agree with going through latitude,
+    longitude and altitude (pymap3d), for origins near and far and points kilometres out."""
+    fleet = FleetFrame(ORIGIN)
+    vehicle = VehicleFrame(fleet, home)
+    rng = np.random.default_rng(3)
+    for point_ned in rng.uniform(-3000, 3000, size=(20, 3)):
+        via_geodetic = fleet.geodetic_to_enu(vehicle.local_ned_to_geodetic(point_ned))
+        np.testing.assert_allclose(vehicle.local_ned_to_fleet_enu(point_ned), via_geodetic, atol=1e-6)
+        back = vehicle.geodetic_to_local_ned(fleet.enu_to_geodetic(via_geodetic))
+        np.testing.assert_allclose(vehicle.fleet_enu_to_local_ned(via_geodetic), back, atol=1e-6)
+        np.testing.assert_allclose(back, point_ned, atol=1e-6)
