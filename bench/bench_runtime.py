@@ -15,7 +15,10 @@ Measured side by side in one run, so the same background load weighs on every fi
    exchange beside its degree.
 
 On two cores N processes are CPU-bound: a round lasts about (CPU of all N) / 2, so the CPU per
-agent per mission is the figure that scales.
+agent per mission is the figure that scales. Beside it: the thread switches an agent makes per
+mission (every thread of the process, /proc) and what one sleep and wake-up of a thread costs in
+CPU on this machine, measured here (a virtual machine: tens to 150 us, where bare metal takes a few),
+because switches x that cost is most of an agent's CPU per mission.
 """
 
 from __future__ import annotations
@@ -105,6 +108,31 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_switches(pid: int) -> int:
+    """Context switches of every thread of a process so far (voluntary and not)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            total += sum(int(line.split()[1]) for line in (task / "status").read_text().splitlines()
+                         if "ctxt_switches" in line)
+        except FileNotFoundError:  # a thread that ended meanwhile
+            pass
+    return total
+
+
+def wakeup_cost_us(seconds: float = 1.0) -> dict[str, float]:
+    """CPU (us) a thread spends per sleep and wake-up, for sleeps of 1, 12.5 and 50 ms (the periods of
+    a busy exchange, a setpoint stream and an idle poll)."""
+    out = {}
+    for period in (0.001, 0.0125, 0.05):
+        n, cpu0, t_end = 0, time.thread_time(), time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            time.sleep(period)
+            n += 1
+        out[f"{1000 * period:g} ms"] = 1e6 * (time.thread_time() - cpu0) / n
+    return out
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -160,6 +188,7 @@ def agents(n: int, method: str, missions: int, workdir: Path) -> dict:
             t0 = time.monotonic()
             rounds_ms, assign, exchanges = [], [], []
             cpu0 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
+            switches0 = {r: thread_switches(p.pid) for r, p in fl.procs.items()}
             for k in range(missions):
                 goals = np.c_[rng.uniform(0, side, (n, 2)), np.full(n, 5.0)]
                 g = gs.publish_goals([f"g{j}" for j in range(n)], goals)
@@ -173,6 +202,7 @@ def agents(n: int, method: str, missions: int, workdir: Path) -> dict:
                 assign.append(rep["assignment_ms"])
                 time.sleep(0.1)
             cpu1 = {r: cpu_seconds(p.pid) for r, p in fl.procs.items()}
+            switches1 = {r: thread_switches(p.pid) for r, p in fl.procs.items()}
             rss = [rss_mb(p.pid) for p in fl.procs.values()]
             elapsed = time.monotonic() - t0
         # What each agent received per exchange of the method, beside its degree.
@@ -198,6 +228,8 @@ def agents(n: int, method: str, missions: int, workdir: Path) -> dict:
             "assign_ms": statistics.median(assign) if assign else float("nan"), "assign_p90_ms": pct(assign, 90),
             "missions": len(assign), "cpu_ms_per_mission": 1000 * statistics.median(
                 cpu1[r] - cpu0[r] for r in cpu0) / max(len(assign), 1),
+            "switches_per_mission": statistics.median(
+                switches1[r] - switches0[r] for r in switches0) / max(len(assign), 1),
             "rss_mb_max": max(rss), "exchanges": statistics.median(exchanges) if exchanges else float("nan"),
             "received_per_exchange_max": max(per_exchange), "degree_mean": float(degree.mean()),
             "degree_max": int(degree.max()), "received_over_degree_plus_1_max": max(excess),
@@ -222,7 +254,7 @@ def main() -> None:
         return
     sizes = [int(v) for v in args.sizes.split(",")]
     methods = args.methods.split(",")
-    results: dict = {"bare": {}, "agents": {}}
+    results: dict = {"bare": {}, "agents": {}, "wakeup_us": wakeup_cost_us()}
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
         for n in sizes:
             results["bare"][n] = bare_round(n, args.bare_rounds if n <= 20 else args.bare_rounds // 2,
@@ -253,6 +285,9 @@ def main() -> None:
                 f"{a['assign_ms']:.0f} / {a['assign_p90_ms']:.0f} ms", target.get(n, "") if method == "dgnn" else "")
             row(f"{method}: agent CPU per mission (median)", f"{a['cpu_ms_per_mission']:.1f} ms",
                 f"<= {TARGETS['cpu_ms_n10']:.0f} ms" if (n, method) == (10, "dgnn") else "")
+            row(f"{method}: thread switches per agent per mission (median)", f"{a['switches_per_mission']:.0f}",
+                f"x {results['wakeup_us']['1 ms']:.0f} us = {a['switches_per_mission'] * results['wakeup_us']['1 ms'] / 1000:.1f} ms"
+                if n == 10 else "")
             row(f"{method}: exchange messages received per agent per exchange (max)",
                 f"{a['received_per_exchange_max']:.1f}",
                 f"degree mean {a['degree_mean']:.1f}, max {a['degree_max']}; worst minus (degree + 1): "
@@ -260,6 +295,8 @@ def main() -> None:
             row(f"{method}: agent resident memory (max)", f"{a['rss_mb_max']:.0f} MB",
                 f"<= {TARGETS['rss_mb_n50']:.0f} MB" if n == 50 else "")
     print(f"(load average at the end: {', '.join(f'{v:.1f}' for v in results['load_average'])}; 2 cores)")
+    print("CPU of one sleep and wake-up of a thread on this machine, before the run: "
+          + ", ".join(f"{v:.0f} us ({k} sleeps)" for k, v in results["wakeup_us"].items()))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, default=float))
 
