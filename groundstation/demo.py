@@ -82,7 +82,20 @@ REBOOT_S = 4.0  # default silence of a reboot: longer than the agents' link_time
 # After a robot is seen lost (its token gone), how long the demo waits for the survivors' re-plan
 # before it ends without one; and, when the loss is never seen, how long after the fault.
 REPLAN_WAIT = 6.0
-DETECT_WAIT = 10.0  # > the Zenoh lease of configs/zenoh-loopback.json5 (3 s) with room for a loaded host
+
+
+def zenoh_lease_s(robots: int) -> float:
+    """The Zenoh link lease of the demo's agents: configs/zenoh-loopback.json5's 3 s up to 20 robots,
+    10 s (Zenoh's default) beyond. Every agent keeps a link to every other, with a keep-alive each
+    quarter lease: at 50 robots the 3 s lease alone cost each agent ~7 ms/s of CPU (of ~14 for Zenoh
+    idle), which 50 agents on one small machine do not have."""
+    return 3.0 if robots <= 20 else 10.0
+
+
+def detect_wait(robots: int) -> float:
+    """How long after a kill or stop the demo waits to see the robot go: past the lease, with room
+    for a loaded host."""
+    return zenoh_lease_s(robots) + 7.0
 FAULT_FORMS = {"kill": "kill:rK@T", "stop": "stop:rK@T+D", "reboot": "reboot:rK@T[+D]", "drop": "drop:P"}
 
 
@@ -411,6 +424,7 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, links: list[
     neighbours = {"mode": "all"} if plan.comm_range is None else {"mode": "range", "range": plan.comm_range}
     return write_fleet_config(workdir, positions, fleet="demo", model=model, neighbours=neighbours,
                               round_timeout=ROUND_TIMEOUT, barrier_timeout=BARRIER_TIMEOUT,
+                              lease_ms=round(1000 * zenoh_lease_s(opts.robots)),
                               geofence={"min": lo, "max": hi}, rounds=opts.rounds, method=opts.method,
                               autopilot=[autopilot_entry(u, s, autopilot, opts, plan, origin) for u, s in links])
 
@@ -622,7 +636,7 @@ class FaultRunner:
 
     def _watching(self, now: float) -> bool:
         return any(f.kind in ("kill", "stop") and "detected_at" not in rec
-                   and ("applied_at" not in rec or time.time() - rec["applied_at"] < DETECT_WAIT)
+                   and ("applied_at" not in rec or time.time() - rec["applied_at"] < detect_wait(len(self.index)))
                    for f, rec in zip(self.faults, self.records, strict=True))
 
     def _run(self) -> None:
@@ -970,7 +984,8 @@ def _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, go
     losses = [k for k, f in enumerate(runner.faults) if f.kind in ("kill", "stop")]
     reboots = [k for k, f in enumerate(runner.faults) if f.kind == "reboot"]
     last_fault = max((f.end for f in faults), default=0.0)
-    fly_deadline = (t_assign + last_fault + 2.0 * ideal + 30.0 + (REPLAN_WAIT + DETECT_WAIT if losses else 0.0)
+    fly_deadline = (t_assign + last_fault + 2.0 * ideal + 30.0
+                    + (REPLAN_WAIT + detect_wait(len(ids)) if losses else 0.0)
                     + (2.0 * ideal + 30.0 if reboots else 0.0))  # a rebooted vehicle takes off again
     arrival: dict[int, float] = {}
     distance: dict[int, float] = {}
@@ -1001,7 +1016,7 @@ def _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, go
             return time.time() - rec["detected_at"] >= REPLAN_WAIT
         if f.kind == "stop":
             return True  # back before anyone saw it go: nothing to re-plan
-        return now - (t_assign + rec["applied_s"]) >= DETECT_WAIT
+        return now - (t_assign + rec["applied_s"]) >= detect_wait(len(ids))
 
     while True:
         st = dict(gs.states)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import shutil
+import re
 import signal
 import socket
 import subprocess
@@ -47,15 +47,25 @@ def free_ports(count: int) -> list[int]:
     return ports
 
 
-def _loopback_zenoh(workdir: Path) -> Path:
+LOOPBACK_LEASE_MS = 3000  # transport/link/tx/lease of configs/zenoh-loopback.json5
+
+
+def _loopback_zenoh(workdir: Path, lease_ms: int | None = None) -> Path:
+    """configs/zenoh-loopback.json5 in `workdir`, with its link lease set to `lease_ms` if given."""
     src = REPO_CONFIGS / "zenoh-loopback.json5"
     dst = workdir / "zenoh-loopback.json5"
     if src.exists():
-        shutil.copyfile(src, dst)
+        text = src.read_text()
     else:  # an installed package without the repository's configs/
-        dst.write_text('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: true}, '
-                       'delay: 100}, connect: {retry: {period_init_ms: 100, period_max_ms: 400, '
-                       'period_increase_factor: 2}}, transport: {shared_memory: {enabled: false}}}\n')
+        text = ('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: true}, '
+                'delay: 100}, connect: {retry: {period_init_ms: 100, period_max_ms: 400, '
+                f'period_increase_factor: 2}}, transport: {{shared_memory: {{enabled: false}}, '
+                f'link: {{tx: {{lease: {LOOPBACK_LEASE_MS}}}}}}}}}\n')
+    if lease_ms is not None:
+        text, found = re.subn(r"\blease:\s*\d+", f"lease: {int(lease_ms)}", text)
+        if found != 1:
+            raise FleetError(f"{src}: expected one transport lease to set, found {found}")
+    dst.write_text(text)
     return dst
 
 
@@ -64,14 +74,15 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
                        rounds: int | None = None, method: str | None = None, exchanges_max: int | None = None,
                        msg_bytes: int | None = None,
-                       zenoh: str | Path | None = None, geofence: dict | None = None,
+                       zenoh: str | Path | None = None, lease_ms: int | None = None, geofence: dict | None = None,
                        robot_zenoh: dict[str, str | Path] | None = None,
                        autopilot: str | dict | list[str | dict] = "static") -> Path:
     """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports.
     `robot_zenoh` gives some robots their own Zenoh file. `autopilot`: "static" (the vehicle stays
     put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), a dict of agent.autopilot
     options used for every robot (a kinematic one gets its start_position filled in), or a list of
-    those, one per robot (e.g. each its own MAVLink link)."""
+    those, one per robot (e.g. each its own MAVLink link). `lease_ms`: the Zenoh link lease of the
+    loopback file written beside it (default that file's 3 s)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
@@ -93,7 +104,7 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
         "neighbours": neighbours or {"mode": "all"},
         "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
-        "zenoh": str(zenoh or _loopback_zenoh(workdir)),
+        "zenoh": str(zenoh or _loopback_zenoh(workdir, lease_ms)),
     }
     for entry in data["robots"]:
         if robot_zenoh and entry["id"] in robot_zenoh:

@@ -319,3 +319,25 @@ def test_the_built_in_vehicles_slow_down_only_beyond_ten():
         assert rates["setpoint_hz"] >= 2.0 and rates["telemetry_hz"] >= 2.0
         assert 5.0 / rates["physics_hz"] <= ARRIVAL_TOLERANCE
     assert sim_rates(50)["physics_hz"] < sim.physics_hz
+
+
+def test_a_large_demo_writes_a_longer_zenoh_lease_and_waits_past_it(tmp_path):
+    """Up to 20 robots the agents get configs/zenoh-loopback.json5 as it is (3 s lease: a stopped
+    agent is seen lost soon); beyond, the file written for them carries a 10 s lease, and the demo
+    waits past that lease to see a killed or stopped robot go."""
+    import zenoh
+
+    from agent import config as fleet_config
+    from agent.transport import zenoh_config
+    from groundstation.demo import DemoOptions, detect_wait, plan_instance, write_demo_config
+
+    for n, lease in ((5, 3000), (20, 3000), (30, 10000)):
+        opts = DemoOptions(robots=n, method="dhba")
+        plan = plan_instance(opts, 7)
+        links = [(f"udpout:127.0.0.1:{14000 + i}", i + 1) for i in range(n)]
+        path = write_demo_config(tmp_path / str(n), opts, plan, links, None, opts.fleet_origin())
+        cfg = fleet_config.load(path)
+        zc = zenoh_config(cfg, "r0")
+        assert isinstance(zc, zenoh.Config)
+        assert json.loads(zc.get_json("transport/link/tx/lease")) == lease
+        assert detect_wait(n) > lease / 1000

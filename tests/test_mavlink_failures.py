@@ -301,8 +301,9 @@ ap.close()
 
 def test_a_frozen_agent_process_reads_its_backlog_instead_of_declaring_the_link_lost(rig):
     """A loaded host stops the agent's threads for longer than link_timeout while the vehicle goes on
-    sending: waking up, what waits on the socket proves the link alive (pymavlink's recv_match gives up
-    on its timeout before reading it, so the watchdog must read it first)."""
+    sending: waking up, what waits on the socket proves the link alive. The receive thread reads what
+    is waiting before its watchdog looks (and the watchdog reads a backlog it finds first: pymavlink's
+    own blocking wait gave up on its timeout before reading it)."""
     import json
     import os
     import signal
@@ -330,7 +331,6 @@ def test_a_frozen_agent_process_reads_its_backlog_instead_of_declaring_the_link_
         time.sleep(1.0)
         s = status()
         assert s["link_losses"] == 0 and s["connected"] and s["state"] == "idle", s
-        assert s["backlog_saves"] >= 1, "the watchdog had to read the backlog to see the link alive"
     finally:
         proc.send_signal(signal.SIGCONT)
         proc.stdin.close()

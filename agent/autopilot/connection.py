@@ -190,7 +190,12 @@ class MavlinkConnection:
                 if conn is None:
                     break
                 try:
-                    msg = conn.recv_match(blocking=True, timeout=0.1)
+                    msg = conn.recv_msg()
+                    if msg is None:
+                        # Wake on data, else after RX_IDLE_WAIT for the watchdog. recv_match's own
+                        # blocking wait woke every 50 ms: idle wake-ups cost a small computer CPU.
+                        conn.select(RX_IDLE_WAIT)
+                        msg = conn.recv_msg()
                 except Exception as exc:  # a dying socket or serial port: the watchdog reports the loss
                     log.debug("system %d: receive error: %s", self.config.system_id, exc)
                     self._stop.wait(0.2)
@@ -400,6 +405,7 @@ class MavlinkConnection:
 
 
 RECEIVE_BUFFER_BYTES = 4 << 20
+RX_IDLE_WAIT = 0.25  # s the receive thread waits for data before it runs the watchdog (link_timeout >= 1 s)
 
 
 def _roomy_receive_buffer(conn) -> None:
