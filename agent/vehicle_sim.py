@@ -281,6 +281,10 @@ class SimVehicle:
         self._rtl_phase = "climb"
         self._speed_limit = c.speed
         self._setpoint_times: deque[float] = deque(maxlen=16384)  # 13 min at 20 Hz: long bench windows
+        # Everything sent before this instant has been read: the offboard-loss failsafe judges the
+        # setpoint stream up to here, not up to `now`. A real autopilot has a processor of its own;
+        # this thread shares one with the agents, and a stall of its own is not the stream's gap.
+        self._listened_at: float | None = None
         self._setpoints_received = 0
         self._last_setpoint_ned: np.ndarray | None = None
         self._commands_from: set = set()
@@ -563,8 +567,10 @@ class SimVehicle:
             self._outage(now)
             deadlines = [next_physics, next_heartbeat, *self._stream_due.values()]
             timeout = min(max(0.0, min(deadlines) - now), 0.05)
+            listened = time.monotonic()
             try:
                 self._poll(timeout)
+                self._listened_at = listened  # what was queued before `listened` is drained now
             except Exception:  # one bad packet or socket hiccup must not kill the vehicle
                 log.exception("simulated vehicle %d: receive failed", self.system_id)
             now = time.monotonic()
@@ -1109,7 +1115,8 @@ class SimVehicle:
         behaviour = _BEHAVIOUR.get(self._mode, "hold")
         vertical_speed = c.climb_speed
         if behaviour == "offboard":
-            if self._setpoint_times and now - self._setpoint_times[-1] > c.offboard_loss_timeout:
+            heard_until = now if self._listened_at is None else min(now, self._listened_at)
+            if self._setpoint_times and heard_until - self._setpoint_times[-1] > c.offboard_loss_timeout:
                 action = c.offboard_loss_action
                 self._set_mode("AUTO.LOITER" if action == "hold" else "AUTO.LAND", "offboard loss")
                 self._event("failsafe", reason="offboard setpoints lost", action=action)

@@ -56,6 +56,23 @@ def test_a_radio_loss_resumes_the_goal_given_meanwhile(rig):
     assert ap.health() == ("ok", None)
 
 
+def test_a_simulated_px4_stalled_itself_does_not_blame_the_setpoint_stream(rig):
+    """The simulated PX4 shares the CPU with the agents (a real one has its own): its offboard-loss
+    failsafe judges the setpoint stream up to the last time it read its socket, so a stall of its own
+    thread between reading and its physics step is no loss; a stream that really stops still is."""
+    sim, ap = rig("px4", sim={"offboard_loss_timeout": 0.5})
+    fly_to(ap, [0.0, 2.0, 3.0])
+    assert sim.mode == "OFFBOARD"
+    with sim._lock:  # the vehicle's own thread waits here meanwhile
+        last = sim._setpoint_times[-1]
+        sim._listened_at = last + 0.2  # read up to 0.2 s after the last setpoint, then stalled 3 s
+        sim._physics(0.01, last + 3.0)
+        assert sim.mode == "OFFBOARD", "its own stall taken for a lost setpoint stream"
+        sim._listened_at = last + 0.8  # listened 0.8 s past the last setpoint: the stream stopped
+        sim._physics(0.01, last + 3.0)
+        assert sim.mode == "AUTO.LOITER"
+
+
 def test_telemetry_keeps_the_link_alive_without_heartbeats(rig):
     sim, ap = rig("px4")
     fly_to(ap, [2.0, 0.0, 2.5])
