@@ -399,6 +399,14 @@ def sim_rates(robots: int) -> dict[str, float]:
             "setpoint_hz": max(4.0, 20.0 * share)}
 
 
+def sim_offboard_loss_timeout(robots: int) -> float:
+    """PX4's COM_OF_LOSS_T of the built-in vehicles: its 1 s default up to 20 robots, 3 s beyond.
+    A real autopilot has a processor of its own; here 50 agents share two cores with the vehicles,
+    and an agent's setpoint thread waits its turn for up to seconds (measured: gaps of 1-6 s at 50
+    robots, where the stream is 4 Hz), which a real fleet would not see."""
+    return 1.0 if robots <= 20 else 3.0
+
+
 def autopilot_entry(url: str, system_id: int, autopilot: str, opts: DemoOptions, plan: Plan, origin) -> dict:
     """The agent's MavlinkAutopilot config for one vehicle, as a real drone's would be: the fleet
     origin, no home_offset (learnt from the vehicle), a geofence around the arena."""
@@ -442,7 +450,8 @@ def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:
             vehicles.append(SimVehicle(autopilot=autopilot, instance=i, url=f"{scheme}:127.0.0.1:0",
                                        home=sim_home(origin, pos), speed=opts.speed,
                                        climb_speed=CLIMB_FRACTION * opts.speed, physics_hz=rates["physics_hz"],
-                                       telemetry_hz=rates["telemetry_hz"]).start())
+                                       telemetry_hz=rates["telemetry_hz"],
+                                       offboard_loss_timeout=sim_offboard_loss_timeout(opts.robots)).start())
     except BaseException:
         for v in vehicles:
             v.stop()

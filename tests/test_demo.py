@@ -308,7 +308,7 @@ def test_the_built_in_vehicles_slow_down_only_beyond_ten():
     a physics step longer than the arrival tolerance at the demo's speed."""
     from agent.autopilot.config import AutopilotConfig
     from agent.vehicle_sim import SimVehicleConfig
-    from groundstation.demo import ARRIVAL_TOLERANCE, sim_rates
+    from groundstation.demo import ARRIVAL_TOLERANCE, sim_offboard_loss_timeout, sim_rates
 
     sim = SimVehicleConfig()
     for n in (2, 5, 10):
@@ -319,6 +319,9 @@ def test_the_built_in_vehicles_slow_down_only_beyond_ten():
         assert rates["setpoint_hz"] >= 2.0 and rates["telemetry_hz"] >= 2.0
         assert 5.0 / rates["physics_hz"] <= ARRIVAL_TOLERANCE
     assert sim_rates(50)["physics_hz"] < sim.physics_hz
+    # PX4's offboard-loss timeout: its default while the fleet is small, longer only beyond 20.
+    assert all(sim_offboard_loss_timeout(n) == sim.offboard_loss_timeout for n in (2, 10, 20))
+    assert sim_offboard_loss_timeout(50) > sim.offboard_loss_timeout
 
 
 def test_a_large_demo_writes_a_longer_zenoh_lease_and_waits_past_it(tmp_path):
