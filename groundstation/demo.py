@@ -8,7 +8,8 @@ and the time to arrive.
 
 The instance it saves (`--save-instance`) holds the costs the agents computed themselves, from the
 positions they joined the mission with, and the communication graph they used, so that
-`fleet assign --method dgnn --rounds L --in FILE` (same model) must give the same assignment.
+`fleet assign --method M --rounds L --in FILE` (the method the demo ran, dhba unless `--method`; for
+dgnn the same model) must give the same assignment.
 
 With --json it prints one object: `assignment` (goal index per robot at decision time, the saved
 instance's order), `flown_assignment` and `settled_in_flight` (conflicts left at decision time are
@@ -71,7 +72,7 @@ FENCE_MARGIN = 5.0  # m around the arena
 FENCE_HEADROOM = 10.0  # m above the flight altitude
 # Generous: a round that times out on a loaded laptop would go on without a neighbour, and the
 # result would no longer be what `fleet assign` computes. Live agents answer long before it.
-ROUND_TIMEOUT = 2.0
+ROUND_TIMEOUT = 2.0  # s an agent waits for a neighbour's exchange; demo_round_timeout beyond 20 robots
 BARRIER_TIMEOUT = 3.0
 # External vehicles: where they stand is only known once they report, after the fleet config (and
 # its geofence) is written; they must be within this many metres of the fleet origin.
@@ -90,6 +91,14 @@ def zenoh_lease_s(robots: int) -> float:
     quarter lease: at 50 robots the 3 s lease alone cost each agent ~7 ms/s of CPU (of ~14 for Zenoh
     idle), which 50 agents on one small machine do not have."""
     return 3.0 if robots <= 20 else 10.0
+
+
+def demo_round_timeout(robots: int) -> float:
+    """How long an agent waits for a neighbour's exchange: ROUND_TIMEOUT up to 20 robots, 5 s beyond.
+    At 50 agents on two cores a DGNN-GA round takes up to 1.5 s, and a resolution exchange waited for
+    longer than 2 s now and then: the robot went on without that neighbour and the decision parted
+    from the batched one. A robot that is gone costs no wait (its liveliness token goes)."""
+    return ROUND_TIMEOUT if robots <= 20 else 5.0
 
 
 def detect_wait(robots: int) -> float:
@@ -400,11 +409,12 @@ def sim_rates(robots: int) -> dict[str, float]:
 
 
 def sim_offboard_loss_timeout(robots: int) -> float:
-    """PX4's COM_OF_LOSS_T of the built-in vehicles: its 1 s default up to 20 robots, 3 s beyond.
+    """PX4's COM_OF_LOSS_T of the built-in vehicles: its 1 s default up to 20 robots, 5 s beyond.
     A real autopilot has a processor of its own; here 50 agents share two cores with the vehicles,
     and an agent's setpoint thread waits its turn for up to seconds (measured: gaps of 1-6 s at 50
-    robots, where the stream is 4 Hz), which a real fleet would not see."""
-    return 1.0 if robots <= 20 else 3.0
+    robots, where the stream is 4 Hz; at 3 s one vehicle in about five runs still failsafed), which
+    a drone with its own computer does not see."""
+    return 1.0 if robots <= 20 else 5.0
 
 
 def autopilot_entry(url: str, system_id: int, autopilot: str, opts: DemoOptions, plan: Plan, origin) -> dict:
@@ -431,7 +441,7 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, links: list[
     positions = plan.robot_pos.tolist() if plan.robot_pos is not None else [[0.0, 0.0, 0.0]] * opts.robots
     neighbours = {"mode": "all"} if plan.comm_range is None else {"mode": "range", "range": plan.comm_range}
     return write_fleet_config(workdir, positions, fleet="demo", model=model, neighbours=neighbours,
-                              round_timeout=ROUND_TIMEOUT, barrier_timeout=BARRIER_TIMEOUT,
+                              round_timeout=demo_round_timeout(opts.robots), barrier_timeout=BARRIER_TIMEOUT,
                               lease_ms=round(1000 * zenoh_lease_s(opts.robots)),
                               geofence={"min": lo, "max": hi}, rounds=opts.rounds, method=opts.method,
                               autopilot=[autopilot_entry(u, s, autopilot, opts, plan, origin) for u, s in links])
@@ -1356,7 +1366,8 @@ def demo(
     """Simulate a whole fleet here: N MAVLink vehicles, N agents, a ground station, one random goal set.
 
     Shows who goes where live, then the assignment, E % against the optimum and the time to arrive.
-    Check the result with `fleet assign --method dgnn --in FILE` on the --save-instance file.
+    Check the result with `fleet assign --method M --in FILE` on the --save-instance file (M: the
+    method the demo ran, dhba unless --method).
     With --fault, watch the fleet recover: who was lost and who took its goal.
     """
     opts = DemoOptions(robots, rounds, seed, comm_range, autopilot, speed, altitude, arena, checkpoint,
