@@ -4,6 +4,8 @@
     python bench/bench_runtime.py --sizes 10 --methods dgnn --missions 10   # quicker
 
 Measured side by side in one run, so the same background load weighs on every figure:
+Zenoh settings: configs/zenoh-loopback.json5 as groundstation.launch writes it for a fleet of that
+size (lease 3 s up to 20 robots, 10 s beyond: loopback_lease_ms), for the bare rounds and the agents.
 1. A bare Zenoh round per N: N processes with the agents' Zenoh settings each publish a message
    of a DGNN-GA round's size and wait for the other N-1, no compute (`--worker bare`).
 2. The agents, per N and method: N `fleet agent start` processes on static positions, `--missions`
@@ -285,9 +287,9 @@ def main() -> None:
                 f"{a['assign_ms']:.0f} / {a['assign_p90_ms']:.0f} ms", target.get(n, "") if method == "dgnn" else "")
             row(f"{method}: agent CPU per mission (median)", f"{a['cpu_ms_per_mission']:.1f} ms",
                 f"<= {TARGETS['cpu_ms_n10']:.0f} ms" if (n, method) == (10, "dgnn") else "")
+            wake_us = results["wakeup_us"]["1 ms"]
             row(f"{method}: thread switches per agent per mission (median)", f"{a['switches_per_mission']:.0f}",
-                f"x {results['wakeup_us']['1 ms']:.0f} us = {a['switches_per_mission'] * results['wakeup_us']['1 ms'] / 1000:.1f} ms"
-                if n == 10 else "")
+                f"x {wake_us:.0f} us = {a['switches_per_mission'] * wake_us / 1000:.1f} ms" if n == 10 else "")
             row(f"{method}: exchange messages received per agent per exchange (max)",
                 f"{a['received_per_exchange_max']:.1f}",
                 f"degree mean {a['degree_mean']:.1f}, max {a['degree_max']}; worst minus (degree + 1): "

@@ -85,14 +85,6 @@ REBOOT_S = 4.0  # default silence of a reboot: longer than the agents' link_time
 REPLAN_WAIT = 6.0
 
 
-def zenoh_lease_s(robots: int) -> float:
-    """The Zenoh link lease of the demo's agents: configs/zenoh-loopback.json5's 3 s up to 20 robots,
-    10 s (Zenoh's default) beyond. Every agent keeps a link to every other, with a keep-alive each
-    quarter lease: at 50 robots the 3 s lease alone cost each agent ~7 ms/s of CPU (of ~14 for Zenoh
-    idle), which 50 agents on one small machine do not have."""
-    return 3.0 if robots <= 20 else 10.0
-
-
 def demo_round_timeout(robots: int) -> float:
     """How long an agent waits for a neighbour's exchange: ROUND_TIMEOUT up to 20 robots, 5 s beyond.
     At 50 agents on two cores a DGNN-GA round takes up to 1.5 s, and a resolution exchange waited for
@@ -102,9 +94,13 @@ def demo_round_timeout(robots: int) -> float:
 
 
 def detect_wait(robots: int) -> float:
-    """How long after a kill or stop the demo waits to see the robot go: past the lease, with room
-    for a loaded host."""
-    return zenoh_lease_s(robots) + 7.0
+    """How long after a kill or stop the demo waits to see the robot go: past the agents' Zenoh lease
+    (groundstation.launch.loopback_lease_ms: 3 s, 10 s beyond 20 robots), with room for a loaded host."""
+    from groundstation.launch import loopback_lease_ms
+
+    return loopback_lease_ms(robots) / 1000 + 7.0
+
+
 FAULT_FORMS = {"kill": "kill:rK@T", "stop": "stop:rK@T+D", "reboot": "reboot:rK@T[+D]", "drop": "drop:P"}
 
 
@@ -442,7 +438,6 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, links: list[
     neighbours = {"mode": "all"} if plan.comm_range is None else {"mode": "range", "range": plan.comm_range}
     return write_fleet_config(workdir, positions, fleet="demo", model=model, neighbours=neighbours,
                               round_timeout=demo_round_timeout(opts.robots), barrier_timeout=BARRIER_TIMEOUT,
-                              lease_ms=round(1000 * zenoh_lease_s(opts.robots)),
                               geofence={"min": lo, "max": hi}, rounds=opts.rounds, method=opts.method,
                               autopilot=[autopilot_entry(u, s, autopilot, opts, plan, origin) for u, s in links])
 

@@ -50,6 +50,14 @@ def free_ports(count: int) -> list[int]:
 LOOPBACK_LEASE_MS = 3000  # transport/link/tx/lease of configs/zenoh-loopback.json5
 
 
+def loopback_lease_ms(robots: int) -> int:
+    """The Zenoh link lease of a fleet on one machine: configs/zenoh-loopback.json5's 3 s up to 20
+    robots (a stopped agent is seen lost soon), 10 s (Zenoh's default) beyond. Every node keeps a link
+    to every other, with a keep-alive each quarter lease: at 50 robots the 3 s lease cost each agent
+    ~7 ms/s of CPU (Zenoh idle 13.8 -> 6.6 ms/s with 10 s), a third of a core of this machine."""
+    return LOOPBACK_LEASE_MS if robots <= 20 else 10_000
+
+
 def _loopback_zenoh(workdir: Path, lease_ms: int | None = None) -> Path:
     """configs/zenoh-loopback.json5 in `workdir`, with its link lease set to `lease_ms` if given."""
     src = REPO_CONFIGS / "zenoh-loopback.json5"
@@ -82,7 +90,7 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
     put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), a dict of agent.autopilot
     options used for every robot (a kinematic one gets its start_position filled in), or a list of
     those, one per robot (e.g. each its own MAVLink link). `lease_ms`: the Zenoh link lease of the
-    loopback file written beside it (default that file's 3 s)."""
+    loopback file written beside it (default: loopback_lease_ms of the fleet's size)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
@@ -104,7 +112,7 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
         "neighbours": neighbours or {"mode": "all"},
         "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
-        "zenoh": str(zenoh or _loopback_zenoh(workdir, lease_ms)),
+        "zenoh": str(zenoh or _loopback_zenoh(workdir, loopback_lease_ms(n) if lease_ms is None else lease_ms)),
     }
     for entry in data["robots"]:
         if robot_zenoh and entry["id"] in robot_zenoh:
