@@ -101,4 +101,3 @@ def certs_init(
         return
     typer.echo(f"CA {out / certs.CA_CERT}; {len(written)} certificates: " + ", ".join(p.stem for p in written)
                + (f"; signing keys (mode 0600) and certificates for {len(signing)} nodes" if signing else ""))
-

@@ -180,10 +180,8 @@ class VehicleFrame:
 def _ecef_axes(origin: GeodeticPoint, axes: str) -> tuple[np.ndarray, np.ndarray]:
     """The local frame at `origin` as ECEF: (3x3 matrix whose columns are its axes, the origin's ECEF
     point), for axes "enu" (east, north, up) or "ned" (north, east, down)."""
-    lat, lon = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
-    east = np.array([-math.sin(lon), math.cos(lon), 0.0])
-    north = np.array([-math.sin(lat) * math.cos(lon), -math.sin(lat) * math.sin(lon), math.cos(lat)])
-    up = np.array([math.cos(lat) * math.cos(lon), math.cos(lat) * math.sin(lon), math.sin(lat)])
+    east, north, up = (np.array([float(c) for c in pymap3d.enu2uvw(*unit, origin.lat_deg, origin.lon_deg)])
+                       for unit in np.eye(3))
     columns = (east, north, up) if axes == "enu" else (north, east, -up)
     point = np.array([float(c) for c in pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m)])
     return np.stack(columns, axis=1), point

@@ -4,8 +4,6 @@
     python bench/bench_runtime.py --sizes 10 --methods dgnn --missions 10   # quicker
 
 Measured side by side in one run, so the same background load weighs on every figure:
-Zenoh settings: configs/zenoh-loopback.json5 as groundstation.launch writes it for a fleet of that
-size (lease 3 s up to 20 robots, 10 s beyond: loopback_lease_ms), for the bare rounds and the agents.
 1. A bare Zenoh round per N: N processes with the agents' Zenoh settings each publish a message
    of a DGNN-GA round's size and wait for the other N-1, no compute (`--worker bare`).
 2. The agents, per N and method: N `fleet agent start` processes on static positions, `--missions`
@@ -15,6 +13,10 @@ size (lease 3 s up to 20 robots, 10 s beyond: loopback_lease_ms), for the bare r
    the whole assignment (goal set sent -> every decision at the ground station), CPU per agent
    per mission (/proc), resident memory, and the exchange messages each agent received per
    exchange beside its degree.
+
+Zenoh settings, for the bare rounds and the agents alike: configs/zenoh-loopback.json5 as
+groundstation.launch writes it for a fleet of that size (lease 3 s up to 20 robots, 10 s beyond:
+loopback_lease_ms).
 
 On two cores N processes are CPU-bound: a round lasts about (CPU of all N) / 2, so the CPU per
 agent per mission is the figure that scales. Beside it: the thread switches an agent makes per

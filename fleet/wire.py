@@ -197,7 +197,7 @@ def parse_key(key: str) -> Key:
     return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd), None if to is None else _robot(to))
 
 
-_PEEK_PHASE = {"round": "round", "resolve": "resolve", "join": "join"}
+_PEEK_PHASES = frozenset(("round", "resolve", "join"))
 
 
 def peek_key(key: str) -> tuple[str, str, int, str] | None:
@@ -211,8 +211,8 @@ def peek_key(key: str) -> tuple[str, str, int, str] | None:
         del parts[3:5]
     if len(parts) < 7 or parts[3] != "mission":
         return None
-    phase = _PEEK_PHASE.get(parts[5])
-    if phase is None:
+    phase = parts[5]
+    if phase not in _PEEK_PHASES:
         return None
     if phase == "join":
         return (phase, parts[4], 0, parts[6]) if len(parts) == 7 else None

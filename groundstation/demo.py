@@ -72,7 +72,7 @@ FENCE_MARGIN = 5.0  # m around the arena
 FENCE_HEADROOM = 10.0  # m above the flight altitude
 # Generous: a round that times out on a loaded laptop would go on without a neighbour, and the
 # result would no longer be what `fleet assign` computes. Live agents answer long before it.
-ROUND_TIMEOUT = 2.0  # s an agent waits for a neighbour's exchange; demo_round_timeout beyond 20 robots
+ROUND_TIMEOUT = 2.0  # s an agent waits for a neighbour's exchange; demo_round_timeout beyond CROWDED_FLEET
 BARRIER_TIMEOUT = 3.0
 # External vehicles: where they stand is only known once they report, after the fleet config (and
 # its geofence) is written; they must be within this many metres of the fleet origin.
@@ -86,16 +86,19 @@ REPLAN_WAIT = 6.0
 
 
 def demo_round_timeout(robots: int) -> float:
-    """How long an agent waits for a neighbour's exchange: ROUND_TIMEOUT up to 20 robots, 5 s beyond.
+    """How long an agent waits for a neighbour's exchange: ROUND_TIMEOUT up to CROWDED_FLEET robots
+    (groundstation.launch), 5 s beyond.
     At 50 agents on two cores a DGNN-GA round takes up to 1.5 s, and a resolution exchange waited for
     longer than 2 s now and then: the robot went on without that neighbour and the decision parted
     from the batched one. A robot that is gone costs no wait (its liveliness token goes)."""
-    return ROUND_TIMEOUT if robots <= 20 else 5.0
+    from groundstation.launch import CROWDED_FLEET
+
+    return ROUND_TIMEOUT if robots <= CROWDED_FLEET else 5.0
 
 
 def detect_wait(robots: int) -> float:
     """How long after a kill or stop the demo waits to see the robot go: past the agents' Zenoh lease
-    (groundstation.launch.loopback_lease_ms: 3 s, 10 s beyond 20 robots), with room for a loaded host."""
+    (groundstation.launch.loopback_lease_ms: 3 s, 10 s beyond CROWDED_FLEET), with room for a loaded host."""
     from groundstation.launch import loopback_lease_ms
 
     return loopback_lease_ms(robots) / 1000 + 7.0
@@ -405,12 +408,15 @@ def sim_rates(robots: int) -> dict[str, float]:
 
 
 def sim_offboard_loss_timeout(robots: int) -> float:
-    """PX4's COM_OF_LOSS_T of the built-in vehicles: its 1 s default up to 20 robots, 5 s beyond.
+    """PX4's COM_OF_LOSS_T of the built-in vehicles: its 1 s default up to CROWDED_FLEET robots
+    (groundstation.launch), 5 s beyond.
     A real autopilot has a processor of its own; here 50 agents share two cores with the vehicles,
     and an agent's setpoint thread waits its turn for up to seconds (measured: gaps of 1-6 s at 50
     robots, where the stream is 4 Hz; at 3 s one vehicle in about five runs still failsafed), which
     a drone with its own computer does not see."""
-    return 1.0 if robots <= 20 else 5.0
+    from groundstation.launch import CROWDED_FLEET
+
+    return 1.0 if robots <= CROWDED_FLEET else 5.0
 
 
 def autopilot_entry(url: str, system_id: int, autopilot: str, opts: DemoOptions, plan: Plan, origin) -> dict:
@@ -630,6 +636,7 @@ class FaultRunner:
         self.faults = [f for f in faults if f.kind != "drop"]
         self.fl, self.gs, self.vehicles, self.t0 = fl, gs, vehicles, t0
         self.index = {r: i for i, r in enumerate(ids)}
+        self.detect_wait = detect_wait(len(ids))
         self.records = [f.as_json() for f in self.faults]
         self.killed: set[str] = set()
         self.stopped: set[str] = set()
@@ -650,7 +657,7 @@ class FaultRunner:
 
     def _watching(self, now: float) -> bool:
         return any(f.kind in ("kill", "stop") and "detected_at" not in rec
-                   and ("applied_at" not in rec or time.time() - rec["applied_at"] < detect_wait(len(self.index)))
+                   and ("applied_at" not in rec or time.time() - rec["applied_at"] < self.detect_wait)
                    for f, rec in zip(self.faults, self.records, strict=True))
 
     def _run(self) -> None:
@@ -999,7 +1006,7 @@ def _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, go
     reboots = [k for k, f in enumerate(runner.faults) if f.kind == "reboot"]
     last_fault = max((f.end for f in faults), default=0.0)
     fly_deadline = (t_assign + last_fault + 2.0 * ideal + 30.0
-                    + (REPLAN_WAIT + detect_wait(len(ids)) if losses else 0.0)
+                    + (REPLAN_WAIT + runner.detect_wait if losses else 0.0)
                     + (2.0 * ideal + 30.0 if reboots else 0.0))  # a rebooted vehicle takes off again
     arrival: dict[int, float] = {}
     distance: dict[int, float] = {}
@@ -1030,7 +1037,7 @@ def _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, go
             return time.time() - rec["detected_at"] >= REPLAN_WAIT
         if f.kind == "stop":
             return True  # back before anyone saw it go: nothing to re-plan
-        return now - (t_assign + rec["applied_s"]) >= detect_wait(len(ids))
+        return now - (t_assign + rec["applied_s"]) >= runner.detect_wait
 
     while True:
         st = dict(gs.states)

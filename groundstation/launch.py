@@ -47,32 +47,32 @@ def free_ports(count: int) -> list[int]:
     return ports
 
 
-LOOPBACK_LEASE_MS = 3000  # transport/link/tx/lease of configs/zenoh-loopback.json5
+# Beyond this many robots on one machine, the fleet's timings are relaxed (the Zenoh lease here; the
+# demo's round and offboard-loss timeouts): every agent and vehicle shares the same few cores.
+CROWDED_FLEET = 20
 
 
 def loopback_lease_ms(robots: int) -> int:
-    """The Zenoh link lease of a fleet on one machine: configs/zenoh-loopback.json5's 3 s up to 20
-    robots (a stopped agent is seen lost soon), 10 s (Zenoh's default) beyond. Every node keeps a link
-    to every other, with a keep-alive each quarter lease: at 50 robots the 3 s lease cost each agent
-    ~7 ms/s of CPU (Zenoh idle 13.8 -> 6.6 ms/s with 10 s), a third of a core of this machine."""
-    return LOOPBACK_LEASE_MS if robots <= 20 else 10_000
+    """The Zenoh link lease of a fleet on one machine: configs/zenoh-loopback.json5's 3 s up to
+    CROWDED_FLEET robots (a stopped agent is seen lost soon), 10 s (Zenoh's default) beyond. Every node
+    keeps a link to every other, with a keep-alive each quarter lease: at 50 robots the 3 s lease cost
+    each agent ~7 ms/s of CPU (Zenoh idle 13.8 -> 6.6 ms/s with 10 s), a third of a core of this machine."""
+    return 3000 if robots <= CROWDED_FLEET else 10_000
 
 
-def _loopback_zenoh(workdir: Path, lease_ms: int | None = None) -> Path:
-    """configs/zenoh-loopback.json5 in `workdir`, with its link lease set to `lease_ms` if given."""
+def _loopback_zenoh(workdir: Path, lease_ms: int) -> Path:
+    """configs/zenoh-loopback.json5 in `workdir`, with its link lease set to `lease_ms`."""
     src = REPO_CONFIGS / "zenoh-loopback.json5"
     dst = workdir / "zenoh-loopback.json5"
-    if src.exists():
-        text = src.read_text()
-    else:  # an installed package without the repository's configs/
-        text = ('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: true}, '
-                'delay: 100}, connect: {retry: {period_init_ms: 100, period_max_ms: 400, '
-                f'period_increase_factor: 2}}, transport: {{shared_memory: {{enabled: false}}, '
-                f'link: {{tx: {{lease: {LOOPBACK_LEASE_MS}}}}}}}}}\n')
-    if lease_ms is not None:
-        text, found = re.subn(r"\blease:\s*\d+", f"lease: {int(lease_ms)}", text)
-        if found != 1:
-            raise FleetError(f"{src}: expected one transport lease to set, found {found}")
+    if not src.exists():  # an installed package without the repository's configs/
+        dst.write_text('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: true}, '
+                       'delay: 100}, connect: {retry: {period_init_ms: 100, period_max_ms: 400, '
+                       f'period_increase_factor: 2}}, transport: {{shared_memory: {{enabled: false}}, '
+                       f'link: {{tx: {{lease: {lease_ms}}}}}}}}}\n')
+        return dst
+    text, found = re.subn(r"\blease:\s*\d+", f"lease: {lease_ms}", src.read_text())
+    if found != 1:
+        raise FleetError(f"{src}: expected one transport lease to set, found {found}")
     dst.write_text(text)
     return dst
 
@@ -82,15 +82,15 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
                        model: str | Path | None = None, secure: bool = False, state_period: float = 0.25,
                        rounds: int | None = None, method: str | None = None, exchanges_max: int | None = None,
                        msg_bytes: int | None = None,
-                       zenoh: str | Path | None = None, lease_ms: int | None = None, geofence: dict | None = None,
+                       zenoh: str | Path | None = None, geofence: dict | None = None,
                        robot_zenoh: dict[str, str | Path] | None = None,
                        autopilot: str | dict | list[str | dict] = "static") -> Path:
     """A fleet config for robots at fixed `positions` (static autopilot links) on free loopback ports.
     `robot_zenoh` gives some robots their own Zenoh file. `autopilot`: "static" (the vehicle stays
     put), "kinematic" (agent.autopilot.KinematicAutopilot starting there), a dict of agent.autopilot
     options used for every robot (a kinematic one gets its start_position filled in), or a list of
-    those, one per robot (e.g. each its own MAVLink link). `lease_ms`: the Zenoh link lease of the
-    loopback file written beside it (default: loopback_lease_ms of the fleet's size)."""
+    those, one per robot (e.g. each its own MAVLink link). Without `zenoh`, the loopback file is
+    written beside it with the lease for the fleet's size (loopback_lease_ms)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n = len(positions)
@@ -112,7 +112,7 @@ def write_fleet_config(workdir: str | Path, positions, *, fleet: str = "test", i
         "ground_station": {"id": "ground-station", "listen": f"{proto}/127.0.0.1:{ports[0]}"},
         "neighbours": neighbours or {"mode": "all"},
         "round_timeout": round_timeout, "barrier_timeout": barrier_timeout, "state_period": state_period,
-        "zenoh": str(zenoh or _loopback_zenoh(workdir, loopback_lease_ms(n) if lease_ms is None else lease_ms)),
+        "zenoh": str(zenoh or _loopback_zenoh(workdir, loopback_lease_ms(n))),
     }
     for entry in data["robots"]:
         if robot_zenoh and entry["id"] in robot_zenoh:
