@@ -6,7 +6,10 @@
    per-robot method, at N = M = 10, 50, 150 (one instance, L = 5, D = 50 %), unlimited and under
    the budget: mean and largest over all the messages of a run.
 2. E % after the resolution, and the exchanges used in all (X), of DHBA, CBAA, LH and D-CAPT
-   unlimited against under the budget, on N in {20, 50, 100} x D in {20, 50, 90} % x L in {3, 5}.
+   unlimited against under the budget, on N in {20, 50, 100} x D in {20, 50, 90} % x L in {3, 5};
+   beside them DGNN-GA (the shipped L = 3 and 5 models, matching decode and the paper's argmax),
+   whose message fits the budget by design, and issue 8's verdict: DGNN-GA below DHBA and CBAA
+   under the budget at N = 50 and 100, every D and L.
 """
 
 from __future__ import annotations
@@ -69,11 +72,12 @@ def sizes_table(budget: int) -> None:
 
 def gaps_table(graphs: int, budget: int) -> None:
     print(f"\nE % after the resolution [X = exchanges in all], unlimited -> {budget} B, {graphs} graphs a cell")
+    verdicts = []
     for n in (20, 50, 100):
         for density in (0.2, 0.5, 0.9):
             inst, _ = generate(graphs, n, density=density, seed=1000 * n + int(100 * density))
             opt = hungarian(inst.costs)
-            parts = []
+            parts, budgeted = [], {}
             for name in ("dhba", "cbaa", "lh", "dcapt"):
                 for rounds in (3, 5):
                     cell = []
@@ -81,8 +85,24 @@ def gaps_table(graphs: int, budget: int) -> None:
                         res = get_method(name, msg_bytes=cap).assign(inst, rounds, seed=0)
                         gap = gap_percent(inst.costs, res.assignment, opt).mean()
                         cell.append(f"{gap:6.1f} [{res.exchanges.mean():4.1f}]")
+                    budgeted[name, rounds] = gap
                     parts.append(f"{name} L{rounds}: " + " -> ".join(cell))
+            # DGNN-GA's message fits the budget by design (K x (F + 2) x 4 + 100 B): one column.
+            for rounds in (3, 5):
+                for decode in ("match", "argmax"):
+                    res = get_method("dgnn", decode=decode).assign(inst, rounds, seed=0)
+                    gap = gap_percent(inst.costs, res.assignment, opt).mean()
+                    parts.append(f"dgnn/{decode} L{rounds}: {gap:6.1f} [{res.exchanges.mean():4.1f}]")
+                    if decode == "match" and n >= 50:
+                        best = min(budgeted["dhba", rounds], budgeted["cbaa", rounds])
+                        verdicts.append((n, density, rounds, gap, budgeted["dhba", rounds], budgeted["cbaa", rounds],
+                                         gap < best))
             print(f"  N={n:<3} D={int(100 * density):>2}%  " + " | ".join(parts), flush=True)
+    print(f"\nIssue 8: DGNN-GA (matching decode) against DHBA and CBAA under {budget} B, E % (target: lower in "
+          "every cell)")
+    for n, density, rounds, gap, dhba, cbaa, ok in verdicts:
+        print(f"  N={n:<3} D={int(100 * density):>2}% L={rounds}: dgnn {gap:6.1f}  dhba {dhba:6.1f}  cbaa {cbaa:6.1f}"
+              f"  {'ok' if ok else 'MISSED'}", flush=True)
 
 
 def main() -> None:

@@ -13,7 +13,8 @@ What it prints, per generator:
 1. Squared distances, L = 5: F1 (s_ij > 0.5 against the Hungarian labels, all edges) beside the
    L-hop information limit, in every cell N in {5, 10, 20, 50} x D in {20, 50, 90} % (target
    F1 / limit >= 0.9) and zero-shot at N = 100 and 200 (>= 0.8); E % after the decentralized
-   resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %).
+   resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode (the
+   default, one exchange more) and, beside it, with the paper's argmax.
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
    (>= 85 %).
@@ -55,16 +56,16 @@ def test_set(gen_name: str, n: int, density: tuple[float, float], graphs: int, c
     return TestSet(n, density, inst, hungarian(inst.costs))
 
 
-def evaluate(path: Path, sets, rounds: int = 5):
+def evaluate(path: Path, sets, rounds: int = 5, decode: str = "match", with_limit: bool = True):
     from fleet.evaluate import evaluate_choices, information_limit
     from fleet.methods.dgnn import DGNNMethod
 
-    method = DGNNMethod(path)
+    method = DGNNMethod(path, decode=decode)
     cells = []
     for ts in sets:
         choice = method.choose(ts.inst, rounds, np.random.default_rng(0))
         cells.append(evaluate_choices("dgnn", ts, choice.assignment, choice.scores,
-                                      information_limit(ts.inst, rounds)))
+                                      information_limit(ts.inst, rounds) if with_limit else None))
     return cells
 
 
@@ -72,7 +73,7 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
                       results: dict, sizes=SQ_SIZES + ZERO_SHOT) -> None:
     print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
           f"{large_graphs}, N = 200: {graphs_200})", flush=True)
-    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  limit E %  conflict-free %  target")
+    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % argmax  limit E %  conflict-free %  target")
     cells = []
     for n in sizes:
         for di, dens in enumerate(SQ_DENSITIES):
@@ -81,12 +82,14 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
             ts = test_set(gen_name, n, dens, count, "sqdist",
                           TEST_SEED + 100 * n + di + (0 if gen_name == "generate" else 50_000))
             c, = evaluate(path, [ts])
+            paper, = evaluate(path, [ts], decode="argmax", with_limit=False)
             ratio = c.f1 / c.limit_f1
             target = 0.8 if n in ZERO_SHOT else 0.9
-            cells.append({**c.to_dict(), "ratio": ratio, "generator": gen_name, "graphs": count,
+            cells.append({**c.to_dict(), "ratio": ratio, "gap_percent_argmax": paper.gap_percent,
+                          "generator": gen_name, "graphs": count,
                           "seconds": time.perf_counter() - t0})
             print(f"    {n:>3}  {100 * c.density:6.0f}  {100 * c.f1:5.1f}  {100 * c.limit_f1:9.1f}  {ratio:8.2f}  "
-                  f"{c.gap_percent:6.1f}  {c.limit_gap_percent:8.1f}  {100 * c.conflict_free:14.0f}   "
+                  f"{c.gap_percent:6.1f}  {paper.gap_percent:10.1f}  {c.limit_gap_percent:8.1f}  {100 * c.conflict_free:14.0f}   "
                   f">= {target}{'  ok' if ratio >= target else '  MISSED'}", flush=True)
     results[f"sqdist_{gen_name}"] = cells
     small = [c["ratio"] for c in cells if c["robots"] in SQ_SIZES]

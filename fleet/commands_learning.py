@@ -27,6 +27,9 @@ def assign(
     out: Path = typer.Option(..., "--out", help="where to write assignment [B, N] (and scores for dgnn)"),
     checkpoint: Path | None = typer.Option(None, help="dgnn / dgnn-auction model file (default: the shipped model "
                                                       "of the instances' cost family)"),
+    decode: str = typer.Option("match", help="dgnn: each robot's decision after the L rounds: match (one more "
+                                             "exchange of its kept goals' logits, then the best joint choice of "
+                                             "its neighbourhood) or argmax (the paper's: its highest score)"),
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
@@ -50,6 +53,14 @@ def assign(
     options = {}
     if method in ("dgnn", "dgnn-auction") and checkpoint is not None:
         options["checkpoint"] = checkpoint
+    from fleet.methods.dgnn_robot import DECODES
+
+    if decode not in DECODES:
+        raise FleetError(f"--decode must be one of {', '.join(DECODES)}, got {decode!r}")
+    if method == "dgnn":
+        options["decode"] = decode
+    elif decode != "match":
+        raise FleetError(f"--decode is an option of dgnn, not of {method}")
     try:
         m = get_method(method, msg_bytes=budget, **options)
     except UnknownMethod as exc:

@@ -272,3 +272,41 @@ def comparison_features(own_lc: np.ndarray, nbr_lc: np.ndarray, others: np.ndarr
         margin = np.full(own_lc.shape, COMPARE_CLIP)
     return np.stack([(cnt > 0).astype(np.float64), closer / np.maximum(cnt, 1), margin / COMPARE_CLIP,
                      cnt / max(degree, 1)], -1)
+
+
+# What a goal a robot did not keep costs in the neighbourhood matching: it is never chosen while a
+# kept goal is free (logits are O(10)), and the solver stays finite.
+UNKEPT_COST = 1e6
+
+
+def neighbourhood_match(members: Sequence[int], goals: Sequence[np.ndarray],
+                        logits: Sequence[np.ndarray]) -> dict[int, int]:
+    """The assignment over robots `members` (indices) and their kept goals that maximises the summed
+    decoder logits: {robot: goal} for the robots it gives a kept goal. goals[r] int [K_r] and
+    logits[r] float [K_r] are what robot members[r] published. The matrix is built in increasing
+    robot and goal order whatever the order given, so every robot that heard the same neighbourhood,
+    and the batched form, solve the same problem."""
+    from fleet.lsap import linear_sum_assignment
+
+    members = np.asarray(members, dtype=np.int64)
+    order = np.argsort(members, kind="stable")
+    rows_goals = [np.asarray(goals[r], dtype=np.int64) for r in order]
+    cols, inverse = np.unique(np.concatenate(rows_goals), return_inverse=True)
+    weight = np.full((len(order), len(cols)), UNKEPT_COST)
+    weight[np.repeat(np.arange(len(order)), [g.size for g in rows_goals]), inverse] = -np.concatenate(
+        [np.asarray(logits[r], dtype=np.float64) for r in order])
+    rows, assigned = linear_sum_assignment(weight)
+    kept = weight[rows, assigned] < UNKEPT_COST
+    return dict(zip(members[order][rows[kept]].tolist(), cols[assigned[kept]].tolist(), strict=True))
+
+
+def match_decision(me: int, members: Sequence[int], goals: Sequence[np.ndarray], logits: Sequence[np.ndarray]) -> int:
+    """DGNN-GA's matching decode for robot `me`: its goal in `neighbourhood_match` over itself and the
+    neighbours it heard in the decode exchange (the neighbourhood's most likely joint choice by the
+    model's logits), `me` among `members`. A robot the matching leaves without a kept goal (more
+    robots than goals among them) takes its highest logit, as the argmax decode does."""
+    goal = neighbourhood_match(members, goals, logits).get(int(me))
+    if goal is not None:
+        return goal
+    r = [int(x) for x in members].index(int(me))
+    return int(np.asarray(goals[r])[int(np.argmax(np.asarray(logits[r])))])

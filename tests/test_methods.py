@@ -63,16 +63,18 @@ def test_same_seed_same_result(name, small_model):
 
 @pytest.mark.parametrize("name", [n for n in method_names() if n not in GLOBAL_START | {"hungarian"}])
 def test_choice_does_not_depend_on_robots_beyond_L_hops(name, small_model):
-    # A path graph: robot 0 cannot know anything of robots 3 hops or more away after 2 rounds.
+    # A path graph: robot 0 cannot know anything of robots 3 hops or more away after 2 rounds (4 or
+    # more for dgnn, whose matching decode is one exchange more).
     n = 7
+    reach = ROUNDS + (name == "dgnn")
     adj = np.eye(n, dtype=bool)
     for i in range(n - 1):
         adj[i, i + 1] = adj[i + 1, i] = True
     rng = np.random.default_rng(4)
     costs = rng.uniform(1, 10, size=(5, n, n))
     far = costs.copy()
-    far[:, 3:] = rng.uniform(1, 10, size=(5, n - 3, n))
-    assert (hops(adj[None])[0, 0, 3:] > ROUNDS).all()
+    far[:, reach + 1:] = rng.uniform(1, 10, size=(5, n - reach - 1, n))
+    assert (hops(adj[None])[0, 0, reach + 1:] > reach).all()
     m = method(name, small_model)
     base = m.assign(Instances(costs, np.repeat(adj[None], 5, 0)), ROUNDS, seed=1, resolve_conflicts=False)
     moved = m.assign(Instances(far, np.repeat(adj[None], 5, 0)), ROUNDS, seed=1, resolve_conflicts=False)
@@ -107,3 +109,65 @@ def test_fleet_assign_cli_writes_the_contract(tmp_path, small_model):
                           "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz"), "--checkpoint",
                           str(small_model)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "L = 2" in run.stderr and "Traceback" not in run.stderr
+
+
+# ---------------------------------------------------------------- DGNN-GA's matching decode
+
+
+def test_the_matching_decode_gives_a_contested_goal_to_the_robot_that_loses_most_without_it():
+    from fleet.robot import match_decision, neighbourhood_match
+
+    goals = [np.array([0, 1]), np.array([0, 2])]
+    # Both score goal 0 highest; robot 7 has a good second choice (goal 1), robot 3 has none.
+    logits = [np.array([5.0, 4.0], np.float32), np.array([5.0, -3.0], np.float32)]
+    assert neighbourhood_match([7, 3], goals, logits) == {7: 1, 3: 0}
+    assert neighbourhood_match([3, 7], goals[::-1], logits[::-1]) == {7: 1, 3: 0}  # order given does not matter
+    assert match_decision(7, [7, 3], goals, logits) == 1
+    assert match_decision(7, [7], goals[:1], logits[:1]) == 0  # heard nobody: its own best
+    # More robots than kept goals: the one left over takes its own best, as with argmax.
+    assert match_decision(1, [0, 1], [np.array([4]), np.array([4])], [np.array([2.0]), np.array([1.0])]) == 4
+
+
+def test_the_matching_decode_costs_one_small_exchange_and_leaves_fewer_neighbour_conflicts():
+    from fleet.methods.dgnn_robot import DGNNRobot
+    from fleet.methods.per_robot import contexts
+    from fleet.methods._common import message_bytes
+    from fleet.robot import Weights
+
+    inst, _ = generate(40, 20, density=(0.3, 0.7), seed=77)
+    match, argmax = get_method("dgnn"), get_method("dgnn", decode="argmax")
+    a = match.assign(inst, 5, resolve_conflicts=False)
+    b = argmax.assign(inst, 5, resolve_conflicts=False)
+    assert (a.method_exchanges == 6).all() and (b.method_exchanges == 5).all()
+    np.testing.assert_array_equal(a.choice.scores, b.choice.scores)  # the same model rounds
+
+    def neighbour_conflicts(choice):
+        same = (choice[:, :, None] == choice[:, None, :]) & inst.adjacency & ~np.eye(inst.robots, dtype=bool)
+        return int(same.sum())
+
+    # The reason for the decode: two neighbours that score one goal highest no longer both take it.
+    assert neighbour_conflicts(a.assignment) < 0.5 * neighbour_conflicts(b.assignment)
+    ctx = contexts(inst.adjacency[0], inst.goals, 5)[0]
+    robot = DGNNRobot(ctx, inst.costs[0, 0], Weights.load())
+    for _ in range(5):
+        robot.step({})
+    decode_msg = robot.outgoing()
+    assert decode_msg["score"].shape == (8,) and decode_msg["emb"].size == 0
+    assert message_bytes(decode_msg) <= 300  # a quarter of a DGNN-GA round message
+
+
+def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
+    inst, _ = generate(6, 10, density=0.5, seed=5)
+    inst.save(tmp_path / "x.npz")
+    expected = get_method("dgnn", decode="argmax").assign(inst, 5)
+    run = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--decode", "argmax",
+                          "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "y.npz")],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    with np.load(tmp_path / "y.npz") as out:
+        np.testing.assert_array_equal(out["assignment"], expected.assignment)
+        np.testing.assert_array_equal(out["exchanges"], expected.exchanges)
+    bad = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dhba", "--decode", "argmax",
+                          "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--decode is an option of dgnn" in bad.stderr and "Traceback" not in bad.stderr

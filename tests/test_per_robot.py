@@ -240,8 +240,10 @@ def test_dhba_budget_sends_news_nearest_rows_first():
 # ---------------------------------------------------------------- messages
 
 
-def messages(name, inst, rounds, b=0, **robot_opts):
-    """Every message the robots of instance b send (and one receiving robot), in a synchronous run."""
+def messages(name, inst, rounds, b=0, on_sent=None, **robot_opts):
+    """Every message the robots of instance b send (and one receiving robot), in a synchronous run.
+    on_sent(robot, msg) is called for each message with robot 0 at the exchange it is sent in (its
+    checks may depend on the stage: DGNN-GA's decode exchange, dgnn-auction's stages)."""
     _, opts, _ = options(name)
     cls = robot_method(name)
     start = shared_start(cls, inst.batch, inst.robots, inst.goals, 5)
@@ -254,6 +256,8 @@ def messages(name, inst, rounds, b=0, **robot_opts):
             if not r.done():
                 last[r.ctx.robot] = r.outgoing()
                 sent.append(last[r.ctx.robot])
+                if on_sent is not None and not robots[0].done():
+                    on_sent(robots[0], last[r.ctx.robot])
         for r in robots:
             if not r.done():
                 r.step({k: last[k] for k in r.ctx.neighbours if k in last})
@@ -267,12 +271,13 @@ def other_dtype(v: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("name", NAMES)
 def test_messages_pass_their_schema_and_broken_ones_fail_it(name):
     inst = cases()[3][1]
-    cls, robot, sent = messages(name, inst, rounds_for(name, 2))
+    checked = []
+    cls, robot, sent = messages(name, inst, rounds_for(name, 2),
+                                on_sent=lambda robot, msg: checked.append(robot.check(msg) or msg))
     n, m = inst.robots, inst.goals
-    assert sent and set(cls.fields) <= set(sent[0])
+    assert sent and set(cls.fields) <= set(sent[0]) and checked
     for msg in sent:
         check_message(cls, msg, n, m)
-        robot.check(msg)
     msg = sent[-1]
     for field, spec in cls.fields.items():
         broken = dict(msg)
@@ -296,9 +301,11 @@ def test_messages_pass_their_schema_and_broken_ones_fail_it(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_out_of_range_indices_fail_the_methods_check(name):
     inst = cases()[3][1]
-    cls, robot, sent = messages(name, inst, rounds_for(name, 2))
     tried = 0
-    for msg in sent:
+
+    def check_broken(robot, msg):
+        nonlocal tried
+        robot.check(msg)  # as sent it passes, at the robot's stage; out of range it must not
         for field, spec in cls.fields.items():
             v = msg[field]
             if spec.kind == "int":
@@ -310,6 +317,9 @@ def test_out_of_range_indices_fail_the_methods_check(name):
             with pytest.raises(MessageError):
                 robot.check({**msg, field: bad})
             tried += 1
+
+    cls = robot_method(name)
+    messages(name, inst, rounds_for(name, 2), on_sent=check_broken)
     assert tried > 0
 
 
@@ -349,13 +359,14 @@ def test_final_output_ignores_costs_beyond_the_exchanges_used(name, msg_bytes):
     inst, _ = generate(10, 14, density=0.15, seed=31)
     h = hops(inst.adjacency)
     base = method.assign(inst, rounds, seed=3)
-    per_round = method.exchanges_per_round
     rng = np.random.default_rng(4)
     checked = near_moved = 0
-    schedule = np.stack([base.method_exchanges // per_round, base.exchanges], axis=1)
-    for r, x in np.unique(schedule, axis=0):
-        group = np.flatnonzero((schedule == (r, x)).all(axis=1))
-        run = functools.partial(run_scheduled, method, inst.adjacency, int(r), int(x - r * per_round))
+    # Rounds asked, the method's exchanges (DGNN-GA's decode exchange included), exchanges in all.
+    asked = base.choice.rounds_used if method.fixed_point else np.full(inst.batch, rounds)
+    schedule = np.stack([asked, base.method_exchanges, base.exchanges], axis=1)
+    for r, e, x in np.unique(schedule, axis=0):
+        group = np.flatnonzero((schedule == (r, e, x)).all(axis=1))
+        run = functools.partial(run_scheduled, method, inst.adjacency, int(r), int(x - e))
         np.testing.assert_array_equal(run(inst.costs)[group], base.assignment[group])
         for i in (0, 4, 9, 13):
             far = np.zeros(h.shape[:2], dtype=bool)

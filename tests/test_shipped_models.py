@@ -15,16 +15,17 @@ from fleet.metrics import f1_score, gap_percent
 from fleet.modelfile import model_family, model_for_rounds, read_model_file, shipped_models
 from fleet.robot import RobotDGNN, Weights
 
-# name: (cost family, L, F1 (s_ij > 0.5, all edges), mean E % after the resolution) on the test
-# set below. Measured when the model was shipped; re-measure (the failure message prints both)
-# only when a model is deliberately replaced, and update fleet/models/README.md with it.
+# name: (cost family, L, F1 (s_ij > 0.5, all edges), mean E % after the resolution with the matching
+# decode (the default), the same with the paper's argmax) on the test set below. Measured when the
+# model was shipped; re-measure (the failure message prints them) only when a model or a decode is
+# deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
-    "default-L1": ("sqdist", 1, 0.4442, 61.40),
-    "default-L2": ("sqdist", 2, 0.5225, 59.83),
-    "default-L3": ("sqdist", 3, 0.6155, 40.92),
-    "default-L4": ("sqdist", 4, 0.7017, 30.71),
-    "default": ("sqdist", 5, 0.7579, 21.86),
-    "uniform": ("uniform", 5, 0.7601, 26.17),
+    "default-L1": ("sqdist", 1, 0.4442, 36.77, 61.40),
+    "default-L2": ("sqdist", 2, 0.5225, 38.47, 59.83),
+    "default-L3": ("sqdist", 3, 0.6155, 24.35, 40.92),
+    "default-L4": ("sqdist", 4, 0.7017, 18.01, 30.71),
+    "default": ("sqdist", 5, 0.7579, 15.13, 21.86),
+    "uniform": ("uniform", 5, 0.7601, 21.42, 26.17),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
 # the 0.5 threshold, a near tie flipping one robot's choice). The previous uniform model, fine-tuned
@@ -40,8 +41,8 @@ def fixed_test_set(family: str) -> Instances:
     return a, b
 
 
-def score(path, family: str, rounds: int) -> tuple[float, float]:
-    method = DGNNMethod(path)
+def score(path, family: str, rounds: int, decode: str = "match") -> tuple[float, float]:
+    method = DGNNMethod(path, decode=decode)
     preds, labels, gaps = [], [], []
     for inst in fixed_test_set(family):
         result = method.assign(inst, rounds, seed=0)
@@ -56,23 +57,25 @@ def test_every_shipped_model_is_pinned():
     assert set(shipped_models()) == set(PINNED)
 
 
+@pytest.mark.parametrize("decode", ["match", "argmax"])
 @pytest.mark.parametrize("name", sorted(PINNED))
-def test_shipped_model_scores_what_it_scored_when_shipped(name):
-    family, rounds, f1, gap = PINNED[name]
+def test_shipped_model_scores_what_it_scored_when_shipped(name, decode):
+    family, rounds, f1, gap_match, gap_argmax = PINNED[name]
+    gap = gap_match if decode == "match" else gap_argmax
     path = shipped_models()[name]
     model = read_model_file(path)
     assert (model_family(model), model.config.rounds) == (family, rounds)
     assert model.config.message_bytes() <= 1400
-    got_f1, got_gap = score(path, family, rounds)
+    got_f1, got_gap = score(path, family, rounds, decode)
     assert abs(got_f1 - f1) <= F1_TOL and abs(got_gap - gap) <= GAP_TOL, (
-        f"{name}: F1 {got_f1:.4f} (pinned {f1}), E % {got_gap:.2f} (pinned {gap})")
+        f"{name} ({decode}): F1 {got_f1:.4f} (pinned {f1}), E % {got_gap:.2f} (pinned {gap})")
 
 
 @pytest.mark.parametrize("name", sorted(PINNED))
 def test_shipped_model_runs_apart_as_it_runs_batched(name):
     """The numpy robots of the agent compute what the batched torch model computes, with the
     shipped weights (float32 messages)."""
-    family, rounds, _, _ = PINNED[name]
+    family, rounds, *_ = PINNED[name]
     path = shipped_models()[name]
     inst, _ = generate(2, 9, cost=family, density=0.4, seed=3)
     batched = DGNNMethod(path).choose(inst, rounds, np.random.default_rng(0)).scores
@@ -89,14 +92,14 @@ def test_shipped_model_runs_apart_as_it_runs_batched(name):
 
 @pytest.mark.parametrize("family", ["sqdist", "uniform"])
 def test_model_for_rounds_picks_the_family(family):
-    for rounds in sorted({r for f, r, _, _ in PINNED.values() if f == family}):
+    for rounds in sorted({r for f, r, *_ in PINNED.values() if f == family}):
         model = read_model_file(model_for_rounds(rounds, family))
         assert (model_family(model), model.config.rounds) == (family, rounds)
 
 
 def test_every_round_count_has_a_squared_distance_model():
-    assert {r for f, r, _, _ in PINNED.values() if f == "sqdist"} >= {1, 2, 3, 4, 5}
-    assert ("uniform", 5) in {(f, r) for f, r, _, _ in PINNED.values()}
+    assert {r for f, r, *_ in PINNED.values() if f == "sqdist"} >= {1, 2, 3, 4, 5}
+    assert ("uniform", 5) in {(f, r) for f, r, *_ in PINNED.values()}
 
 
 def run_assign(tmp_path, inst: Instances, rounds: int) -> tuple[subprocess.CompletedProcess, np.ndarray]:

@@ -482,7 +482,9 @@ class DGNNAuctionRobot(RobotMethod):
         self.dgnn = None
         self.auction = None
         if self.model_rounds <= ctx.rounds and ctx.goals == ctx.robots:
-            self.dgnn = DGNNRobot(dataclasses.replace(ctx, rounds=self.model_rounds), self.costs, weights)
+            # Its anchor is the paper's argmax decision (no decode exchange of its own).
+            self.dgnn = DGNNRobot(dataclasses.replace(ctx, rounds=self.model_rounds), self.costs, weights,
+                                  decode="argmax")
             self.offset = self.model_rounds
         else:
             self.offset = 0
@@ -494,7 +496,9 @@ class DGNNAuctionRobot(RobotMethod):
 
     def message(self) -> Message:
         if self.auction is None:
-            return {**self.dgnn.message(), **_EMPTY_AUCTION}
+            out = self.dgnn.message()
+            out.pop("score")
+            return {**out, **_EMPTY_AUCTION}
         return {**_empty_dgnn(self.features), **self.auction.message()}
 
     def check(self, msg: Message) -> None:
@@ -557,7 +561,7 @@ class DGNNAuctionMethod(Method):
         need = auction_bytes(inst.goals, cfg.features, min(cfg.edges_per_robot, inst.goals))
         _check_fits(self.msg_bytes, need, "dgnn-auction", inst.goals)
 
-        dgnn = DGNNMethod(self.checkpoint, self.threads)
+        dgnn = DGNNMethod(self.checkpoint, self.threads, decode="argmax")
         model_rounds = dgnn.model_rounds()
         if model_rounds > rounds or inst.goals > inst.robots:
             return self.auction.run(inst.costs, inst.adjacency, rounds, holds=inst.holds)

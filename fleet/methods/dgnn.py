@@ -1,4 +1,6 @@
-"""DGNN-GA as an assignment method: L rounds of the model, each robot takes its best goal."""
+"""DGNN-GA as an assignment method: L rounds of the model, then each robot's decision: by default the
+matching decode over its neighbourhood in one more exchange (`fleet.methods.dgnn_robot`), or the
+paper's argmax."""
 
 from __future__ import annotations
 
@@ -12,7 +14,8 @@ from fleet.instances import Instances
 from fleet.methods import Choice, Method
 from fleet.model import from_model_file
 from fleet.modelfile import model_for_rounds, read_model_file
-from fleet.robot import keep_edges
+from fleet.methods.dgnn_robot import check_decode
+from fleet.robot import keep_edges, match_decision, neighbourhood_match
 
 # Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
 CHUNK_FLOATS = 1e8
@@ -21,9 +24,10 @@ CHUNK_FLOATS = 1e8
 class DGNNMethod(Method):
     name = "dgnn"
 
-    def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None):
+    def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None, decode: str = "match"):
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.threads = threads
+        self.decode = check_decode(decode)
         self._models: dict[Path, torch.nn.Module] = {}
 
     def model_rounds(self) -> int:
@@ -62,6 +66,32 @@ class DGNNMethod(Method):
                 logits[sl] = model(costs[sl], adjacency[sl], kept_t[sl]).numpy()
         scores = np.zeros((b, n, m), dtype=np.float32)
         np.put_along_axis(scores, kept, 1.0 / (1.0 + np.exp(-logits)), axis=2)
-        choice = np.take_along_axis(kept, logits.argmax(-1)[..., None], axis=2)[..., 0]
+        if self.decode == "match":
+            choice = match_decisions(kept, logits, inst.adjacency)
+        else:
+            choice = np.take_along_axis(kept, logits.argmax(-1)[..., None], axis=2)[..., 0]
         return Choice(choice.astype(np.int64), np.full(b, rounds, dtype=np.int64), np.zeros(b, dtype=bool),
                       scores)
+
+    def method_exchanges(self, choice: Choice, rounds: int) -> np.ndarray:
+        return np.full_like(choice.rounds_used, rounds + (self.decode == "match"))
+
+
+def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """The matching decode of every robot, int [B, N] (`fleet.robot.match_decision`): kept [B, N, K],
+    logits [B, N, K] (float32, as the decode exchange carries them), adjacency [B, N, N]. Robots that
+    hear the same robots solve the same problem: it is solved once for all of them."""
+    b, n, _ = kept.shape
+    out = np.empty((b, n), dtype=np.int64)
+    logits = logits.astype(np.float32)
+    for bi in range(b):
+        closed = adjacency[bi] | np.eye(n, dtype=bool)
+        views, view_of = np.unique(closed, axis=0, return_inverse=True)
+        for v, view in enumerate(views):
+            members = np.flatnonzero(view)
+            goal_of = neighbourhood_match(members, kept[bi, members], logits[bi, members])
+            for i in np.flatnonzero(view_of.reshape(-1) == v):
+                out[bi, i] = goal_of.get(int(i), -1)
+                if out[bi, i] < 0:
+                    out[bi, i] = match_decision(int(i), members, kept[bi, members], logits[bi, members])
+    return out
