@@ -1198,6 +1198,7 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
 
         weights = options["weights"] = Weights.load(cfg.model)
         if cfg.method == "dgnn":
+            options["decode"] = cfg.decode
             if rounds is not None and rounds != weights.config.rounds:
                 raise FleetError(f"the fleet config asks for L = {rounds} rounds but the model "
                                  f"{cfg.model or 'shipped'} has {weights.config.rounds}")

@@ -171,3 +171,14 @@ def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
                           "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--decode is an option of dgnn" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_fleet_config_chooses_dgnns_decode_for_the_agents():
+    from agent import config as fleet_config
+    from agent.daemon import plan_from_config
+
+    base = {"fleet": "f", "robots": ["r0", "r1"], "method": "dgnn"}
+    assert plan_from_config(fleet_config.from_dict(base)).options["decode"] == "match"
+    assert plan_from_config(fleet_config.from_dict({**base, "decode": "argmax"})).options["decode"] == "argmax"
+    with pytest.raises(fleet_config.ConfigError, match="decode must be one of match, argmax"):
+        fleet_config.from_dict({**base, "decode": "best"})
