@@ -29,7 +29,7 @@ MAX_PAYLOAD = 1 << 20  # bytes: a goal set of a few thousand goals fits; anythin
 MAX_GOALS = 4096
 MAX_PRIORITY = 1000
 COMMANDS = ("land", "hold", "rtl")
-TENSOR_DTYPES = ("<f4", "<f8", "<i4")
+TENSOR_DTYPES = ("<f4", "<f8", "<i4", "<u2")  # <u2: indices and counts that stay below 65,536
 MAX_FIELDS = 16  # fields of one method message
 METHOD_PATTERN = r"[a-z][a-z0-9-]{0,31}"
 
@@ -451,7 +451,7 @@ def _goal_fields(msg: GoalSet) -> dict:
 
 _PHASE_KIND = {"round": "round", "resolve": "claim"}
 _KIND_PHASE = {v: k for k, v in _PHASE_KIND.items()}
-_DTYPE_NAME = {np.dtype("<f8"): "<f8", np.dtype("<f4"): "<f4", np.dtype("<i4"): "<i4"}
+_DTYPE_NAME = {np.dtype("<f8"): "<f8", np.dtype("<f4"): "<f4", np.dtype("<i4"): "<i4", np.dtype("<u2"): "<u2"}
 
 
 def _exchange_fields(msg: Exchange) -> dict:

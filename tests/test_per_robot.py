@@ -310,8 +310,8 @@ def test_out_of_range_indices_fail_the_methods_check(name):
             v = msg[field]
             if spec.kind == "int":
                 bad = 10 ** 6
-            elif spec.kind == "<i4" and v.size:
-                bad = np.full_like(v, 10 ** 6)
+            elif spec.kind in ("<i4", "<u2") and v.size:
+                bad = np.full_like(v, np.iinfo(v.dtype).max)  # beyond every robot and goal index here
             else:
                 continue
             with pytest.raises(MessageError):

@@ -83,8 +83,12 @@ def solve_known(costs: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 # Bytes of a DHBA message beyond its entries: the fields' headers (rows, start, count, goals, costs, changed).
 _BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0, "costs4": 0}, ("changed",))
-# Per row sent (id, start, count); per entry of a partial row (goal <i4, cost <f4), of a whole row (<f4).
-_ROW, _ENTRY, _FULL_ENTRY = 12, 8, 4
+# Per row sent (id, start, count: <u2 each); per entry of a partial row (goal <u2, cost <f4), of a
+# whole row (<f4). Robot and goal indices as 16-bit: at N = 100 the rows' headers alone took 40 %
+# of a 1,400 B frame as <i4.
+_ROW, _ENTRY, _FULL_ENTRY = 6, 6, 4
+# The largest robot or goal index a <u2 carries, plus one (a mission's N and M stay below it).
+INDEX_LIMIT = 1 << 16
 
 
 def rounded(costs: np.ndarray) -> np.ndarray:
@@ -207,6 +211,8 @@ class DHBAMethod(Method):
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         b, n, m = inst.costs.shape
+        if max(n, m) >= INDEX_LIMIT:
+            raise ValueError(f"dhba's messages index robots and goals with 16 bits: N and M must be < {INDEX_LIMIT}")
         if self.msg_bytes is not None:
             if self.msg_bytes < min_msg_bytes(m):
                 raise ValueError(f"dhba needs msg_bytes >= {min_msg_bytes(m)} for {m} goals, got {self.msg_bytes}")
@@ -239,13 +245,15 @@ class DHBARobot(RobotMethod):
     """
 
     name = "dhba"
-    fields = {"rows": Field("<i4", ("N",)), "start": Field("<i4", ("N",)), "count": Field("<i4", ("N",)),
-              "goals": Field("<i4", ("E",)), "costs": Field("<f8", ("E",)), "costs4": Field("<f4", ("E",))}
+    fields = {"rows": Field("<u2", ("N",)), "start": Field("<u2", ("N",)), "count": Field("<u2", ("N",)),
+              "goals": Field("<u2", ("E",)), "costs": Field("<f8", ("E",)), "costs4": Field("<f4", ("E",))}
     fixed_point = True
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
         n, m = ctx.robots, ctx.goals
+        if max(n, m) >= INDEX_LIMIT:
+            raise ValueError(f"dhba's messages index robots and goals with 16 bits: N and M must be < {INDEX_LIMIT}")
         self.msg_bytes = check_budget(ctx.msg_bytes)
         if self.msg_bytes is not None and self.msg_bytes < min_msg_bytes(m):
             raise ValueError(f"dhba needs msg_bytes >= {min_msg_bytes(m)} for {m} goals, got {self.msg_bytes}")
@@ -283,15 +291,15 @@ class DHBARobot(RobotMethod):
                 costs.append(self.value[r, start[r]:end[r]])
         entries = np.concatenate(costs) if costs else np.zeros(0)
         wide = self.msg_bytes is None
-        return {"rows": np.asarray(rows, dtype="<i4"), "start": start[rows].astype("<i4"),
-                "count": end[rows].astype("<i4"),
-                "goals": np.concatenate(goals).astype("<i4") if goals else np.zeros(0, dtype="<i4"),
+        return {"rows": np.asarray(rows, dtype="<u2"), "start": start[rows].astype("<u2"),
+                "count": end[rows].astype("<u2"),
+                "goals": np.concatenate(goals).astype("<u2") if goals else np.zeros(0, dtype="<u2"),
                 "costs": entries.astype("<f8") if wide else np.zeros(0),
                 "costs4": np.zeros(0, dtype="<f4") if wide else entries.astype("<f4")}
 
     def check(self, msg: Message) -> None:
         n, m = self.ctx.robots, self.ctx.goals
-        rows, start, count, goals = msg["rows"], msg["start"], msg["count"], msg["goals"]
+        rows, start, count, goals = (msg[k].astype(np.int64) for k in ("rows", "start", "count", "goals"))
         if msg["costs"].size and msg["costs4"].size:
             raise MessageError("shape", "entries go in costs or in costs4, not both")
         costs = msg["costs"] if msg["costs"].size else msg["costs4"]
