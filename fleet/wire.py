@@ -30,6 +30,7 @@ MAX_GOALS = 4096
 MAX_PRIORITY = 1000
 COMMANDS = ("land", "hold", "rtl")
 TENSOR_DTYPES = ("<f4", "<f8", "<i4", "<u2")  # <u2: indices and counts that stay below 65,536
+_ITEMSIZE = {dt: np.dtype(dt).itemsize for dt in TENSOR_DTYPES}
 MAX_FIELDS = 16  # fields of one method message
 METHOD_PATTERN = r"[a-z][a-z0-9-]{0,31}"
 
@@ -244,7 +245,7 @@ def unpack_tensor(obj: Any, field: str, dtype: str | tuple[str, ...], ndim: int,
     if type(shape) is not list or len(shape) != ndim or not all(type(s) is int and 0 <= s <= 1 << 18 for s in shape):
         raise WireError("shape", f"{field} shape {shape!r} is not {ndim}-D")
     count = shape[0] if ndim == 1 else math.prod(shape)
-    itemsize = 8 if dt == "<f8" else 4
+    itemsize = _ITEMSIZE[dt]
     if type(data) is not bytes or len(data) != count * itemsize:
         raise WireError("shape", f"{field} data length does not match shape {shape}")
     a = np.frombuffer(data, dtype=dt)

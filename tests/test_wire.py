@@ -229,3 +229,39 @@ def test_early_stop_reaches_the_batched_fixed_point(density):
         got, rounds = distributed_resolve(start[b], inst.costs[b], inst.adjacency[b])
         assert got == batched.assignment[b].tolist()
         assert rounds == batched.rounds[b]
+
+
+@pytest.mark.parametrize("name", ["dhba", "dgnn", "cbaa", "lh", "dcapt", "auction"])
+@pytest.mark.parametrize("msg_bytes", [None, 1400])
+def test_every_methods_real_messages_cross_the_wire(name, msg_bytes):
+    """Each method's own messages of a whole run (every field, every dtype it uses), encoded and
+    decoded as the agents do: what arrives is what was sent."""
+    from fleet.methods import robot_method
+    from fleet.methods.per_robot import shared_start
+
+    inst, _ = generate(1, 12, density=0.5, seed=4)
+    cls = robot_method(name)
+    options = {}
+    rounds = 5
+    if name == "dgnn":
+        from fleet.robot import Weights
+
+        options["weights"] = Weights.load()
+    start = shared_start(cls, 1, 12, 12, 5)
+    ctxs = contexts(inst.adjacency[0], 12, rounds, None if start is None else start[0], msg_bytes)
+    robots = [cls(ctx, inst.costs[0, i], **options) for i, ctx in enumerate(ctxs)]
+    crossed = 0
+    for exchange in range(40):
+        if all(r.done() for r in robots):
+            break
+        sent = {r.ctx.robot: r.outgoing() for r in robots if not r.done()}
+        for i, fields in sent.items():
+            msg = wire.Exchange("demo", "m1", f"r{i}", "round", exchange, name, fields)
+            key = wire.round_key("demo", "m1", exchange, f"r{i}")
+            back = wire.decode(key, wire.encode(msg))
+            assert same(back.fields, {k: v for k, v in fields.items()}), (name, exchange, i)
+            crossed += 1
+        for r in robots:
+            if not r.done():
+                r.step({k: sent[k] for k in r.ctx.neighbours if k in sent})
+    assert crossed >= 12
