@@ -23,21 +23,22 @@ sends instead, the strongest cheap design we found, rests on two observations:
 Each exchange a robot water-fills the budget over its news: every row is brought to the same
 prefix length k (a row it knows less of sends all it has), k as large as fits, the bytes left give
 one more entry to the rows first heard (its own row first, then one hop away, ...); weighting the
-rows by their distance instead was worse in every cell tried. Costs travel as float32 (8 B an
-entry with its goal, 4 B in a whole row, which goes in goal order without goal indices): half
-again as many entries as float64 for a rounding far below any cost difference that matters; a
-robot keeps its own row exact, and every robot sorts a row as it travels, so prefixes agree. The
+rows by their distance instead was worse in every cell tried. Costs travel as float32 and robot
+and goal indices as 16-bit (6 B an entry with its goal, 4 B in a whole row, which goes in goal
+order without goal indices, 6 B of header per row): float32 gave half again as many entries as
+float64 for a rounding far below any cost difference that matters, 16-bit indices a third more
+again; a robot keeps its own row exact, and every robot sorts a row as it travels, so prefixes agree. The
 assignment a robot then solves puts its unknown entries of row r at the row's largest known cost
 plus the spread of all known costs: a robot the solver sends to a goal outside its known cheapest
 ones pays more than anything known, so robots are placed on goals they are known to reach cheaply
 (unknown = the row's largest known cost, or twice or four times it, were 2 to 10 times worse in
 E %). A robot that still has news to send has not reached the fixed point. The cost: news lost on
 a link is not sent again (a neighbour may still get it from another robot).
-Measured (E % after the resolution, L = 5, 50 instances a cell as in bench/bench_budget.py,
-D = 20 / 50 / 90 %): N = 50: unlimited 3.8 / 0.0 / 0.0, under 1,400 B 7.9 / 4.9 / 0.1 (news in
-float64: 29.0 / 18.1 / 0.2); N = 100: unlimited 0.4 / 0.0 / 0.0, under 1,400 B 99.6 / 64.9 / 9.8
-(float64: 123.5 / 87.5 / 12.0): at 100 robots one frame a round is not enough for DHBA. N = 20 is
-unchanged by the budget. Re-sending the water-filled rows every exchange instead of news was far
+Measured (E % after the resolution, L = 5, 100 instances a cell, bench/bench_budget.py,
+D = 20 / 50 / 90 %): N = 50: unlimited 2.8 / 0.0 / 0.0, under 1,400 B 3.4 / 0.2 / 0.0 (with 32-bit
+indices 10.8 / 5.0 / 0.1; news in float64, 50 instances: 29.0 / 18.1 / 0.2); N = 100: unlimited
+0.3 / 0.0 / 0.0, under 1,400 B 62.7 / 26.9 / 1.5 (32-bit indices 99.0 / 58.6 / 10.0): at 100 robots
+one frame a round is still not enough for DHBA on sparse graphs. N = 20 is unchanged by the budget. Re-sending the water-filled rows every exchange instead of news was far
 worse (N = 50, 100 instances: 67.9 / 30.2 / 5.4). Unlimited (None) is the exact full-row method
 above. The per-robot form (`DHBARobot`, what the agents run) and the batched one are the
 same computation; tests hold them equal.
