@@ -34,8 +34,10 @@ def model(tmp_path_factory):
 
 def run_demo(*args, timeout=240, rc=0):
     proc = subprocess.run(FLEET + ["demo", "--json", *args], capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == rc, proc.stderr[-3000:]
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
+    # On a failed run the reason is in the JSON's errors (stdout), not on stderr.
+    why = json.loads(lines[-1]).get("errors") if lines and lines[-1].startswith("{") else proc.stdout[-2000:]
+    assert proc.returncode == rc, (proc.stderr[-3000:], why)
     assert len(lines) == 1, proc.stdout  # one JSON object, nothing else on stdout
     return json.loads(lines[0])
 
