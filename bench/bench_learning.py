@@ -89,7 +89,8 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
                           "generator": gen_name, "graphs": count,
                           "seconds": time.perf_counter() - t0})
             print(f"    {n:>3}  {100 * c.density:6.0f}  {100 * c.f1:5.1f}  {100 * c.limit_f1:9.1f}  {ratio:8.2f}  "
-                  f"{c.gap_percent:6.1f}  {paper.gap_percent:10.1f}  {c.limit_gap_percent:8.1f}  {100 * c.conflict_free:14.0f}   "
+                  f"{c.gap_percent:6.1f}  {paper.gap_percent:10.1f}  {c.limit_gap_percent:8.1f}  "
+                  f"{100 * c.conflict_free:14.0f}   "
                   f">= {target}{'  ok' if ratio >= target else '  MISSED'}", flush=True)
     results[f"sqdist_{gen_name}"] = cells
     small = [c["ratio"] for c in cells if c["robots"] in SQ_SIZES]

@@ -452,7 +452,7 @@ def _goal_fields(msg: GoalSet) -> dict:
 
 _PHASE_KIND = {"round": "round", "resolve": "claim"}
 _KIND_PHASE = {v: k for k, v in _PHASE_KIND.items()}
-_DTYPE_NAME = {np.dtype("<f8"): "<f8", np.dtype("<f4"): "<f4", np.dtype("<i4"): "<i4", np.dtype("<u2"): "<u2"}
+_DTYPE_NAME = {np.dtype(dt): dt for dt in TENSOR_DTYPES}
 
 
 def _exchange_fields(msg: Exchange) -> dict:

@@ -129,9 +129,9 @@ def test_the_matching_decode_gives_a_contested_goal_to_the_robot_that_loses_most
 
 
 def test_the_matching_decode_costs_one_small_exchange_and_leaves_fewer_neighbour_conflicts():
+    from fleet.methods._common import message_bytes
     from fleet.methods.dgnn_robot import DGNNRobot
     from fleet.methods.per_robot import contexts
-    from fleet.methods._common import message_bytes
     from fleet.robot import Weights
 
     inst, _ = generate(40, 20, density=(0.3, 0.7), seed=77)

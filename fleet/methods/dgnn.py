@@ -12,10 +12,10 @@ import torch
 from fleet.errors import FleetError
 from fleet.instances import Instances
 from fleet.methods import Choice, Method
+from fleet.methods.dgnn_robot import check_decode
 from fleet.model import from_model_file
 from fleet.modelfile import model_for_rounds, read_model_file
-from fleet.methods.dgnn_robot import check_decode
-from fleet.robot import keep_edges, match_decision, neighbourhood_match
+from fleet.robot import keep_edges, neighbourhood_match
 
 # Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
 CHUNK_FLOATS = 1e8
@@ -91,7 +91,6 @@ def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray)
             members = np.flatnonzero(view)
             goal_of = neighbourhood_match(members, kept[bi, members], logits[bi, members])
             for i in np.flatnonzero(view_of.reshape(-1) == v):
-                out[bi, i] = goal_of.get(int(i), -1)
-                if out[bi, i] < 0:
-                    out[bi, i] = match_decision(int(i), members, kept[bi, members], logits[bi, members])
+                # Left without a kept goal: its own best, as `match_decision` decides.
+                out[bi, i] = goal_of.get(int(i), kept[bi, i, int(np.argmax(logits[bi, i]))])
     return out

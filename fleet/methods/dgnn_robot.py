@@ -62,7 +62,8 @@ class DGNNRobot(RobotMethod):
 
     def message(self) -> Message:
         if self.model.done:  # the decode exchange
-            return {"goals": self.model.kept.astype(np.int32), "emb": np.zeros((0, self.model.cfg.features), np.float32),
+            return {"goals": self.model.kept.astype(np.int32),
+                    "emb": np.zeros((0, self.model.cfg.features), np.float32),
                     "lc": np.zeros(0, np.float32), "score": self._logits()}
         out = self.model.message()
         return {"goals": out.goals, "emb": out.embedding, "lc": out.log_costs, "score": np.zeros(0, np.float32)}

@@ -27,8 +27,8 @@ rows by their distance instead was worse in every cell tried. Costs travel as fl
 and goal indices as 16-bit (6 B an entry with its goal, 4 B in a whole row, which goes in goal
 order without goal indices, 6 B of header per row): float32 gave half again as many entries as
 float64 for a rounding far below any cost difference that matters, 16-bit indices a third more
-again; a robot keeps its own row exact, and every robot sorts a row as it travels, so prefixes agree. The
-assignment a robot then solves puts its unknown entries of row r at the row's largest known cost
+again; a robot keeps its own row exact, and every robot sorts a row as it travels, so prefixes
+agree. The assignment a robot then solves puts its unknown entries of row r at the row's largest known cost
 plus the spread of all known costs: a robot the solver sends to a goal outside its known cheapest
 ones pays more than anything known, so robots are placed on goals they are known to reach cheaply
 (unknown = the row's largest known cost, or twice or four times it, were 2 to 10 times worse in
@@ -38,10 +38,11 @@ Measured (E % after the resolution, L = 5, 100 instances a cell, bench/bench_bud
 D = 20 / 50 / 90 %): N = 50: unlimited 2.8 / 0.0 / 0.0, under 1,400 B 3.4 / 0.2 / 0.0 (with 32-bit
 indices 10.8 / 5.0 / 0.1; news in float64, 50 instances: 29.0 / 18.1 / 0.2); N = 100: unlimited
 0.3 / 0.0 / 0.0, under 1,400 B 62.7 / 26.9 / 1.5 (32-bit indices 99.0 / 58.6 / 10.0): at 100 robots
-one frame a round is still not enough for DHBA on sparse graphs. N = 20 is unchanged by the budget. Re-sending the water-filled rows every exchange instead of news was far
-worse (N = 50, 100 instances: 67.9 / 30.2 / 5.4). Unlimited (None) is the exact full-row method
-above. The per-robot form (`DHBARobot`, what the agents run) and the batched one are the
-same computation; tests hold them equal.
+one frame a round is still not enough for DHBA on sparse graphs. N = 20 is unchanged by the
+budget. Re-sending the water-filled rows every exchange instead of news was far worse (N = 50,
+100 instances: 67.9 / 30.2 / 5.4). Unlimited (None) is the exact full-row method above. The
+per-robot form (`DHBARobot`, what the agents run) and the batched one are the same computation;
+tests hold them equal.
 """
 
 from __future__ import annotations
@@ -90,6 +91,12 @@ _BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0,
 _ROW, _ENTRY, _FULL_ENTRY = 6, 6, 4
 # The largest robot or goal index a <u2 carries, plus one (a mission's N and M stay below it).
 INDEX_LIMIT = 1 << 16
+
+
+def check_indices(robots: int, goals: int) -> None:
+    """Both forms refuse what the per-robot messages cannot index."""
+    if max(robots, goals) >= INDEX_LIMIT:
+        raise ValueError(f"dhba's messages index robots and goals with 16 bits: N and M must be < {INDEX_LIMIT}")
 
 
 def rounded(costs: np.ndarray) -> np.ndarray:
@@ -212,8 +219,7 @@ class DHBAMethod(Method):
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
         b, n, m = inst.costs.shape
-        if max(n, m) >= INDEX_LIMIT:
-            raise ValueError(f"dhba's messages index robots and goals with 16 bits: N and M must be < {INDEX_LIMIT}")
+        check_indices(n, m)
         if self.msg_bytes is not None:
             if self.msg_bytes < min_msg_bytes(m):
                 raise ValueError(f"dhba needs msg_bytes >= {min_msg_bytes(m)} for {m} goals, got {self.msg_bytes}")
@@ -253,8 +259,7 @@ class DHBARobot(RobotMethod):
     def __init__(self, ctx: RobotContext, costs: np.ndarray):
         super().__init__(ctx, costs)
         n, m = ctx.robots, ctx.goals
-        if max(n, m) >= INDEX_LIMIT:
-            raise ValueError(f"dhba's messages index robots and goals with 16 bits: N and M must be < {INDEX_LIMIT}")
+        check_indices(n, m)
         self.msg_bytes = check_budget(ctx.msg_bytes)
         if self.msg_bytes is not None and self.msg_bytes < min_msg_bytes(m):
             raise ValueError(f"dhba needs msg_bytes >= {min_msg_bytes(m)} for {m} goals, got {self.msg_bytes}")
