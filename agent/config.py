@@ -116,7 +116,8 @@ class FleetConfig:
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
-    decode: str = "match"  # dgnn's decision: "match" (one more exchange) or "argmax" (the paper's)
+    decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)
+    decode_hops: int = 2  # dgnn's match decode: exchanges after the model's rounds, hence hops seen
     zenoh: Path | None = None  # a Zenoh json5 file (None = built-in loopback peer settings)
     certs: Path | None = None  # mTLS certificate folder (agent.certs layout); None = no TLS
     geofence_min: tuple[float, float, float] | None = None
@@ -218,7 +219,8 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
-              "round_timeout", "barrier_timeout", "state_period", "model", "decode", "zenoh", "certs", "geofence",
+              "round_timeout", "barrier_timeout", "state_period", "model", "decode", "decode_hops", "zenoh", "certs",
+              "geofence",
               "goal_separation", "default_altitude", "reassign", "silence_failsafe", "signing", "clock_skew",
               "schema"}
 
@@ -335,11 +337,15 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
     silence = data.get("silence_failsafe", 30.0)
     if silence is not None:
         silence = _number(data, "silence_failsafe", 30.0, where)
-    from fleet.methods.dgnn_robot import DECODES
+    from fleet.methods.dgnn_robot import DECODES, DEFAULT_DECODE_HOPS, MAX_DECODE_HOPS
 
     decode = data.get("decode", "match")
     if decode not in DECODES:
         raise ConfigError(f"{where}: decode must be one of {', '.join(DECODES)} (dgnn's decision), got {decode!r}")
+    decode_hops = data.get("decode_hops", DEFAULT_DECODE_HOPS)
+    if isinstance(decode_hops, bool) or not isinstance(decode_hops, int) or not 1 <= decode_hops <= MAX_DECODE_HOPS:
+        raise ConfigError(f"{where}: decode_hops must be a whole number from 1 to {MAX_DECODE_HOPS} (exchanges of "
+                          f"dgnn's match decode), got {decode_hops!r}")
     certs = _path(base, data.get("certs"), "certs")
     signing = data.get("signing", certs is not None)
     if not isinstance(signing, bool):
@@ -354,7 +360,7 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         round_timeout=_number(data, "round_timeout", 0.5, where),
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
         state_period=_number(data, "state_period", 0.25, where),
-        model=_path(base, data.get("model"), "model"), decode=decode,
+        model=_path(base, data.get("model"), "model"), decode=decode, decode_hops=decode_hops,
         zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),
         certs=certs, geofence_min=fmin, geofence_max=fmax,
         goal_separation=float(separation), default_altitude=default_altitude, reassign=reassign,

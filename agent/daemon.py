@@ -1198,11 +1198,17 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
 
         weights = options["weights"] = Weights.load(cfg.model)
         if cfg.method == "dgnn":
-            options["decode"] = cfg.decode
+            options["decode"], options["decode_hops"] = cfg.decode, cfg.decode_hops
             if rounds is not None and rounds != weights.config.rounds:
                 raise FleetError(f"the fleet config asks for L = {rounds} rounds but the model "
                                  f"{cfg.model or 'shipped'} has {weights.config.rounds}")
             rounds = weights.config.rounds
+            from fleet.methods.dgnn_robot import check_round_budget
+
+            try:  # the largest round message: K = the model's kept goals (fewer only with fewer goals)
+                check_round_budget(cfg.msg_bytes, weights.config.edges_per_robot, weights.config.features)
+            except ValueError as exc:
+                raise FleetError(f"the fleet config's msg_bytes: {exc}") from None
     return Plan(tuple(cfg.robot_ids), cfg.method, DEFAULT_ROUNDS if rounds is None else rounds, cfg.neighbours,
                 cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes)
 

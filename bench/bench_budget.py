@@ -7,9 +7,10 @@
    the budget: mean and largest over all the messages of a run.
 2. E % after the resolution, and the exchanges used in all (X), of DHBA, CBAA, LH and D-CAPT
    unlimited against under the budget, on N in {20, 50, 100} x D in {20, 50, 90} % x L in {3, 5};
-   beside them DGNN-GA (the shipped L = 3 and 5 models, matching decode and the paper's argmax),
-   whose message fits the budget by design, and issue 8's verdict: DGNN-GA below DHBA and CBAA
-   under the budget at N = 50 and 100, every D and L.
+   beside them DGNN-GA under the same budget (the shipped L = 3 and 5 models; the matching decode
+   over two hops, the default, whose relays the budget cuts; over one hop; the paper's argmax), and
+   issue 8's verdict: DGNN-GA below DHBA and CBAA under the budget at N = 50 and 100, every D and L.
+   DGNN-GA's X counts its decode exchanges (L + 2 with the default).
 """
 
 from __future__ import annotations
@@ -70,15 +71,18 @@ def sizes_table(budget: int) -> None:
         print(f"  {name:<13} " + " | ".join(cells), flush=True)
 
 
-def gaps_table(graphs: int, budget: int) -> None:
+DGNN_DECODES = {"match": {}, "match1": {"decode_hops": 1}, "argmax": {"decode": "argmax"}}
+
+
+def gaps_table(graphs: int, budget: int, sizes=(20, 50, 100), baselines=("dhba", "cbaa", "lh", "dcapt")) -> None:
     print(f"\nE % after the resolution [X = exchanges in all], unlimited -> {budget} B, {graphs} graphs a cell")
     verdicts = []
-    for n in (20, 50, 100):
+    for n in sizes:
         for density in (0.2, 0.5, 0.9):
             inst, _ = generate(graphs, n, density=density, seed=1000 * n + int(100 * density))
             opt = hungarian(inst.costs)
             parts, budgeted = [], {}
-            for name in ("dhba", "cbaa", "lh", "dcapt"):
+            for name in baselines:
                 for rounds in (3, 5):
                     cell = []
                     for cap in (None, budget):
@@ -87,13 +91,13 @@ def gaps_table(graphs: int, budget: int) -> None:
                         cell.append(f"{gap:6.1f} [{res.exchanges.mean():4.1f}]")
                     budgeted[name, rounds] = gap
                     parts.append(f"{name} L{rounds}: " + " -> ".join(cell))
-            # DGNN-GA's message fits the budget by design (K x (F + 2) x 4 + 100 B): one column.
+            # DGNN-GA under the budget: its round message fits by design, its decode's relays are cut.
             for rounds in (3, 5):
-                for decode in ("match", "argmax"):
-                    res = get_method("dgnn", decode=decode).assign(inst, rounds, seed=0)
+                for decode, options in DGNN_DECODES.items():
+                    res = get_method("dgnn", msg_bytes=budget, **options).assign(inst, rounds, seed=0)
                     gap = gap_percent(inst.costs, res.assignment, opt).mean()
                     parts.append(f"dgnn/{decode} L{rounds}: {gap:6.1f} [{res.exchanges.mean():4.1f}]")
-                    if decode == "match" and n >= 50:
+                    if decode == "match" and n >= 50 and ("dhba", rounds) in budgeted and ("cbaa", rounds) in budgeted:
                         best = min(budgeted["dhba", rounds], budgeted["cbaa", rounds])
                         verdicts.append((n, density, rounds, gap, budgeted["dhba", rounds], budgeted["cbaa", rounds],
                                          gap < best))
@@ -110,11 +114,14 @@ def main() -> None:
     parser.add_argument("--graphs", type=int, default=100)
     parser.add_argument("--budget", type=int, default=1400)
     parser.add_argument("--sizes-only", action="store_true")
+    parser.add_argument("--sizes", default="20,50,100", help="team sizes of the E % table")
+    parser.add_argument("--baselines", default="dhba,cbaa,lh,dcapt", help="baselines of the E % table")
     args = parser.parse_args()
     t0 = time.perf_counter()
     sizes_table(args.budget)
     if not args.sizes_only:
-        gaps_table(args.graphs, args.budget)
+        gaps_table(args.graphs, args.budget, tuple(int(x) for x in args.sizes.split(",")),
+                   tuple(args.baselines.split(",")))
     print(f"\nbench total {time.perf_counter() - t0:.0f} s")
 
 

@@ -13,8 +13,9 @@ What it prints, per generator:
 1. Squared distances, L = 5: F1 (s_ij > 0.5 against the Hungarian labels, all edges) beside the
    L-hop information limit, in every cell N in {5, 10, 20, 50} x D in {20, 50, 90} % (target
    F1 / limit >= 0.9) and zero-shot at N = 100 and 200 (>= 0.8); E % after the decentralized
-   resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode (the
-   default, one exchange more) and, beside it, with the paper's argmax.
+   resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode over
+   two hops under the fleet's 1,400 B budget (the default, two exchanges more) and, beside it, over
+   one hop (session 6's, one exchange more) and with the paper's argmax.
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
    (>= 85 %).
@@ -56,11 +57,13 @@ def test_set(gen_name: str, n: int, density: tuple[float, float], graphs: int, c
     return TestSet(n, density, inst, hungarian(inst.costs))
 
 
-def evaluate(path: Path, sets, rounds: int = 5, decode: str = "match", with_limit: bool = True):
+def evaluate(path: Path, sets, rounds: int = 5, with_limit: bool = True, **decode):
+    """Cells of DGNN-GA under the fleet's default budget; `decode`: DGNNMethod's decode options."""
     from fleet.evaluate import evaluate_choices, information_limit
+    from fleet.methods._common import DEFAULT_MSG_BYTES
     from fleet.methods.dgnn import DGNNMethod
 
-    method = DGNNMethod(path, decode=decode)
+    method = DGNNMethod(path, msg_bytes=DEFAULT_MSG_BYTES, **decode)
     cells = []
     for ts in sets:
         choice = method.choose(ts.inst, rounds, np.random.default_rng(0))
@@ -73,7 +76,8 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
                       results: dict, sizes=SQ_SIZES + ZERO_SHOT) -> None:
     print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
           f"{large_graphs}, N = 200: {graphs_200})", flush=True)
-    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % argmax  limit E %  conflict-free %  target")
+    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % 1 hop  E % argmax  limit E %  conflict-free %"
+          "  target")
     cells = []
     for n in sizes:
         for di, dens in enumerate(SQ_DENSITIES):
@@ -82,14 +86,17 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
             ts = test_set(gen_name, n, dens, count, "sqdist",
                           TEST_SEED + 100 * n + di + (0 if gen_name == "generate" else 50_000))
             c, = evaluate(path, [ts])
-            paper, = evaluate(path, [ts], decode="argmax", with_limit=False)
+            one_hop, = evaluate(path, [ts], with_limit=False, decode_hops=1)
+            paper, = evaluate(path, [ts], with_limit=False, decode="argmax")
             ratio = c.f1 / c.limit_f1
             target = 0.8 if n in ZERO_SHOT else 0.9
             cells.append({**c.to_dict(), "ratio": ratio, "gap_percent_argmax": paper.gap_percent,
+                          "gap_percent_one_hop": one_hop.gap_percent,
                           "generator": gen_name, "graphs": count,
                           "seconds": time.perf_counter() - t0})
             print(f"    {n:>3}  {100 * c.density:6.0f}  {100 * c.f1:5.1f}  {100 * c.limit_f1:9.1f}  {ratio:8.2f}  "
-                  f"{c.gap_percent:6.1f}  {paper.gap_percent:10.1f}  {c.limit_gap_percent:8.1f}  "
+                  f"{c.gap_percent:6.1f}  {one_hop.gap_percent:9.1f}  {paper.gap_percent:10.1f}  "
+                  f"{c.limit_gap_percent:8.1f}  "
                   f"{100 * c.conflict_free:14.0f}   "
                   f">= {target}{'  ok' if ratio >= target else '  MISSED'}", flush=True)
     results[f"sqdist_{gen_name}"] = cells
@@ -149,7 +156,10 @@ def robot_round_ms(path: Path, n: int = 200, density: float = 0.5, repeats: int 
         r.message()
         r.step(nbrs)
         times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times)), len(nbrs), weights.config.message_bytes()
+    from fleet.methods.dgnn_robot import round_message_bytes
+
+    return 1000 * float(np.median(times)), len(nbrs), round_message_bytes(weights.config.edges_per_robot,
+                                                                           weights.config.features)
 
 
 def main() -> None:
@@ -190,7 +200,8 @@ def main() -> None:
         print("\n3. One robot (numpy, what the agent runs)")
         ms, heard, size = robot_round_ms(model)
         row(f"one round at N = 200, D = 50 % ({heard} neighbours heard)", f"{ms:.3f} ms", "<= 0.2 ms", ms <= 0.2)
-        row("round message on the wire (K x (F + 2) x 4 + 100 B)", f"{size} B", "<= 1400 B", size <= 1400)
+        row("round message on the wire (msgpack + 100 B envelope; the decode's relays are cut to the budget)",
+            f"{size} B", "<= 1400 B", size <= 1400)
         results.update(robot_round_ms_n200=ms, message_bytes=size)
     if "training" in parts:
         from fleet.train import total_training_seconds

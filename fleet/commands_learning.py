@@ -27,9 +27,12 @@ def assign(
     out: Path = typer.Option(..., "--out", help="where to write assignment [B, N] (and scores for dgnn)"),
     checkpoint: Path | None = typer.Option(None, help="dgnn / dgnn-auction model file (default: the shipped model "
                                                       "of the instances' cost family)"),
-    decode: str = typer.Option("match", help="dgnn: each robot's decision after the L rounds: match (one more "
-                                             "exchange of its kept goals' logits, then the best joint choice of "
-                                             "its neighbourhood) or argmax (the paper's: its highest score)"),
+    decode: str = typer.Option("match", help="dgnn: each robot's decision after the L rounds: match (--decode-hops "
+                                             "more exchanges of kept goals' logits, then the best joint choice of "
+                                             "the robots that many hops away) or argmax (the paper's: its highest "
+                                             "score)"),
+    decode_hops: int = typer.Option(2, "--decode-hops", help="dgnn's match decode: exchanges, hence hops seen "
+                                                              "(1-8; 2 relays the rows heard once)"),
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
@@ -57,10 +60,14 @@ def assign(
 
     if decode not in DECODES:
         raise FleetError(f"--decode must be one of {', '.join(DECODES)}, got {decode!r}")
+    from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, MAX_DECODE_HOPS
+
+    if not 1 <= decode_hops <= MAX_DECODE_HOPS:
+        raise FleetError(f"--decode-hops must be from 1 to {MAX_DECODE_HOPS}, got {decode_hops}")
     if method == "dgnn":
-        options["decode"] = decode
-    elif decode != "match":
-        raise FleetError(f"--decode is an option of dgnn, not of {method}")
+        options["decode"], options["decode_hops"] = decode, decode_hops
+    elif decode != "match" or decode_hops != DEFAULT_DECODE_HOPS:
+        raise FleetError(f"--decode and --decode-hops are options of dgnn, not of {method}")
     try:
         m = get_method(method, msg_bytes=budget, **options)
     except UnknownMethod as exc:

@@ -51,11 +51,6 @@ class ModelConfig:
     def acc_width(self) -> int:
         return self.features * (1 if self.aggregate == "mean" else 2) + self.compare_inputs
 
-    def message_bytes(self) -> int:
-        """Upper bound of one round message on the wire: per kept goal its id, log-cost and embedding
-        (4 bytes each), plus ~100 bytes of envelope (keys, schema, shapes)."""
-        return self.edges_per_robot * (self.features + 2) * 4 + 100
-
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

@@ -100,8 +100,8 @@ def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
     assert result["gap_percent"] >= 0
     assert result["optimal_assignment"] == hungarian(inst.costs)[0].tolist()
     # Exchange 0 rides on the joins, so it can take no time at all once the barrier is past; the
-    # L model rounds are followed by the matching decode's exchange.
-    assert len(result["round_ms"]) == L + 1 and result["round_ms"][0] >= 0
+    # L model rounds are followed by the matching decode's two exchanges.
+    assert len(result["round_ms"]) == L + 2 and result["round_ms"][0] >= 0
     assert all(ms > 0 for ms in result["round_ms"][1:])
     assert set(result["seconds"]) >= {"start", "ready", "assign", "fly", "total"}
     assert result["seconds"]["total"] >= result["seconds"]["fly"]

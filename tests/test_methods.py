@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from fleet.instances import Instances, generate, hops
+from fleet.instances import Instances, generate, hops, hungarian
 from fleet.methods import get_method, method_names
+from fleet.metrics import gap_percent
 from fleet.model import DGNNGA, to_model_file
 from fleet.modelconfig import VARIANTS, ModelConfig
 
@@ -115,45 +116,105 @@ def test_fleet_assign_cli_writes_the_contract(tmp_path, small_model):
 
 
 def test_the_matching_decode_gives_a_contested_goal_to_the_robot_that_loses_most_without_it():
-    from fleet.robot import match_decision, neighbourhood_match
+    from fleet.match_decode import MatchDecode, neighbourhood_match
 
     goals = [np.array([0, 1]), np.array([0, 2])]
     # Both score goal 0 highest; robot 7 has a good second choice (goal 1), robot 3 has none.
     logits = [np.array([5.0, 4.0], np.float32), np.array([5.0, -3.0], np.float32)]
     assert neighbourhood_match([7, 3], goals, logits) == {7: 1, 3: 0}
     assert neighbourhood_match([3, 7], goals[::-1], logits[::-1]) == {7: 1, 3: 0}  # order given does not matter
-    assert match_decision(7, [7, 3], goals, logits) == 1
-    assert match_decision(7, [7], goals[:1], logits[:1]) == 0  # heard nobody: its own best
+    robot7 = MatchDecode(7, goals[0], logits[0])
+    assert robot7.decision() == 0  # heard nobody: its own best
+    empty = (np.zeros(0, np.int64), np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32))
+    robot7.receive([(3, goals[1], logits[1], *empty)])
+    assert robot7.decision() == 1
     # More robots than kept goals: the one left over takes its own best, as with argmax.
-    assert match_decision(1, [0, 1], [np.array([4]), np.array([4])], [np.array([2.0]), np.array([1.0])]) == 4
+    robot1 = MatchDecode(1, np.array([4]), np.array([1.0], np.float32))
+    robot1.receive([(0, np.array([4]), np.array([2.0], np.float32), *empty)])
+    assert robot1.decision() == 4
 
 
-def test_the_matching_decode_costs_one_small_exchange_and_leaves_fewer_neighbour_conflicts():
+def chain_decoders(room=None):
+    """Robots 0 - 1 - 2 in a line: 0 and 2 both want goal 5 most; 2 has no other good goal."""
+    from fleet.match_decode import MatchDecode
+
+    rows = {0: ([5, 6], [3.0, 2.5]), 1: ([7, 8], [4.0, 0.0]), 2: ([5, 9], [3.0, -4.0])}
+    robots = {i: MatchDecode(i, np.array(g), np.array(lg, np.float32), room) for i, (g, lg) in rows.items()}
+    links = {0: [1], 1: [0, 2], 2: [1]}
+    return robots, links
+
+
+def decode_exchange(robots, links):
+    sent = {i: (i, *r.own, *r.relay()) for i, r in robots.items()}
+    for i, r in robots.items():
+        r.receive([sent[k] for k in links[i]])
+
+
+def test_two_decode_hops_let_robots_two_hops_apart_settle_a_contested_goal():
+    robots, links = chain_decoders()
+    decode_exchange(robots, links)
+    # One hop: 0 and 2 do not hear each other and both take goal 5.
+    assert robots[0].decision() == 5 and robots[2].decision() == 5
+    decode_exchange(robots, links)  # robot 1 relays the rows it heard
+    assert sorted(robots[0].rows) == [0, 1, 2] and sorted(robots[2].rows) == [0, 1, 2]
+    assert robots[0].decision() == 6 and robots[2].decision() == 5 and robots[1].decision() == 7
+
+
+def test_decode_relays_are_cut_to_the_byte_budget_best_entries_and_most_related_rows_first():
+    from fleet.match_decode import MIN_RELAY_ENTRIES, MatchDecode, relay_plan, row_bytes
+
+    assert relay_plan(10, None, 8) == (10, 8)
+    assert relay_plan(10, 10 * row_bytes(8), 8) == (10, 8)
+    assert relay_plan(10, 10 * row_bytes(3) + 5, 8) == (10, 3)
+    rows, entries = relay_plan(100, 1000, 8)
+    assert entries == MIN_RELAY_ENTRIES and rows == 1000 // row_bytes(MIN_RELAY_ENTRIES)
+    me = MatchDecode(0, np.array([1, 2, 3]), np.array([0.0, 1.0, 2.0], np.float32), room=2 * row_bytes(2))
+    empty = (np.zeros(0, np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32))
+    heard = [(k, np.array(g), np.array([3.0, 2.0, 1.0], np.float32), *empty)
+             for k, g in [(4, [7, 8, 9]), (5, [1, 2, 9]), (6, [3, 8, 9])]]
+    me.receive(heard)
+    ids, goals, logits = me.relay()
+    # Room for two rows of two entries: robot 5 (two goals in common with robot 0), then 6 (one).
+    assert ids.tolist() == [5, 6] and goals.tolist() == [[1, 2], [3, 8]]
+    np.testing.assert_array_equal(logits, [[3.0, 2.0], [3.0, 2.0]])
+
+
+def test_decode_messages_fit_the_budget_and_two_hops_lower_e_percent():
     from fleet.methods._common import message_bytes
     from fleet.methods.dgnn_robot import DGNNRobot
     from fleet.methods.per_robot import contexts
     from fleet.robot import Weights
 
     inst, _ = generate(40, 20, density=(0.3, 0.7), seed=77)
-    match, argmax = get_method("dgnn"), get_method("dgnn", decode="argmax")
-    a = match.assign(inst, 5, resolve_conflicts=False)
+    one, two = get_method("dgnn", decode_hops=1), get_method("dgnn")
+    argmax = get_method("dgnn", decode="argmax")
+    a1, a2 = one.assign(inst, 5, resolve_conflicts=False), two.assign(inst, 5, resolve_conflicts=False)
     b = argmax.assign(inst, 5, resolve_conflicts=False)
-    assert (a.method_exchanges == 6).all() and (b.method_exchanges == 5).all()
-    np.testing.assert_array_equal(a.choice.scores, b.choice.scores)  # the same model rounds
+    assert (a1.method_exchanges == 6).all() and (a2.method_exchanges == 7).all() and (b.method_exchanges == 5).all()
+    np.testing.assert_array_equal(a2.choice.scores, b.choice.scores)  # the same model rounds
 
     def neighbour_conflicts(choice):
         same = (choice[:, :, None] == choice[:, None, :]) & inst.adjacency & ~np.eye(inst.robots, dtype=bool)
         return int(same.sum())
 
     # The reason for the decode: two neighbours that score one goal highest no longer both take it.
-    assert neighbour_conflicts(a.assignment) < 0.5 * neighbour_conflicts(b.assignment)
-    ctx = contexts(inst.adjacency[0], inst.goals, 5)[0]
-    robot = DGNNRobot(ctx, inst.costs[0, 0], Weights.load())
-    for _ in range(5):
-        robot.step({})
-    decode_msg = robot.outgoing()
-    assert decode_msg["score"].shape == (8,) and decode_msg["emb"].size == 0
-    assert message_bytes(decode_msg) <= 300  # a quarter of a DGNN-GA round message
+    assert neighbour_conflicts(a1.assignment) < 0.5 * neighbour_conflicts(b.assignment)
+    # And seeing two hops, fewer disagree: E % after the resolution drops.
+    optimal = hungarian(inst.costs)
+    e1, e2 = (gap_percent(inst.costs, m.assign(inst, 5).assignment, optimal).mean() for m in (one, two))
+    assert e2 < 0.8 * e1, (e1, e2)
+    # Every message of a run on a dense 50-robot team (relays cut) stays in 1,400 B.
+    big, _ = generate(1, 50, density=0.8, seed=3)
+    ctxs = contexts(big.adjacency[0], big.goals, 5, None, 1400)
+    robots = [DGNNRobot(c, big.costs[0, i], Weights.load()) for i, c in enumerate(ctxs)]
+    sizes = {}
+    while not robots[0].done():
+        sent = [r.outgoing() for r in robots]
+        sizes[robots[0].exchange] = [message_bytes(m) for m in sent]
+        for r, c in zip(robots, ctxs, strict=True):
+            r.step({k: sent[k] for k in c.neighbours})
+    assert sorted(sizes) == list(range(7)) and max(max(v) for v in sizes.values()) <= 1400
+    assert max(sizes[5]) <= 400 and min(sizes[6]) > 1000  # own row only, then the relays fill the frame
 
 
 def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
@@ -170,7 +231,8 @@ def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dhba", "--decode", "argmax",
                           "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz")],
                          capture_output=True, text=True, timeout=120)
-    assert bad.returncode != 0 and "--decode is an option of dgnn" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr
+    assert "--decode and --decode-hops are options of dgnn" in bad.stderr
 
 
 def test_the_fleet_config_chooses_dgnns_decode_for_the_agents():

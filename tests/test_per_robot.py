@@ -144,13 +144,21 @@ def budgeted():
 
 
 # A budget that binds at N = 10 and 20 for every budgeted method (its own smallest where larger),
-# and a looser one.
-TIGHT = {"dhba": 380}
-BUDGETS = ("tight", 700)
+# and a looser one. DGNN-GA's smallest is its round message (K x F floats); only its decode's relays
+# are cut, which binds on a team of 60 (`binding_case`).
+TIGHT = {"dhba": 380, "dgnn": 1386}
+LOOSE = {"dgnn": 1600}
+BUDGETS = ("tight", "loose")
 
 
 def budget(name, which):
-    return TIGHT.get(name, 300) if which == "tight" else which
+    return TIGHT.get(name, 300) if which == "tight" else LOOSE.get(name, 700)
+
+
+@functools.cache
+def binding_case(name):
+    """Instances on which the tight budget binds: N = 20 of `cases`, or 60 robots for dgnn."""
+    return generate(2, 60, density=(0.4, 0.6), seed=9)[0] if name == "dgnn" else cases()[6][1]
 
 
 @pytest.mark.parametrize("name", budgeted())
@@ -158,27 +166,35 @@ def budget(name, which):
 def test_under_a_byte_budget_robots_apart_equal_the_batched_method(name, which):
     msg_bytes = budget(name, which)
     cls = robot_method(name)
-    for _, inst in cases():
-        for rounds in (1, 3):
-            for cap in (None, rounds * cls.exchanges_per_round + 1, max(1, rounds * cls.exchanges_per_round - 1)):
+    insts = [inst for _, inst in cases()] + ([binding_case(name)] if name == "dgnn" else [])
+    for inst in insts:
+        for rounds in sorted({rounds_for(name, 1), rounds_for(name, 3)}):
+            method_ex = rounds * cls.exchanges_per_round
+            caps = [None, method_ex + 1] + ([max(1, method_ex - 1)] if options(name)[2] is None else [])
+            for cap in caps:
                 assert_equal(*run_both(name, inst, rounds, exchanges_max=cap, msg_bytes=msg_bytes))
 
 
 @pytest.mark.parametrize("name", budgeted())
 def test_every_message_fits_the_budget_and_the_budget_binds(name):
-    inst = cases()[6][1]  # N = 20
-    rounds = 3
+    inst = binding_case(name)
+    rounds = rounds_for(name, 3)
     _, _, free = messages(name, inst, rounds)
     assert max(message_bytes(msg) for msg in free) > budget(name, "tight")
     for msg_bytes in (budget(name, which) for which in BUDGETS):
-        cls, robot, sent = messages(name, inst, rounds, msg_bytes=msg_bytes)
-        assert max(message_bytes(msg) for msg in sent) <= msg_bytes
+        checked = []
+
+        def check(robot, msg, checked=checked):
+            robot.check(msg)  # at the stage it was sent in (DGNN-GA's decode exchanges check otherwise)
+            checked.append(msg)
+
+        cls, robot, sent = messages(name, inst, rounds, msg_bytes=msg_bytes, on_sent=check)
+        assert max(message_bytes(msg) for msg in sent) <= msg_bytes and checked
         for msg in sent:
             check_message(cls, msg, inst.robots, inst.goals)
-            robot.check(msg)
     # ... and changes what the robots decide, or how many exchanges they need, somewhere.
     differ = False
-    for rounds in (3, 30):
+    for rounds in sorted({rounds_for(name, 3), rounds_for(name, 30)}):
         unlimited = batched_method(name).assign(inst, rounds, seed=5)
         tight = batched_method(name, budget(name, "tight")).assign(inst, rounds, seed=5)
         differ |= bool((unlimited.choice.assignment != tight.choice.assignment).any()
@@ -190,20 +206,22 @@ def test_every_message_fits_the_budget_and_the_budget_binds(name):
 @pytest.mark.parametrize("msg_bytes", [-1, 1.5, 50])
 def test_a_bad_budget_is_a_clear_error(name, msg_bytes):
     inst = cases()[0][1]
+    rounds = rounds_for(name, 1)
     with pytest.raises(ValueError, match="msg_bytes"):
-        get_method(name, msg_bytes=msg_bytes).assign(inst, 1)
+        get_method(name, msg_bytes=msg_bytes, **options(name)[0]).assign(inst, rounds)
     cls = robot_method(name)
-    ctx = contexts(inst.adjacency[0], inst.goals, 1, shared_start(cls, 1, inst.robots, inst.goals, 0)[0]
+    ctx = contexts(inst.adjacency[0], inst.goals, rounds, shared_start(cls, 1, inst.robots, inst.goals, 0)[0]
                    if cls.needs_start else None, msg_bytes)[0]
     with pytest.raises(ValueError, match="msg_bytes"):
-        cls(ctx, inst.costs[0, 0])
+        cls(ctx, inst.costs[0, 0], **options(name)[1])
 
 
 def test_unlimited_is_none_or_zero():
     inst = cases()[6][1]
     for name in budgeted():
-        a = batched_method(name).assign(inst, 2, seed=1).assignment
-        np.testing.assert_array_equal(get_method(name, msg_bytes=0).assign(inst, 2, seed=1).assignment, a)
+        rounds = rounds_for(name, 2)
+        a = batched_method(name).assign(inst, rounds, seed=1).assignment
+        np.testing.assert_array_equal(get_method(name, msg_bytes=0).assign(inst, rounds, seed=1).assignment, a)
 
 
 def test_cbaa_tables_equal_the_bid_log_without_a_budget():

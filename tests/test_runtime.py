@@ -167,10 +167,10 @@ def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
     for rid in ids:
         received = st[rid].info["counters"]["received"]
         res_rounds = gs.done[g.mission][rid].timings["resolve_rounds"]
-        # Exchange 0 travels in the joins (one from every robot); exchanges 1 .. L from 2 neighbours
-        # (the last, L, is the matching decode's).
+        # Exchange 0 travels in the joins (one from every robot); exchanges 1 .. L + 1 from 2
+        # neighbours (the last two, L and L + 1, are the matching decode's).
         assert received["join"] == n - 1, (rid, received)
-        assert received["round"] == 2 * L, (rid, received)
+        assert received["round"] == 2 * (L + 1), (rid, received)
         assert received.get("claim", 0) <= 2 * (n + 1) and received.get("done", 0) == 0, (rid, received, res_rounds)
 
 

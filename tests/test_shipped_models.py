@@ -11,21 +11,22 @@ import pytest
 
 from fleet.instances import Instances, generate, hungarian, one_hot
 from fleet.methods.dgnn import DGNNMethod
+from fleet.methods.dgnn_robot import round_message_bytes
 from fleet.metrics import f1_score, gap_percent
 from fleet.modelfile import model_family, model_for_rounds, read_model_file, shipped_models
 from fleet.robot import RobotDGNN, Weights
 
 # name: (cost family, L, F1 (s_ij > 0.5, all edges), mean E % after the resolution with the matching
-# decode (the default), the same with the paper's argmax) on the test set below. Measured when the
+# decode over two hops (the default), over one hop, with the paper's argmax) on the test set below. Measured when the
 # model was shipped; re-measure (the failure message prints them) only when a model or a decode is
 # deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
-    "default-L1": ("sqdist", 1, 0.4442, 36.77, 61.40),
-    "default-L2": ("sqdist", 2, 0.5225, 38.47, 59.83),
-    "default-L3": ("sqdist", 3, 0.6155, 24.35, 40.92),
-    "default-L4": ("sqdist", 4, 0.7017, 18.01, 30.71),
-    "default": ("sqdist", 5, 0.7579, 15.13, 21.86),
-    "uniform": ("uniform", 5, 0.7601, 21.42, 26.17),
+    "default-L1": ("sqdist", 1, 0.4442, 22.06, 36.77, 61.40),
+    "default-L2": ("sqdist", 2, 0.5225, 23.73, 38.47, 59.83),
+    "default-L3": ("sqdist", 3, 0.6155, 16.67, 24.35, 40.92),
+    "default-L4": ("sqdist", 4, 0.7017, 12.43, 18.01, 30.71),
+    "default": ("sqdist", 5, 0.7579, 11.64, 15.13, 21.86),
+    "uniform": ("uniform", 5, 0.7601, 14.56, 21.42, 26.17),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
 # the 0.5 threshold, a near tie flipping one robot's choice). The previous uniform model, fine-tuned
@@ -41,8 +42,12 @@ def fixed_test_set(family: str) -> Instances:
     return a, b
 
 
+# A decode as pinned: "match" (two hops, the default), "match1" (one hop), "argmax" (the paper's).
+DECODE_OPTIONS = {"match": {}, "match1": {"decode_hops": 1}, "argmax": {"decode": "argmax"}}
+
+
 def score(path, family: str, rounds: int, decode: str = "match") -> tuple[float, float]:
-    method = DGNNMethod(path, decode=decode)
+    method = DGNNMethod(path, **DECODE_OPTIONS[decode])
     preds, labels, gaps = [], [], []
     for inst in fixed_test_set(family):
         result = method.assign(inst, rounds, seed=0)
@@ -57,15 +62,15 @@ def test_every_shipped_model_is_pinned():
     assert set(shipped_models()) == set(PINNED)
 
 
-@pytest.mark.parametrize("decode", ["match", "argmax"])
+@pytest.mark.parametrize("decode", list(DECODE_OPTIONS))
 @pytest.mark.parametrize("name", sorted(PINNED))
 def test_shipped_model_scores_what_it_scored_when_shipped(name, decode):
-    family, rounds, f1, gap_match, gap_argmax = PINNED[name]
-    gap = gap_match if decode == "match" else gap_argmax
+    family, rounds, f1, *gaps = PINNED[name]
+    gap = dict(zip(DECODE_OPTIONS, gaps, strict=True))[decode]
     path = shipped_models()[name]
     model = read_model_file(path)
     assert (model_family(model), model.config.rounds) == (family, rounds)
-    assert model.config.message_bytes() <= 1400
+    assert round_message_bytes(model.config.edges_per_robot, model.config.features) <= 1400
     got_f1, got_gap = score(path, family, rounds, decode)
     assert abs(got_f1 - f1) <= F1_TOL and abs(got_gap - gap) <= GAP_TOL, (
         f"{name} ({decode}): F1 {got_f1:.4f} (pinned {f1}), E % {got_gap:.2f} (pinned {gap})")

@@ -497,7 +497,8 @@ class DGNNAuctionRobot(RobotMethod):
     def message(self) -> Message:
         if self.auction is None:
             out = self.dgnn.message()
-            out.pop("score")
+            for decode_field in ("score", "relay", "relay_score"):  # the argmax anchor has no decode exchange
+                out.pop(decode_field)
             return {**out, **_EMPTY_AUCTION}
         return {**_empty_dgnn(self.features), **self.auction.message()}
 

@@ -1,6 +1,6 @@
 """DGNN-GA as an assignment method: L rounds of the model, then each robot's decision: by default the
-matching decode over its neighbourhood in one more exchange (`fleet.methods.dgnn_robot`), or the
-paper's argmax."""
+matching decode over the robots within `decode_hops` hops in as many more exchanges
+(`fleet.match_decode`), or the paper's argmax."""
 
 from __future__ import annotations
 
@@ -11,11 +11,13 @@ import torch
 
 from fleet.errors import FleetError
 from fleet.instances import Instances
+from fleet.match_decode import MatchDecode, decode_room
 from fleet.methods import Choice, Method
-from fleet.methods.dgnn_robot import check_decode
+from fleet.methods._common import check_budget
+from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, check_decode, check_round_budget
 from fleet.model import from_model_file
 from fleet.modelfile import model_for_rounds, read_model_file
-from fleet.robot import keep_edges, neighbourhood_match
+from fleet.robot import keep_edges
 
 # Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
 CHUNK_FLOATS = 1e8
@@ -23,11 +25,14 @@ CHUNK_FLOATS = 1e8
 
 class DGNNMethod(Method):
     name = "dgnn"
+    budgeted = True  # the model's rounds fit any frame by design; the decode's relays are cut to the budget
 
-    def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None, decode: str = "match"):
+    def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None, decode: str = "match",
+                 decode_hops: int = DEFAULT_DECODE_HOPS, msg_bytes: int | None = None):
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.threads = threads
-        self.decode = check_decode(decode)
+        self.decode, self.decode_hops = check_decode(decode, decode_hops)
+        self.msg_bytes = check_budget(msg_bytes)
         self._models: dict[Path, torch.nn.Module] = {}
 
     def model_rounds(self) -> int:
@@ -54,6 +59,7 @@ class DGNNMethod(Method):
         b, n, m = inst.costs.shape
         kept = keep_edges(inst.costs, cfg.edges_per_robot)
         k = kept.shape[-1]
+        check_round_budget(self.msg_bytes, k, cfg.features)
         per_instance = n * m * cfg.features * 4  # the dense [N, M, F] tensors of one round
         chunk = max(1, int(CHUNK_FLOATS // per_instance))
         logits = np.empty((b, n, k), dtype=np.float32)
@@ -67,30 +73,33 @@ class DGNNMethod(Method):
         scores = np.zeros((b, n, m), dtype=np.float32)
         np.put_along_axis(scores, kept, 1.0 / (1.0 + np.exp(-logits)), axis=2)
         if self.decode == "match":
-            choice = match_decisions(kept, logits, inst.adjacency)
+            room = decode_room(self.msg_bytes, k, cfg.features)
+            choice = match_decisions(kept, logits, inst.adjacency, self.decode_hops, room)
         else:
             choice = np.take_along_axis(kept, logits.argmax(-1)[..., None], axis=2)[..., 0]
         return Choice(choice.astype(np.int64), np.full(b, rounds, dtype=np.int64), np.zeros(b, dtype=bool),
                       scores)
 
     def method_exchanges(self, choice: Choice, rounds: int) -> np.ndarray:
-        return np.full_like(choice.rounds_used, rounds + (self.decode == "match"))
+        return np.full_like(choice.rounds_used, rounds + (self.decode_hops if self.decode == "match" else 0))
 
 
-def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """The matching decode of every robot, int [B, N] (`fleet.robot.match_decision`): kept [B, N, K],
-    logits [B, N, K] (float32, as the decode exchange carries them), adjacency [B, N, N]. Robots that
-    hear the same robots solve the same problem: it is solved once for all of them."""
+def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray, hops: int = 1,
+                    room: int | None = None) -> np.ndarray:
+    """The matching decode of every robot, int [B, N]: kept [B, N, K], logits [B, N, K] (float32, as
+    the decode exchanges carry them), adjacency [B, N, N], `hops` decode exchanges, `room` bytes for
+    relayed rows per message. Each robot is a `fleet.match_decode.MatchDecode`, as in the agents;
+    robots that know the same rows solve the same problem, once."""
     b, n, _ = kept.shape
     out = np.empty((b, n), dtype=np.int64)
     logits = logits.astype(np.float32)
     for bi in range(b):
-        closed = adjacency[bi] | np.eye(n, dtype=bool)
-        views, view_of = np.unique(closed, axis=0, return_inverse=True)
-        for v, view in enumerate(views):
-            members = np.flatnonzero(view)
-            goal_of = neighbourhood_match(members, kept[bi, members], logits[bi, members])
-            for i in np.flatnonzero(view_of.reshape(-1) == v):
-                # Left without a kept goal: its own best, as `match_decision` decides.
-                out[bi, i] = goal_of.get(int(i), kept[bi, i, int(np.argmax(logits[bi, i]))])
+        robots = [MatchDecode(i, kept[bi, i], logits[bi, i], room) for i in range(n)]
+        heard_by = [np.flatnonzero(adjacency[bi, i] & (np.arange(n) != i)).tolist() for i in range(n)]
+        for _ in range(hops):
+            sent = [(i, *r.own, *r.relay()) for i, r in enumerate(robots)]
+            for i, r in enumerate(robots):
+                r.receive([sent[k] for k in heard_by[i]])
+        solved: dict = {}
+        out[bi] = [r.decision(solved) for r in robots]
     return out

@@ -1,11 +1,11 @@
 """DGNN-GA as a RobotMethod (numpy, no torch): the model's L rounds, then the robot's decision.
 
 The decision (`decode`):
-- "match" (default): one more exchange, the decode exchange, in which every robot sends its kept
-  goals and their decoder logits (K x 8 B); each robot then takes its goal in the assignment over
-  itself and the neighbours it heard that maximises the summed logits (`fleet.robot.match_decision`).
-  Two neighbours that both score one goal highest no longer both take it: the one for whom the rest
-  of its row is worse keeps it, as the logits say.
+- "match" (default): `decode_hops` more exchanges, the decode exchanges, in which every robot sends
+  its kept goals and their decoder logits and relays the rows it heard (`fleet.match_decode`); each
+  robot then takes its goal in the assignment over the robots within `decode_hops` hops that
+  maximises the summed logits. Two neighbours that both score one goal highest no longer both take
+  it: the one for whom the rest of its row is worse keeps it, as the logits say.
 - "argmax": the paper's decision after the L rounds, each robot its highest-scoring goal.
 """
 
@@ -15,39 +15,75 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from fleet.match_decode import INDEX_LIMIT, MatchDecode, decode_room
+from fleet.methods._common import check_budget, message_bytes
 from fleet.methods.per_robot import HOLD_COST, Field, Message, MessageError, RobotContext, RobotMethod
-from fleet.robot import RobotDGNN, RoundMessage, Weights, match_decision
+from fleet.robot import RobotDGNN, RoundMessage, Weights
 
 DECODES = ("match", "argmax")
+DEFAULT_DECODE_HOPS = 2
+MAX_DECODE_HOPS = 8
 
 
-def check_decode(decode: str) -> str:
+def check_decode(decode: str, hops: int = DEFAULT_DECODE_HOPS) -> tuple[str, int]:
     if decode not in DECODES:
         raise ValueError(f"decode must be one of {', '.join(DECODES)}, got {decode!r}")
-    return decode
+    if isinstance(hops, bool) or not isinstance(hops, int | np.integer) or not 1 <= hops <= MAX_DECODE_HOPS:
+        raise ValueError(f"decode_hops must be a whole number from 1 to {MAX_DECODE_HOPS}, got {hops!r}")
+    return decode, int(hops)
+
+
+def round_message(goals: np.ndarray, emb: np.ndarray, lc: np.ndarray) -> Message:
+    """A message of the model's rounds (the decode's fields empty)."""
+    return {"goals": goals, "emb": emb, "lc": lc, "score": np.zeros(0, np.float32),
+            "relay": np.zeros((0, 1), np.uint16), "relay_score": np.zeros((0, 0), np.float32)}
+
+
+def round_message_bytes(kept: int, features: int) -> int:
+    """Bytes of a message of the model's rounds on the wire (fixed by K and F, whatever N and M)."""
+    return message_bytes(round_message(np.zeros(kept, np.int32), np.zeros((kept, features), np.float32),
+                                       np.zeros(kept, np.float32)))
+
+
+def check_round_budget(msg_bytes: int | None, kept: int, features: int) -> None:
+    """A budget below the model's round message is refused."""
+    if msg_bytes is None:
+        return
+    need = round_message_bytes(kept, features)
+    if msg_bytes < need:
+        raise ValueError(f"dgnn's round message is {need} B (K x F = {kept} x {features}): msg_bytes must be "
+                         f">= {need}, got {msg_bytes}")
 
 
 class DGNNRobot(RobotMethod):
     """One robot's DGNN-GA: each exchange sends H_edges of its kept goals (eq. 7) and their log-costs;
-    with the "match" decode, a last exchange sends the kept goals' decoder logits (`score`)."""
+    with the "match" decode, `decode_hops` last exchanges send the kept goals' decoder logits
+    (`score`) and relay rows heard (`relay`: robot id then goals, <u2 [R, T + 1]; `relay_score` [R, T])."""
 
     name = "dgnn"
-    # `score` is empty in the model's rounds; in the decode exchange `emb` and `lc` are.
+    # `score` and the relays are empty in the model's rounds; in the decode exchanges `emb` and `lc` are.
     fields = {"goals": Field("<i4", ("K",)), "emb": Field("<f4", ("K", "F")), "lc": Field("<f4", ("K",)),
-              "score": Field("<f4", ("K",))}
+              "score": Field("<f4", ("K",)), "relay": Field("<u2", ("N", "T1")),
+              "relay_score": Field("<f4", ("N", "K"))}
     early_message = True  # exchange 0 reads only the robot's own costs: it rides on the join
 
-    def __init__(self, ctx: RobotContext, costs: np.ndarray, weights: Weights, decode: str = "match"):
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, weights: Weights, decode: str = "match",
+                 decode_hops: int = DEFAULT_DECODE_HOPS):
         super().__init__(ctx, costs)
         if weights.config.rounds != ctx.rounds:
             raise ValueError(f"the model is for L = {weights.config.rounds} rounds, the mission has {ctx.rounds}")
-        self.decode = check_decode(decode)
+        self.decode, self.decode_hops = check_decode(decode, decode_hops)
+        if self.decode == "match" and max(ctx.robots, ctx.goals) >= INDEX_LIMIT:
+            raise ValueError(f"dgnn's decode relays index robots and goals with 16 bits: N and M must be "
+                             f"< {INDEX_LIMIT}")
         self.model = RobotDGNN(weights, self.costs)
+        check_round_budget(check_budget(ctx.msg_bytes), self.model.kept.size, self.model.cfg.features)
+        self._decoder: MatchDecode | None = None
         self._matched: int | None = None
 
     @property
     def budget(self) -> int:
-        return self.ctx.rounds + (self.decode == "match")
+        return self.ctx.rounds + (self.decode_hops if self.decode == "match" else 0)
 
     @classmethod
     def early_message_ignores_holds(cls, costs: np.ndarray, weights: Weights | None = None, **options) -> bool:
@@ -60,13 +96,21 @@ class DGNNRobot(RobotMethod):
         # As sent (float32), so that this robot weighs its own row as its neighbours do.
         return self.model.logits().astype(np.float32)
 
+    def _decode_state(self) -> MatchDecode:
+        if self._decoder is None:
+            room = decode_room(self.ctx.msg_bytes, self.model.kept.size, self.model.cfg.features)
+            self._decoder = MatchDecode(self.ctx.robot, self.model.kept, self._logits(), room)
+        return self._decoder
+
     def message(self) -> Message:
-        if self.model.done:  # the decode exchange
+        if self.model.done:  # a decode exchange
+            ids, goals, logits = self._decode_state().relay()
             return {"goals": self.model.kept.astype(np.int32),
                     "emb": np.zeros((0, self.model.cfg.features), np.float32),
-                    "lc": np.zeros(0, np.float32), "score": self._logits()}
+                    "lc": np.zeros(0, np.float32), "score": self._logits(),
+                    "relay": np.concatenate([ids[:, None], goals], 1).astype(np.uint16), "relay_score": logits}
         out = self.model.message()
-        return {"goals": out.goals, "emb": out.embedding, "lc": out.log_costs, "score": np.zeros(0, np.float32)}
+        return round_message(out.goals, out.embedding, out.log_costs)
 
     def check(self, msg: Message) -> None:
         cfg = self.model.cfg
@@ -74,23 +118,38 @@ class DGNNRobot(RobotMethod):
         if k < 1 or k > min(cfg.edges_per_robot, self.ctx.goals):
             raise MessageError("shape", f"{k} kept goals, at most {min(cfg.edges_per_robot, self.ctx.goals)}")
         score = msg.get("score", np.zeros(0, np.float32))
+        relay = msg.get("relay", np.zeros((0, 1), np.uint16))
+        relay_score = msg.get("relay_score", np.zeros((0, 0), np.float32))
         if self.model.done:
             if score.shape != (k,) or msg["emb"].size or msg["lc"].size:
                 raise MessageError("shape", f"a decode message carries {k} scores and no embedding")
-        elif msg["emb"].shape != (k, cfg.features) or msg["lc"].shape != (k,) or score.size:
+        elif msg["emb"].shape != (k, cfg.features) or msg["lc"].shape != (k,) or score.size or relay.shape[0]:
             raise MessageError("shape", f"embedding {msg['emb'].shape}, the model has K x F = {k} x {cfg.features}")
         goals = msg["goals"]
         if goals.min() < 0 or goals.max() >= self.ctx.goals or len(set(goals.tolist())) != k:
             raise MessageError("range", "kept goal indices must be distinct goals of this goal set")
-        if not (np.isfinite(msg["emb"]).all() and np.isfinite(msg["lc"]).all() and np.isfinite(score).all()):
+        if not (np.isfinite(msg["emb"]).all() and np.isfinite(msg["lc"]).all() and np.isfinite(score).all()
+                and np.isfinite(relay_score).all()):
             raise MessageError("not_finite", "embedding, log-costs or scores not finite")
+        if relay.shape[0]:
+            t = relay.shape[1] - 1
+            if relay_score.shape != (relay.shape[0], t) or not 1 <= t <= k:
+                raise MessageError("shape", f"relayed rows {relay.shape} with scores {relay_score.shape}")
+            ids, rgoals = relay[:, 0], relay[:, 1:]
+            if ids.max() >= self.ctx.robots or len(set(ids.tolist())) != ids.size:
+                raise MessageError("range", "relayed rows must be distinct robots of this mission")
+            if rgoals.max() >= self.ctx.goals or any(len(set(r.tolist())) != t for r in rgoals):
+                raise MessageError("range", "a relayed row's goals must be distinct goals of this goal set")
+        elif relay_score.size:
+            raise MessageError("shape", "relayed scores without relayed rows")
 
     def update(self, received: Mapping[int, Message]) -> bool:
         if self.model.done:
-            heard = sorted(received.items())
-            self._matched = match_decision(
-                self.ctx.robot, [self.ctx.robot] + [k for k, _ in heard],
-                [self.model.kept] + [m["goals"] for _, m in heard], [self._logits()] + [m["score"] for _, m in heard])
+            decoder = self._decode_state()
+            decoder.receive([(k, m["goals"], m["score"], m["relay"][:, 0], m["relay"][:, 1:], m["relay_score"])
+                             for k, m in sorted(received.items())])
+            if decoder.exchanges >= self.decode_hops:
+                self._matched = decoder.decision()
             return True
         self.model.step([RoundMessage(m["goals"], m["emb"], m["lc"]) for _, m in sorted(received.items())])
         return True
