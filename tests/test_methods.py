@@ -233,6 +233,10 @@ def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
     assert "--decode and --decode-hops are options of dgnn" in bad.stderr
+    hops = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--decode-hops", "0",
+                           "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "z.npz")],
+                          capture_output=True, text=True, timeout=120)
+    assert hops.returncode == 2 and hops.stderr == "error: --decode-hops must be from 1 to 8, got 0\n"
 
 
 def test_the_fleet_config_chooses_dgnns_decode_for_the_agents():
@@ -244,3 +248,41 @@ def test_the_fleet_config_chooses_dgnns_decode_for_the_agents():
     assert plan_from_config(fleet_config.from_dict({**base, "decode": "argmax"})).options["decode"] == "argmax"
     with pytest.raises(fleet_config.ConfigError, match="decode must be one of match, argmax"):
         fleet_config.from_dict({**base, "decode": "best"})
+    assert plan_from_config(fleet_config.from_dict(base)).options["decode_hops"] == 2
+    assert plan_from_config(fleet_config.from_dict({**base, "decode_hops": 3})).options["decode_hops"] == 3
+    for bad in (0, 9, "two", True, 1.5):
+        with pytest.raises(fleet_config.ConfigError, match="decode_hops must be a whole number from 1 to 8"):
+            fleet_config.from_dict({**base, "decode_hops": bad})
+    from fleet.errors import FleetError
+
+    with pytest.raises(FleetError, match="msg_bytes: dgnn's round message is 1386 B"):
+        plan_from_config(fleet_config.from_dict({**base, "msg_bytes": 1200}))
+
+
+def test_a_decode_message_with_bad_relays_is_refused_not_used():
+    from fleet.methods.dgnn_robot import DGNNRobot
+    from fleet.methods.per_robot import MessageError, contexts
+    from fleet.robot import Weights
+
+    inst, _ = generate(1, 12, density=1.0, seed=4)
+    ctxs = contexts(inst.adjacency[0], inst.goals, 5)
+    robots = [DGNNRobot(c, inst.costs[0, i], Weights.load()) for i, c in enumerate(ctxs)]
+    for _ in range(6):  # the model's rounds and the first decode exchange
+        sent = [r.outgoing() for r in robots]
+        for r, c in zip(robots, ctxs, strict=True):
+            r.step({k: sent[k] for k in c.neighbours})
+    good = robots[1].outgoing()
+    assert good["relay"].shape == (11, 9) and good["relay_score"].shape == (11, 8)  # the 11 rows it heard, whole
+    robots[0].check(good)
+    relay, score = good["relay"], good["relay_score"]
+    bad_id, twice, nan = relay.copy(), relay.copy(), score.copy()
+    bad_id[0, 0] = 12
+    twice[0, 2] = twice[0, 1]
+    nan[0, 0] = np.nan
+    for broken in ({"relay": bad_id}, {"relay": twice}, {"relay_score": nan}, {"relay_score": score[:, :3]},
+                   {"relay": relay[:, :1], "relay_score": score[:, :0]}):
+        with pytest.raises(MessageError):
+            robots[0].check({**good, **broken})
+    fresh = DGNNRobot(ctxs[0], inst.costs[0, 0], Weights.load())
+    with pytest.raises(MessageError, match="embedding"):
+        fresh.check({**fresh.outgoing(), "relay": relay, "relay_score": score})  # relays in a model round
