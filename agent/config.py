@@ -117,7 +117,7 @@ class FleetConfig:
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
     decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)
-    decode_hops: int = 2  # dgnn's match decode: exchanges after the model's rounds, hence hops seen
+    decode_hops: int = 3  # dgnn's match: exchanges after the model's rounds, hops seen (DEFAULT_DECODE_HOPS)
     zenoh: Path | None = None  # a Zenoh json5 file (None = built-in loopback peer settings)
     certs: Path | None = None  # mTLS certificate folder (agent.certs layout); None = no TLS
     geofence_min: tuple[float, float, float] | None = None

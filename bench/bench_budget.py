@@ -8,9 +8,9 @@
 2. E % after the resolution, and the exchanges used in all (X), of DHBA, CBAA, LH and D-CAPT
    unlimited against under the budget, on N in {20, 50, 100} x D in {20, 50, 90} % x L in {3, 5};
    beside them DGNN-GA under the same budget (the shipped L = 3 and 5 models; the matching decode
-   over two hops, the default, whose relays the budget cuts; over one hop; the paper's argmax), and
+   over three hops, the default, whose relays the budget cuts; over one hop; the paper's argmax), and
    issue 8's verdict: DGNN-GA below DHBA and CBAA under the budget at N = 50 and 100, every D and L.
-   DGNN-GA's X counts its decode exchanges (L + 2 with the default).
+   DGNN-GA's X counts its decode exchanges (L + 3 with the default).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ What it prints, per generator:
    L-hop information limit, in every cell N in {5, 10, 20, 50} x D in {20, 50, 90} % (target
    F1 / limit >= 0.9) and zero-shot at N = 100 and 200 (>= 0.8); E % after the decentralized
    resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode over
-   two hops under the fleet's 1,400 B budget (the default, two exchanges more) and, beside it, over
+   three hops under the fleet's 1,400 B budget (the default, three exchanges more) and, beside it, over
    one hop (session 6's, one exchange more) and with the paper's argmax.
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10

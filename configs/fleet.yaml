@@ -41,8 +41,10 @@ round_timeout: 0.5     # s a round waits for a neighbour before going on without
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
 state_period: 0.25     # s between state messages
 model: null            # model file; null = the one shipped with the package
-decode: match          # dgnn's decision: match (its neighbourhood's best joint choice, one more
-                       # exchange of ~290 B) or argmax (the paper's: its own best goal)
+decode: match          # dgnn's decision: match (the best joint choice of the robots within
+                       # decode_hops hops, by the model's logits) or argmax (the paper's: its own best goal)
+decode_hops: 2         # dgnn's match: exchanges after the model's rounds (the first ~360 B, the
+                       # next relay the rows heard, cut to msg_bytes)
 # Relative to this file; a bare name not found here is the project's configs/ file of that name.
 zenoh: zenoh-loopback.json5
 # certs: certs         # mTLS + access control: `fleet certs init --config configs/fleet.yaml`

@@ -31,8 +31,9 @@ def assign(
                                              "more exchanges of kept goals' logits, then the best joint choice of "
                                              "the robots that many hops away) or argmax (the paper's: its highest "
                                              "score)"),
-    decode_hops: int = typer.Option(2, "--decode-hops", help="dgnn's match decode: exchanges, hence hops seen "
-                                                              "(1-8; 2 relays the rows heard once)"),
+    decode_hops: int = typer.Option(3, "--decode-hops", help="dgnn's match decode: exchanges, hence hops seen "
+                                                              "(1-8; from the second on, each relays the rows heard "
+                                                              "in the one before)"),
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),

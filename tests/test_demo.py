@@ -19,6 +19,7 @@ import pytest
 
 from fleet.errors import FleetError
 from fleet.instances import hungarian, load
+from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
 from fleet.metrics import gap_percent
 from groundstation.demo import ARDUPILOT_SITL_HOME, agent_costs, costs_match, parse_faults, vehicle_urls
 from groundstation.launch import random_model
@@ -100,8 +101,8 @@ def test_demo_equals_fleet_assign_and_every_drone_arrives(tmp_path, model):
     assert result["gap_percent"] >= 0
     assert result["optimal_assignment"] == hungarian(inst.costs)[0].tolist()
     # Exchange 0 rides on the joins, so it can take no time at all once the barrier is past; the
-    # L model rounds are followed by the matching decode's two exchanges.
-    assert len(result["round_ms"]) == L + 2 and result["round_ms"][0] >= 0
+    # L model rounds are followed by the matching decode's exchanges.
+    assert len(result["round_ms"]) == L + DEFAULT_DECODE_HOPS and result["round_ms"][0] >= 0
     assert all(ms > 0 for ms in result["round_ms"][1:])
     assert set(result["seconds"]) >= {"start", "ready", "assign", "fly", "total"}
     assert result["seconds"]["total"] >= result["seconds"]["fly"]

@@ -64,10 +64,12 @@ def test_same_seed_same_result(name, small_model):
 
 @pytest.mark.parametrize("name", [n for n in method_names() if n not in GLOBAL_START | {"hungarian"}])
 def test_choice_does_not_depend_on_robots_beyond_L_hops(name, small_model):
-    # A path graph: robot 0 cannot know anything of robots 3 hops or more away after 2 rounds (4 or
-    # more for dgnn, whose matching decode is one exchange more).
-    n = 7
-    reach = ROUNDS + (name == "dgnn")
+    # A path graph: robot 0 cannot know anything of robots 3 hops or more away after 2 rounds (6 or
+    # more for dgnn, whose matching decode is DEFAULT_DECODE_HOPS exchanges more).
+    from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
+
+    n = 9
+    reach = ROUNDS + (DEFAULT_DECODE_HOPS if name == "dgnn" else 0)
     adj = np.eye(n, dtype=bool)
     for i in range(n - 1):
         adj[i, i + 1] = adj[i + 1, i] = True
@@ -179,18 +181,20 @@ def test_decode_relays_are_cut_to_the_byte_budget_best_entries_and_most_related_
     np.testing.assert_array_equal(logits, [[3.0, 2.0], [3.0, 2.0]])
 
 
-def test_decode_messages_fit_the_budget_and_two_hops_lower_e_percent():
+def test_decode_messages_fit_the_budget_and_more_hops_lower_e_percent():
     from fleet.methods._common import message_bytes
-    from fleet.methods.dgnn_robot import DGNNRobot
+    from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, DGNNRobot
     from fleet.methods.per_robot import contexts
     from fleet.robot import Weights
 
     inst, _ = generate(40, 20, density=(0.3, 0.7), seed=77)
+    hops = DEFAULT_DECODE_HOPS
     one, two = get_method("dgnn", decode_hops=1), get_method("dgnn")
     argmax = get_method("dgnn", decode="argmax")
     a1, a2 = one.assign(inst, 5, resolve_conflicts=False), two.assign(inst, 5, resolve_conflicts=False)
     b = argmax.assign(inst, 5, resolve_conflicts=False)
-    assert (a1.method_exchanges == 6).all() and (a2.method_exchanges == 7).all() and (b.method_exchanges == 5).all()
+    assert (a1.method_exchanges == 6).all() and (a2.method_exchanges == 5 + hops).all()
+    assert (b.method_exchanges == 5).all()
     np.testing.assert_array_equal(a2.choice.scores, b.choice.scores)  # the same model rounds
 
     def neighbour_conflicts(choice):
@@ -199,7 +203,7 @@ def test_decode_messages_fit_the_budget_and_two_hops_lower_e_percent():
 
     # The reason for the decode: two neighbours that score one goal highest no longer both take it.
     assert neighbour_conflicts(a1.assignment) < 0.5 * neighbour_conflicts(b.assignment)
-    # And seeing two hops, fewer disagree: E % after the resolution drops.
+    # And seeing further, fewer disagree: E % after the resolution drops.
     optimal = hungarian(inst.costs)
     e1, e2 = (gap_percent(inst.costs, m.assign(inst, 5).assignment, optimal).mean() for m in (one, two))
     assert e2 < 0.8 * e1, (e1, e2)
@@ -213,7 +217,7 @@ def test_decode_messages_fit_the_budget_and_two_hops_lower_e_percent():
         sizes[robots[0].exchange] = [message_bytes(m) for m in sent]
         for r, c in zip(robots, ctxs, strict=True):
             r.step({k: sent[k] for k in c.neighbours})
-    assert sorted(sizes) == list(range(7)) and max(max(v) for v in sizes.values()) <= 1400
+    assert sorted(sizes) == list(range(5 + hops)) and max(max(v) for v in sizes.values()) <= 1400
     assert max(sizes[5]) <= 400 and min(sizes[6]) > 1000  # own row only, then the relays fill the frame
 
 
@@ -248,8 +252,10 @@ def test_the_fleet_config_chooses_dgnns_decode_for_the_agents():
     assert plan_from_config(fleet_config.from_dict({**base, "decode": "argmax"})).options["decode"] == "argmax"
     with pytest.raises(fleet_config.ConfigError, match="decode must be one of match, argmax"):
         fleet_config.from_dict({**base, "decode": "best"})
-    assert plan_from_config(fleet_config.from_dict(base)).options["decode_hops"] == 2
-    assert plan_from_config(fleet_config.from_dict({**base, "decode_hops": 3})).options["decode_hops"] == 3
+    from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
+
+    assert plan_from_config(fleet_config.from_dict(base)).options["decode_hops"] == DEFAULT_DECODE_HOPS
+    assert plan_from_config(fleet_config.from_dict({**base, "decode_hops": 2})).options["decode_hops"] == 2
     for bad in (0, 9, "two", True, 1.5):
         with pytest.raises(fleet_config.ConfigError, match="decode_hops must be a whole number from 1 to 8"):
             fleet_config.from_dict({**base, "decode_hops": bad})

@@ -158,7 +158,7 @@ def budget(name, which):
 @functools.cache
 def binding_case(name):
     """Instances on which the tight budget binds: N = 20 of `cases`, or 60 robots for dgnn."""
-    return generate(2, 60, density=(0.4, 0.6), seed=9)[0] if name == "dgnn" else cases()[6][1]
+    return generate(2, 60, density=(0.2, 0.4), seed=9)[0] if name == "dgnn" else cases()[6][1]
 
 
 @pytest.mark.parametrize("name", budgeted())

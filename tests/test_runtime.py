@@ -23,6 +23,7 @@ import zenoh
 from fleet import wire
 from fleet.instances import Instances, disk_graph, generate
 from fleet.methods import ROBOT_REGISTRY, robot_method
+from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
 from fleet.methods.per_robot import options_for, run_robots, shared_start
 from fleet.mission import mission_seed
 from fleet.robot import Weights
@@ -167,10 +168,10 @@ def test_an_agent_receives_its_neighbours_exchanges_not_the_fleets(tmp_path):
     for rid in ids:
         received = st[rid].info["counters"]["received"]
         res_rounds = gs.done[g.mission][rid].timings["resolve_rounds"]
-        # Exchange 0 travels in the joins (one from every robot); exchanges 1 .. L + 1 from 2
-        # neighbours (the last two, L and L + 1, are the matching decode's).
+        # Exchange 0 travels in the joins (one from every robot); exchanges 1 .. L + hops - 1 from 2
+        # neighbours (the last `hops`, from L on, are the matching decode's).
         assert received["join"] == n - 1, (rid, received)
-        assert received["round"] == 2 * (L + 1), (rid, received)
+        assert received["round"] == 2 * (L + DEFAULT_DECODE_HOPS - 1), (rid, received)
         assert received.get("claim", 0) <= 2 * (n + 1) and received.get("done", 0) == 0, (rid, received, res_rounds)
 
 

@@ -16,17 +16,17 @@ from fleet.metrics import f1_score, gap_percent
 from fleet.modelfile import model_family, model_for_rounds, read_model_file, shipped_models
 from fleet.robot import RobotDGNN, Weights
 
-# name: (cost family, L, F1 (s_ij > 0.5, all edges), mean E % after the resolution with the matching
-# decode over two hops (the default), over one hop, with the paper's argmax) on the test set below. Measured when the
-# model was shipped; re-measure (the failure message prints them) only when a model or a decode is
-# deliberately replaced, and update fleet/models/README.md with it.
+# name: (cost family, L, F1 (s_ij > 0.5, all edges), mean E % after the resolution with the
+# matching decode over three hops (the default), over one hop, with the paper's argmax) on the test
+# set below. Measured when the model was shipped; re-measure (the failure message prints them) only
+# when a model or a decode is deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
-    "default-L1": ("sqdist", 1, 0.4442, 22.06, 36.77, 61.40),
-    "default-L2": ("sqdist", 2, 0.5225, 23.73, 38.47, 59.83),
-    "default-L3": ("sqdist", 3, 0.6155, 16.67, 24.35, 40.92),
-    "default-L4": ("sqdist", 4, 0.7017, 12.43, 18.01, 30.71),
-    "default": ("sqdist", 5, 0.7579, 11.64, 15.13, 21.86),
-    "uniform": ("uniform", 5, 0.7601, 14.56, 21.42, 26.17),
+    "default-L1": ("sqdist", 1, 0.4442, 17.31, 36.77, 61.40),
+    "default-L2": ("sqdist", 2, 0.5225, 17.66, 38.47, 59.83),
+    "default-L3": ("sqdist", 3, 0.6155, 14.01, 24.35, 40.92),
+    "default-L4": ("sqdist", 4, 0.7017, 10.22, 18.01, 30.71),
+    "default": ("sqdist", 5, 0.7579, 9.78, 15.13, 21.86),
+    "uniform": ("uniform", 5, 0.7601, 9.66, 21.42, 26.17),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
 # the 0.5 threshold, a near tie flipping one robot's choice). The previous uniform model, fine-tuned
@@ -42,7 +42,7 @@ def fixed_test_set(family: str) -> Instances:
     return a, b
 
 
-# A decode as pinned: "match" (two hops, the default), "match1" (one hop), "argmax" (the paper's).
+# A decode as pinned: "match" (the default hops), "match1" (one hop), "argmax" (the paper's).
 DECODE_OPTIONS = {"match": {}, "match1": {"decode_hops": 1}, "argmax": {"decode": "argmax"}}
 
 

@@ -21,7 +21,7 @@ from fleet.methods.per_robot import HOLD_COST, Field, Message, MessageError, Rob
 from fleet.robot import RobotDGNN, RoundMessage, Weights
 
 DECODES = ("match", "argmax")
-DEFAULT_DECODE_HOPS = 2
+DEFAULT_DECODE_HOPS = 3
 MAX_DECODE_HOPS = 8
 
 
