@@ -26,6 +26,7 @@ shipped model (<= 30 min on 2 cores).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -73,7 +74,7 @@ def evaluate(path: Path, sets, rounds: int = 5, with_limit: bool = True, **decod
 
 
 def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int, graphs_200: int,
-                      results: dict, sizes=SQ_SIZES + ZERO_SHOT) -> None:
+                      results: dict, sizes=SQ_SIZES + ZERO_SHOT, other_decodes: bool = True) -> None:
     print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
           f"{large_graphs}, N = 200: {graphs_200})", flush=True)
     print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % 1 hop  E % argmax  limit E %  conflict-free %"
@@ -86,8 +87,11 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
             ts = test_set(gen_name, n, dens, count, "sqdist",
                           TEST_SEED + 100 * n + di + (0 if gen_name == "generate" else 50_000))
             c, = evaluate(path, [ts])
-            one_hop, = evaluate(path, [ts], with_limit=False, decode_hops=1)
-            paper, = evaluate(path, [ts], with_limit=False, decode="argmax")
+            if other_decodes:
+                one_hop, = evaluate(path, [ts], with_limit=False, decode_hops=1)
+                paper, = evaluate(path, [ts], with_limit=False, decode="argmax")
+            else:
+                one_hop = paper = dataclasses.replace(c, gap_percent=float("nan"))
             ratio = c.f1 / c.limit_f1
             target = 0.8 if n in ZERO_SHOT else 0.9
             cells.append({**c.to_dict(), "ratio": ratio, "gap_percent_argmax": paper.gap_percent,
@@ -176,6 +180,8 @@ def main() -> None:
     ap.add_argument("--parts", default="sqdist,uniform,speed,training")
     ap.add_argument("--sizes", default=None, help="squared-distance team sizes (default 5,10,20,50,100,200)")
     ap.add_argument("--json", type=Path, default=None, help="also write all figures to this file")
+    ap.add_argument("--default-decode-only", action="store_true",
+                    help="E % with the default decode only (the one-hop and argmax columns print nan)")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
     large = args.large_graphs or (50 if args.quick else graphs)
@@ -193,7 +199,8 @@ def main() -> None:
     for gen_name in args.generators.split(","):
         if "sqdist" in parts:
             sizes = tuple(int(v) for v in args.sizes.split(",")) if args.sizes else SQ_SIZES + ZERO_SHOT
-            squared_distances(gen_name, model, graphs, large, graphs_200, results, sizes)
+            squared_distances(gen_name, model, graphs, large, graphs_200, results, sizes,
+                              other_decodes=not args.default_decode_only)
         if "uniform" in parts:
             uniform_costs(gen_name, uniform_model, graphs, results)
     if "speed" in parts:

@@ -15,8 +15,8 @@ neighbours have). So after r exchanges a robot knows the rows of the robots with
 Under a byte budget a relayed row carries its best entries by logit only, as many per row as let
 every relayed row fit (at least `MIN_RELAY_ENTRIES`; below that the rows least related to the
 relaying robot, the fewest goals in common with its own kept goals, are left out). More rows with
-fewer entries did better than fewer whole rows (N = 100, D = 50 %: 3 entries x 55 rows 65 % E
-against 8 x 22 rows 78 %).
+fewer entries did better than fewer whole rows (a two-hop prototype, N = 100, D = 50 %: 4 entries
+x 42 rows 65.0 % E, 8 x 22 rows 77.9 %, uncut 57.2 %).
 
 Pure computation: `MatchDecode` is one robot's state, the same object in the agents' protocol
 (`fleet.methods.dgnn_robot`) and in the batched method (`fleet.methods.dgnn.match_decisions`).
