@@ -4,8 +4,8 @@ of the robots it knows of within `hops` hops, by the model's logits.
 Why: neighbours decide at the same time, and two that both score one goal highest both take it; the
 conflict resolution then sends the loser to its cheapest free goal, far from the best. Deciding
 together on the logits avoids most of those conflicts, and the further a robot sees, the fewer its
-decision and its neighbours' disagree (E % after the resolution, `default.npz`, N = 50, D = 50 %:
-argmax 90 %, one hop 58 %, two hops 28 %, three 24 %; docs/model.md).
+decision and its neighbours' disagree (E % after the resolution, `default.npz`, bench_learning's
+1,000 instances at N = 50, D = 50 %: argmax 90.5 %, one hop 58.0 %, three hops 21.7 %; docs/model.md).
 
 Protocol, `hops` = r decode exchanges after the model's rounds. A row is one robot's kept goals and
 their logits (float32, as sent). In every decode exchange a robot sends its own row; from the second

@@ -1428,8 +1428,11 @@ def _print_summary(result: dict) -> None:
                                                         for r, m in result["settled_in_flight"].items()))
     radio = ("everyone hears everyone" if result["comm_range"] is None
              else f"a radio range of {result['comm_range']:.2f} m")
-    console.print(f"{result['rounds']} rounds over {radio} (density {100 * result['density']:.0f} %): "
-                  + ", ".join(f"{ms:.0f}" for ms in result["round_ms"]) + " ms per round; whole assignment "
+    # dgnn's decode exchanges come after its L rounds: say how many exchanges the times are of.
+    extra = len(result["round_ms"]) - result["rounds"]
+    exchanges = f" + {extra} decode exchanges" if extra > 0 else ""
+    console.print(f"{result['rounds']} rounds{exchanges} over {radio} (density {100 * result['density']:.0f} %): "
+                  + ", ".join(f"{ms:.0f}" for ms in result["round_ms"]) + " ms per exchange; whole assignment "
                   + (f"{result['assignment_ms']:.0f} ms" if result.get("assignment_ms") is not None else "n/a"))
     for f in result["faults"]:
         what = f"{f['kind']}:{f['robot']}" if f["robot"] else f"{f['kind']}:{f.get('rate')}"
