@@ -37,15 +37,13 @@ UNKEPT_COST = 1e6
 # A relayed row on the wire: robot id and goals as <u2 ([R, T + 1], column 0 the id), logits <f4 [R, T].
 RELAY_ID_BYTES, RELAY_GOAL_BYTES, RELAY_SCORE_BYTES = 2, 2, 4
 MIN_RELAY_ENTRIES = 2
-# The largest robot or goal index a <u2 carries, plus one.
-INDEX_LIMIT = 1 << 16
 
 
 def row_bytes(entries: int) -> int:
     return RELAY_ID_BYTES + entries * (RELAY_GOAL_BYTES + RELAY_SCORE_BYTES)
 
 
-def decode_room(msg_bytes: int | None, kept: int, features: int) -> int | None:
+def decode_room(msg_bytes: int | None, kept: int) -> int | None:
     """Bytes left for relayed rows in a decode message of a robot keeping `kept` goals (None: no cap).
     The message: own goals <i4 [K], empty embedding and log-costs, own scores <f4 [K], relays."""
     if msg_bytes is None:
@@ -107,7 +105,6 @@ class MatchDecode:
         self.room = room
         self.rows: dict[int, tuple[np.ndarray, np.ndarray]] = {self.me: self.own}
         self.news: list[int] = []  # rows first heard in the last exchange: the next relay
-        self.exchanges = 0
 
     def relay(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rows to relay in the next exchange: ids [R], goals [R, T], logits [R, T]."""
@@ -139,7 +136,6 @@ class MatchDecode:
                 self.rows[r] = sorted_row(g, lg)
         news.sort()
         self.news = news
-        self.exchanges += 1
 
     def decision(self, solved: dict | None = None) -> int:
         """This robot's goal in `neighbourhood_match` over the rows it knows; a robot the matching

@@ -160,6 +160,8 @@ def run_improvement(costs: np.ndarray, adjacency: np.ndarray, rounds: int, rng: 
 ENVELOPE_BYTES = 100
 # The default per-message budget: one Wi-Fi / UDP frame, no fragmentation.
 DEFAULT_MSG_BYTES = 1400
+# The largest robot or goal index a <u2 carries, plus one (DHBA's rows, DGNN-GA's decode relays).
+INDEX_LIMIT = 1 << 16
 
 
 def packed_fields(msg: dict) -> dict:

@@ -25,7 +25,7 @@ CHUNK_FLOATS = 1e8
 
 class DGNNMethod(Method):
     name = "dgnn"
-    budgeted = True  # the model's rounds fit any frame by design; the decode's relays are cut to the budget
+    budgeted = True  # the decode's relays are cut to the budget; one below the round message is refused
 
     def __init__(self, checkpoint: str | Path | None = None, threads: int | None = None, decode: str = "match",
                  decode_hops: int = DEFAULT_DECODE_HOPS, msg_bytes: int | None = None):
@@ -73,7 +73,7 @@ class DGNNMethod(Method):
         scores = np.zeros((b, n, m), dtype=np.float32)
         np.put_along_axis(scores, kept, 1.0 / (1.0 + np.exp(-logits)), axis=2)
         if self.decode == "match":
-            room = decode_room(self.msg_bytes, k, cfg.features)
+            room = decode_room(self.msg_bytes, k)
             choice = match_decisions(kept, logits, inst.adjacency, self.decode_hops, room)
         else:
             choice = np.take_along_axis(kept, logits.argmax(-1)[..., None], axis=2)[..., 0]

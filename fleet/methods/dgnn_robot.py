@@ -15,8 +15,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from fleet.match_decode import INDEX_LIMIT, MatchDecode, decode_room
-from fleet.methods._common import check_budget, message_bytes
+from fleet.match_decode import MatchDecode, decode_room
+from fleet.methods._common import INDEX_LIMIT, check_budget, message_bytes
 from fleet.methods.per_robot import HOLD_COST, Field, Message, MessageError, RobotContext, RobotMethod
 from fleet.robot import RobotDGNN, RoundMessage, Weights
 
@@ -79,6 +79,7 @@ class DGNNRobot(RobotMethod):
         self.model = RobotDGNN(weights, self.costs)
         check_round_budget(check_budget(ctx.msg_bytes), self.model.kept.size, self.model.cfg.features)
         self._decoder: MatchDecode | None = None
+        self._sent_logits: np.ndarray | None = None
         self._matched: int | None = None
 
     @property
@@ -98,8 +99,9 @@ class DGNNRobot(RobotMethod):
 
     def _decode_state(self) -> MatchDecode:
         if self._decoder is None:
-            room = decode_room(self.ctx.msg_bytes, self.model.kept.size, self.model.cfg.features)
-            self._decoder = MatchDecode(self.ctx.robot, self.model.kept, self._logits(), room)
+            self._sent_logits = self._logits()  # the decoder once; every decode exchange sends these
+            room = decode_room(self.ctx.msg_bytes, self.model.kept.size)
+            self._decoder = MatchDecode(self.ctx.robot, self.model.kept, self._sent_logits, room)
         return self._decoder
 
     def message(self) -> Message:
@@ -107,7 +109,7 @@ class DGNNRobot(RobotMethod):
             ids, goals, logits = self._decode_state().relay()
             return {"goals": self.model.kept.astype(np.int32),
                     "emb": np.zeros((0, self.model.cfg.features), np.float32),
-                    "lc": np.zeros(0, np.float32), "score": self._logits(),
+                    "lc": np.zeros(0, np.float32), "score": self._sent_logits,
                     "relay": np.concatenate([ids[:, None], goals], 1).astype(np.uint16), "relay_score": logits}
         out = self.model.message()
         return round_message(out.goals, out.embedding, out.log_costs)
@@ -138,7 +140,8 @@ class DGNNRobot(RobotMethod):
             ids, rgoals = relay[:, 0], relay[:, 1:]
             if ids.max() >= self.ctx.robots or len(set(ids.tolist())) != ids.size:
                 raise MessageError("range", "relayed rows must be distinct robots of this mission")
-            if rgoals.max() >= self.ctx.goals or any(len(set(r.tolist())) != t for r in rgoals):
+            ordered = np.sort(rgoals, axis=1)
+            if rgoals.max() >= self.ctx.goals or (ordered[:, 1:] == ordered[:, :-1]).any():
                 raise MessageError("range", "a relayed row's goals must be distinct goals of this goal set")
         elif relay_score.size:
             raise MessageError("shape", "relayed scores without relayed rows")
@@ -148,7 +151,7 @@ class DGNNRobot(RobotMethod):
             decoder = self._decode_state()
             decoder.receive([(k, m["goals"], m["score"], m["relay"][:, 0], m["relay"][:, 1:], m["relay_score"])
                              for k, m in sorted(received.items())])
-            if decoder.exchanges >= self.decode_hops:
+            if self.exchange + 1 == self.budget:  # the last decode exchange (step counts it after this)
                 self._matched = decoder.decision()
             return True
         self.model.step([RoundMessage(m["goals"], m["emb"], m["lc"]) for _, m in sorted(received.items())])

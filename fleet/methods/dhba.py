@@ -54,7 +54,7 @@ import numpy as np
 from fleet.instances import Instances, hops
 from fleet.lsap import linear_sum_assignment
 from fleet.methods import Choice, Method
-from fleet.methods._common import check_budget, fields_bound, known_exchanges, run_until_fixed
+from fleet.methods._common import INDEX_LIMIT, check_budget, fields_bound, known_exchanges, run_until_fixed
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 
@@ -89,8 +89,6 @@ _BASE = fields_bound({"rows": 0, "start": 0, "count": 0, "goals": 0, "costs": 0,
 # whole row (<f4). Robot and goal indices as 16-bit: at N = 100 the rows' headers alone took 40 %
 # of a 1,400 B frame as <i4.
 _ROW, _ENTRY, _FULL_ENTRY = 6, 6, 4
-# The largest robot or goal index a <u2 carries, plus one (a mission's N and M stay below it).
-INDEX_LIMIT = 1 << 16
 
 
 def check_indices(robots: int, goals: int) -> None:
