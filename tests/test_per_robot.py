@@ -29,6 +29,7 @@ def weights():
 # name -> (batched options, per-robot options, fixed rounds or None); others need none.
 OPTIONS = {
     "dgnn": lambda: ({}, {"weights": weights()}, weights().config.rounds),
+    "dgnn-auction": lambda: ({}, {"weights": weights()}, None),  # loaded once, as an agent does
 }
 # Methods whose per-robot form is slow here: the equality runs on fewer cases (N <= 10, L = 3).
 LIGHT = {"dgnn-auction"}

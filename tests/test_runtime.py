@@ -80,9 +80,12 @@ def flown_instance(tmp_path, n, seed):
 
 
 def fleet_assign(tmp_path, path, method, rounds, seed):
+    """`fleet assign`'s own command, run in this process (a subprocess would import torch again per case)."""
+    from fleet.cli import app
+
     out = tmp_path / f"batched-{method}.npz"
-    subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", method, "--rounds", str(rounds),
-                    "--seed", str(seed), "--in", str(path), "--out", str(out)], check=True, capture_output=True)
+    app(["assign", "--method", method, "--rounds", str(rounds), "--seed", str(seed), "--in", str(path),
+         "--out", str(out)], standalone_mode=False)
     with np.load(out) as batched:
         return {k: batched[k][0] for k in batched.files}
 
