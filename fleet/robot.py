@@ -130,6 +130,9 @@ class RobotDGNN:
         self.hr = np.zeros(cfg.features)
         self.round = 0
         self._h_edges: np.ndarray | None = None
+        self._slot_of = np.full(self.goal_count, -1, dtype=np.int64)  # where each goal sits in our slots
+        self._slot_of[self.kept] = np.arange(self.kept.shape[0])
+        self._match: _Match | None = None  # last round's neighbours' goals, matched to ours
 
     def _update(self, old, new: np.ndarray, residual: bool | None = None) -> np.ndarray:
         """fleet.model.update: phi's output, plus the old value with `residual`, then the layer norm."""
@@ -154,19 +157,18 @@ class RobotDGNN:
                             self.lc.astype(np.float32))
 
     def _heard(self, received: Sequence[RoundMessage]):
-        """What the neighbours said about our kept goals: hears bool [D, K] (neighbour d keeps our
-        goal a), the sum of their H for each goal [K, F], their log-costs [D, K] (0 where d does not
-        keep the goal). Vectorized over neighbours: a round at N = 200 hears 100+ of them."""
+        """What the neighbours said about our kept goals: the match of their goals to ours (`_Match`)
+        and the sum of their H for each of our goals [K, F]. Vectorized over neighbours: a round at
+        N = 200 hears 100+ of them. A neighbour keeps the same goals and log-costs all mission, so
+        the match is computed once and reused while the same goals arrive in the same order."""
         k, f = self.he.shape
-        d = len(received)
-        hears = np.zeros((d, k), dtype=bool)
-        nbr_lc = np.zeros((d, k))
-        self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)), np.zeros((k, 0)))
-        if not d:
-            return hears, np.zeros((k, f)), nbr_lc
+        if not received:
+            self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)), np.zeros((k, 0)))
+            self._match = _Match.none(k)
+            return self._match, np.zeros((k, f))
         try:
-            sizes = [m.goals.shape[0] for m in received]
-            goals = np.concatenate([m.goals for m in received]).astype(np.int64, copy=False)
+            goal_parts = [m.goals for m in received]
+            goals = np.concatenate(goal_parts)
             emb = np.concatenate([m.embedding for m in received])
             lcs = np.concatenate([m.log_costs for m in received])
         except (AttributeError, IndexError):  # not arrays (or 0-d): convert, then check the same way
@@ -178,24 +180,34 @@ class RobotDGNN:
         # Each message's shapes are validated on arrival (fleet.wire); here the totals must agree.
         if (goals.ndim != 1 or lcs.shape != goals.shape or emb.ndim != 2 or emb.shape != (goals.size, f)):
             raise ValueError("a neighbour's message does not fit this model (shapes)")
+        sizes = list(map(len, goal_parts))
+        match = self._match
+        if match is None or not match.same(sizes, goals, lcs):
+            match = self._match = self._match_goals(sizes, goals, lcs)
+        heard_emb = emb[match.ours]
+        self._heard_entries = (match.where, heard_emb, match.pick)  # for the attention (meanatt)
+        return match, match.pick @ heard_emb
+
+    def _match_goals(self, sizes: list[int], goals: np.ndarray, lcs: np.ndarray) -> _Match:
+        k = self.kept.shape[0]
+        d = len(sizes)
+        goals = goals.astype(np.int64, copy=False)
         if goals.size and (goals.min() < 0 or goals.max() >= self.goal_count):
             raise ValueError("a neighbour's message names a goal outside this goal set")
         owner = np.repeat(np.arange(d), sizes)
-        # Where each of our kept goals sits in our slots (-1: not kept), then for every entry heard.
-        slot_of = np.full(self.goal_count, -1, dtype=np.int64)
-        slot_of[self.kept] = np.arange(k)
-        slot = slot_of[goals]
+        slot = self._slot_of[goals]
         ours = np.flatnonzero(slot >= 0)
         who, where = owner[ours], slot[ours]
+        hears = np.zeros((d, k), dtype=bool)
         hears[who, where] = True
         if np.count_nonzero(hears) != ours.size:
             raise ValueError("a neighbour's message names a goal twice")
+        nbr_lc = np.zeros((d, k))
         nbr_lc[who, where] = lcs[ours]
-        pick = np.zeros((k, ours.size), dtype=emb.dtype)
+        pick = np.zeros((k, ours.size), dtype=np.float32)  # 0/1: exact in any product; keeps H's float32 sums
         pick[where, np.arange(ours.size)] = 1.0
-        h_sum = pick @ emb[ours]  # [K, F]
-        self._heard_entries = (where, emb[ours], pick)  # for the attention (meanatt)
-        return hears, h_sum, nbr_lc
+        compare = comparison_features(self.lc, nbr_lc.T, hears.T, d) if self.cfg.compare_costs else None
+        return _Match(sizes, goals.copy(), lcs.copy(), ours, where, pick, 1.0 + hears.sum(0), compare)
 
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
@@ -229,15 +241,14 @@ class RobotDGNN:
         cfg = self.cfg
         layer = self.w.layers[self.round]
         own_h = self._h_edges
-        hears, h_sum, nbr_lc = self._heard(received)
-        d = hears.shape[0]
-        parts = [(own_h + h_sum) / (1.0 + hears.sum(0))[:, None]]
+        match, h_sum = self._heard(received)
+        parts = [(own_h + h_sum) / match.count[:, None]]
         if cfg.aggregate == "meanmax":
             parts.append(self._neighbour_max(received, own_h))
         elif cfg.aggregate == "meanatt":
             parts.append(self._attend(self.he @ layer["att"], own_h))
         if cfg.compare_costs:
-            parts.append(comparison_features(self.lc, nbr_lc.T, hears.T, d))
+            parts.append(match.compare)
         msg = apply(layer["ac1"], self.hg, self.he)
         hr_new = self._update(self.hr, apply(layer["ac2"], self.hr, msg.mean(0)))
         self.hg = self._update(self.hg, apply(layer["gc"], self.hg, *parts))
@@ -259,6 +270,29 @@ class RobotDGNN:
     def choice(self) -> int:
         """The robot's own decision: its highest-scoring goal."""
         return int(self.kept[int(np.argmax(self.logits()))])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Match:
+    """The neighbours' goals matched to one robot's kept goals, with what follows from them alone."""
+
+    sizes: list[int]  # goals per message, in the order received
+    goals: np.ndarray  # int [E]: every goal heard, message after message
+    log_costs: np.ndarray  # float [E]: their log-costs
+    ours: np.ndarray  # int [E']: the entries that name one of our kept goals
+    where: np.ndarray  # int [E']: which of our slots each names
+    pick: np.ndarray  # float [K, E']: one-hot, slot <- entry (sums the entries' H per slot)
+    count: np.ndarray  # float [K]: 1 + the neighbours keeping each slot's goal (the mean's divisor)
+    compare: np.ndarray | None  # float [K, compare_inputs] (compare_costs), else None
+
+    @classmethod
+    def none(cls, k: int) -> _Match:
+        return cls([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64),
+                   np.zeros(0, dtype=np.int64), np.zeros((k, 0)), np.ones(k),
+                   comparison_features(np.zeros(k), np.zeros((k, 0)), np.zeros((k, 0), dtype=bool), 0))
+
+    def same(self, sizes: list[int], goals: np.ndarray, log_costs: np.ndarray) -> bool:
+        return sizes == self.sizes and np.array_equal(goals, self.goals) and np.array_equal(log_costs, self.log_costs)
 
 
 def comparison_features(own_lc: np.ndarray, nbr_lc: np.ndarray, others: np.ndarray, degree: int) -> np.ndarray:
