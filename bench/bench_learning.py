@@ -142,28 +142,38 @@ def uniform_costs(gen_name: str, path: Path, graphs: int, results: dict) -> None
         mean10 >= 0.85)
 
 
-def robot_round_ms(path: Path, n: int = 200, density: float = 0.5, repeats: int = 300) -> tuple[float, int, int]:
-    """Median time of one robot's round (its message, then its step with its neighbours' messages)."""
+def robot_round_ms(path: Path, n: int = 200, density: float = 0.5, repeats: int = 100) -> tuple[float, float, int, int]:
+    """One robot's round (its message, then its step with its neighbours' messages of that round), as a
+    fresh robot flies a whole L-round mission: the median of the mean round over the mission, and of
+    round 0 alone (round 0 also matches the neighbours' goals to ours; later rounds reuse that)."""
     from fleet.instances import generate
+    from fleet.methods.dgnn_robot import round_message_bytes
     from fleet.robot import RobotDGNN, Weights
 
     weights = Weights.load(path)
+    rounds = weights.config.rounds
     inst, _ = generate(1, n, density=density, seed=0)
     robots = [RobotDGNN(weights, inst.costs[0, i]) for i in range(n)]
-    msgs = [r.message() for r in robots]
-    nbrs = [msgs[k] for k in range(1, n) if inst.adjacency[0, 0, k]]
-    r = robots[0]
-    times = []
+    heard_ids = [k for k in range(1, n) if inst.adjacency[0, 0, k]]
+    heard = []  # per round: robot 0's neighbours' messages of that round
+    for _ in range(rounds):
+        msgs = [r.message() for r in robots]
+        heard.append([msgs[k] for k in heard_ids])
+        for i, r in enumerate(robots):
+            r.step([msgs[k] for k in range(n) if k != i and inst.adjacency[0, i, k]])
+    means, firsts = [], []
     for _ in range(repeats):
-        r.round = 0
-        t0 = time.perf_counter()
-        r.message()
-        r.step(nbrs)
-        times.append(time.perf_counter() - t0)
-    from fleet.methods.dgnn_robot import round_message_bytes
-
-    return 1000 * float(np.median(times)), len(nbrs), round_message_bytes(weights.config.edges_per_robot,
-                                                                           weights.config.features)
+        r = RobotDGNN(weights, inst.costs[0, 0])
+        times = []
+        for t in range(rounds):
+            t0 = time.perf_counter()
+            r.message()
+            r.step(heard[t])
+            times.append(time.perf_counter() - t0)
+        means.append(np.mean(times))
+        firsts.append(times[0])
+    return (1000 * float(np.median(means)), 1000 * float(np.median(firsts)), len(heard_ids),
+            round_message_bytes(weights.config.edges_per_robot, weights.config.features))
 
 
 def main() -> None:
@@ -205,11 +215,14 @@ def main() -> None:
             uniform_costs(gen_name, uniform_model, graphs, results)
     if "speed" in parts:
         print("\n3. One robot (numpy, what the agent runs)")
-        ms, heard, size = robot_round_ms(model)
-        row(f"one round at N = 200, D = 50 % ({heard} neighbours heard)", f"{ms:.3f} ms", "<= 0.2 ms", ms <= 0.2)
+        ms, first_ms, heard, size = robot_round_ms(model)
+        row(f"one round at N = 200, D = 50 % ({heard} neighbours heard), mean over the mission", f"{ms:.3f} ms",
+            "<= 0.2 ms", ms <= 0.2)
+        row("  round 0 alone (it also matches the neighbours' goals to ours)", f"{first_ms:.3f} ms", "<= 0.2 ms",
+            first_ms <= 0.2)
         row("round message on the wire (msgpack + 100 B envelope; the decode's relays are cut to the budget)",
             f"{size} B", "<= 1400 B", size <= 1400)
-        results.update(robot_round_ms_n200=ms, message_bytes=size)
+        results.update(robot_round_ms_n200=ms, robot_round0_ms_n200=first_ms, message_bytes=size)
     if "training" in parts:
         from fleet.train import total_training_seconds
 
