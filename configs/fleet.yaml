@@ -33,6 +33,7 @@ method: dhba           # what the agents run: dhba (default), dgnn, cbaa, lh, dc
 # rounds: 5            # L; left out: 5, or dgnn's model's own L (they must agree)
 # msg_bytes: 1400      # cap on one robot's message per exchange (one Wi-Fi / UDP frame); 0: no cap
 # exchanges_max: 12    # cap on the method's and the resolution's exchanges together
+#                      (dgnn: its L rounds, then as many decode hops as fit; none: the argmax)
 # When robots come and go during a mission the others re-plan the goals (docs/protocol.md):
 # reassign: {on_loss: true, on_join: true, arrived: keep, queue: false, delay: 0.05}
 #   arrived: keep (robots at their goals stay) or replan; queue: a robot at its goal takes the

@@ -471,13 +471,15 @@ class MissionProtocol:
         m = len(self.goals.ids)
         rounds = effective_rounds(self.cls, self.plan.rounds, self.plan.exchanges_max)
         if provisional:
-            return RobotContext(0, len(self.expected), m, (), 0, rounds, None, self.plan.msg_bytes)
+            return RobotContext(0, len(self.expected), m, (), 0, rounds, None, self.plan.msg_bytes,
+                                exchanges_max=self.plan.exchanges_max)
         n = len(self.participants)
         start = shared_start(self.cls, 1, n, m, mission_seed(self.goals.mission))
         # With fewer goals than participants the methods see hold columns after the goals (pad_holds).
         return padded_context(RobotContext(self.index[self.me], n, m, tuple(self.index[k] for k in self.neighbours),
                                            self.hops, rounds, None if start is None else start[0],
-                                           self.plan.msg_bytes, self.adjacency))
+                                           self.plan.msg_bytes, self.adjacency,
+                                           exchanges_max=self.plan.exchanges_max))
 
     def _make_robot(self, ctx: RobotContext) -> RobotMethod:
         return self.cls(ctx, self.costs, **self.options)

@@ -112,6 +112,40 @@ def test_robots_apart_equal_the_batched_method(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_a_cap_on_the_exchanges_is_never_exceeded(name):
+    # A mission's cap holds for the method and the resolution together, robots apart as batched. A
+    # method whose model fixes L keeps its L rounds: the cap comes out of what follows them.
+    inst = cases()[3][1]
+    rounds = rounds_for(name, 3)
+    fixed = options(name)[2] is not None
+    free, _ = run_both(name, inst, rounds)
+    total = int(free.exchanges.max())
+    caps = sorted({cap for cap in (rounds, rounds + 1, rounds + 2, total - 1) if cap >= (rounds if fixed else 1)})
+    assert any(cap < total for cap in caps)
+    for cap in caps:
+        batched, robots = run_both(name, inst, rounds, exchanges_max=cap)
+        assert_equal(batched, robots)
+        assert robots.exchanges.max() <= cap, f"cap {cap}: {robots.exchanges.max()} exchanges"
+
+
+def test_a_cap_cuts_dgnns_decode_to_the_hops_it_leaves():
+    # L rounds, then as many decode hops as fit: none at a cap of L (the argmax), one at L + 1.
+    inst = cases()[3][1]
+    rounds = rounds_for("dgnn", 3)
+    for cap, decode in ((rounds, dict(decode="argmax")), (rounds + 1, dict(decode_hops=1)),
+                        (rounds + 2, dict(decode_hops=2))):
+        capped = batched_method("dgnn").assign(inst, rounds, exchanges_max=cap, resolve_conflicts=False)
+        uncapped = get_method("dgnn", **decode).assign(inst, rounds, resolve_conflicts=False)
+        np.testing.assert_array_equal(capped.choice.assignment, uncapped.choice.assignment)
+        np.testing.assert_array_equal(capped.method_exchanges, uncapped.method_exchanges)
+        assert capped.method_exchanges.max() == cap
+    # ... and the cut decodes differ from the default three hops somewhere on these instances.
+    full = batched_method("dgnn").assign(inst, rounds, resolve_conflicts=False).choice.assignment
+    argmax = batched_method("dgnn").assign(inst, rounds, exchanges_max=rounds, resolve_conflicts=False)
+    assert (argmax.choice.assignment != full).any()
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_the_comparison_can_fail(name):
     # Another seed or one round less is seen: the equality above is not comparing constants.
     inst = cases()[3][1]

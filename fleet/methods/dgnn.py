@@ -6,15 +6,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import copy
+
 import numpy as np
 import torch
 
 from fleet.errors import FleetError
 from fleet.instances import Instances
 from fleet.match_decode import MatchDecode, decode_room
-from fleet.methods import Choice, Method
+from fleet.methods import AssignResult, Choice, Method
 from fleet.methods._common import check_budget
-from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, check_decode, check_round_budget
+from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, capped_decode, check_decode, check_round_budget
 from fleet.model import from_model_file
 from fleet.modelfile import model_for_rounds, read_model_file
 from fleet.robot import keep_edges
@@ -82,6 +84,19 @@ class DGNNMethod(Method):
 
     def method_exchanges(self, choice: Choice, rounds: int) -> np.ndarray:
         return np.full_like(choice.rounds_used, rounds + (self.decode_hops if self.decode == "match" else 0))
+
+    def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
+               resolution_rounds: int | None = None, exchanges_max: int | None = None) -> AssignResult:
+        """Method.assign, with the decode cut to what a cap on the exchanges leaves after the L rounds
+        (`capped_decode`), as each robot apart cuts it."""
+        decode, hops = capped_decode(self.decode, self.decode_hops,
+                                     rounds if exchanges_max is None else min(rounds, max(exchanges_max, 0)),
+                                     exchanges_max)
+        method = self
+        if (decode, hops) != (self.decode, self.decode_hops):
+            method = copy.copy(self)  # shares the loaded models
+            method.decode, method.decode_hops = decode, hops
+        return Method.assign(method, inst, rounds, seed, resolve_conflicts, resolution_rounds, exchanges_max)
 
 
 def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray, hops: int = 1,

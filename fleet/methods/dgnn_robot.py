@@ -33,6 +33,15 @@ def check_decode(decode: str, hops: int = DEFAULT_DECODE_HOPS) -> tuple[str, int
     return decode, int(hops)
 
 
+def capped_decode(decode: str, hops: int, rounds: int, exchanges_max: int | None) -> tuple[str, int]:
+    """The decode a cap on the mission's exchanges leaves room for: the match over as many of `hops`
+    hops as fit after the L rounds, the argmax (no exchange) when none does."""
+    if decode != "match" or exchanges_max is None:
+        return decode, hops
+    room = exchanges_max - rounds
+    return ("match", min(hops, room)) if room >= 1 else ("argmax", hops)
+
+
 def round_message(goals: np.ndarray, emb: np.ndarray, lc: np.ndarray) -> Message:
     """A message of the model's rounds (the decode's fields empty)."""
     return {"goals": goals, "emb": emb, "lc": lc, "score": np.zeros(0, np.float32),
@@ -72,7 +81,8 @@ class DGNNRobot(RobotMethod):
         super().__init__(ctx, costs)
         if weights.config.rounds != ctx.rounds:
             raise ValueError(f"the model is for L = {weights.config.rounds} rounds, the mission has {ctx.rounds}")
-        self.decode, self.decode_hops = check_decode(decode, decode_hops)
+        self.decode, self.decode_hops = capped_decode(*check_decode(decode, decode_hops), ctx.rounds,
+                                                      ctx.exchanges_max)
         if self.decode == "match" and max(ctx.robots, ctx.goals) >= INDEX_LIMIT:
             raise ValueError(f"dgnn's decode relays index robots and goals with 16 bits: N and M must be "
                              f"< {INDEX_LIMIT}")

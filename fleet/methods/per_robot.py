@@ -123,6 +123,7 @@ class RobotContext:
     # Hold columns at the end of the costs (`pad_holds`): N - M when the M < N goals are padded, else
     # 0. The goals proper are columns 0 .. goals - holds - 1.
     holds: int = 0
+    exchanges_max: int | None = None  # cap on the mission's exchanges, method and resolution (None: none)
 
 
 def padded_context(ctx: RobotContext) -> RobotContext:
@@ -298,7 +299,7 @@ def component_hops(adjacency: np.ndarray) -> np.ndarray:
 
 
 def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray | None = None,
-             msg_bytes: int | None = None) -> list[RobotContext]:
+             msg_bytes: int | None = None, exchanges_max: int | None = None) -> list[RobotContext]:
     """The RobotContext of every robot of one instance (adjacency [N, N] with its diagonal) with M
     = `goals` goals (M < N: padded with holds, `padded_context`)."""
     n = adjacency.shape[0]
@@ -306,7 +307,8 @@ def contexts(adjacency: np.ndarray, goals: int, rounds: int, start: np.ndarray |
     graph = np.asarray(adjacency, dtype=bool)
     start = None if start is None else np.asarray(start, dtype=np.int64)
     return [padded_context(RobotContext(i, n, goals, tuple(int(k) for k in np.flatnonzero(adjacency[i]) if k != i),
-                                        int(hops[i]), rounds, start, msg_bytes, graph))
+                                        int(hops[i]), rounds, start, msg_bytes, graph,
+                                        exchanges_max=exchanges_max))
             for i in range(n)]
 
 
@@ -445,7 +447,7 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
     res_rounds = np.zeros(b, dtype=np.int64)
     scores = None
     for bi in range(b):
-        ctxs = contexts(adjacency[bi], m, rounds, None if start is None else start[bi], msg_bytes)
+        ctxs = contexts(adjacency[bi], m, rounds, None if start is None else start[bi], msg_bytes, exchanges_max)
         robots = [cls(ctx, costs[bi, i], **options) for i, ctx in enumerate(ctxs)]
         run_exchanges(robots, drop=None if drop is None else lambda e, k, i: drop("round", e, k, i))
         choice[bi] = [r.decision() for r in robots]
