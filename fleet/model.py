@@ -62,6 +62,22 @@ def comparison_features(own_lc: torch.Tensor, nbr_lc: torch.Tensor, others: torc
                         cnt / degree.clamp(min=1)[..., None]], -1)
 
 
+def claim_features(score: torch.Tensor, kept: torch.Tensor, others: torch.Tensor, cheaper: torch.Tensor,
+                   goals: int) -> torch.Tensor:
+    """The claims on each robot's kept goals (ModelConfig.claims), [B, N, K, 4]: its own, and its
+    neighbours' summed, summed over the cheaper of them, the largest. score [B, N, K] is each robot's
+    score of its goals; its claims are their softmax over its row. others, cheaper bool [B, N(i), K,
+    N(k)]: robot k is a neighbour of i that keeps i's goal (and is cheaper for it)."""
+    b, n, k = kept.shape
+    claim = torch.softmax(score, -1)
+    dense = claim.new_zeros(b, n, goals).scatter(2, kept, claim)  # [B, N(k), M]
+    nbr = torch.gather(dense[:, None].expand(b, n, n, goals), 3,
+                       kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)  # [B, N(i), K, N(k)]
+    of = others.to(claim.dtype)
+    return torch.stack([claim, (nbr * of).sum(-1), (nbr * cheaper.to(claim.dtype)).sum(-1),
+                        (nbr * of).amax(-1) if n else claim.new_zeros(b, n, k)], -1)
+
+
 def mlp(inp: int, hidden: int, out: int, linear: bool = False) -> nn.Module:
     """phi_*: Linear-ReLU-Linear, or one Linear for the ablations."""
     if linear:
@@ -154,6 +170,8 @@ class Layer(nn.Module):
         self.eu = mlp(3 * f, f, f, ul)
         if cfg.aggregate == "meanatt":
             self.att = nn.Linear(f, f, bias=False)  # robot i's query from its own edge embedding
+        if cfg.claims:
+            self.claim = nn.Linear(f, 1)  # a robot's score of each of its goals, from what it publishes
 
 
 class DGNNGA(nn.Module):
@@ -194,7 +212,7 @@ class DGNNGA(nn.Module):
         if cfg.aggregate == "meanatt":
             entries = neighbour_slots(kept, adjacency, m)
         if cfg.compare_costs:
-            compare = self._compare(kept_costs, kept, adjacency, present)
+            compare, others, cheaper = self._compare(kept_costs, kept, adjacency, present)
         for layer in self.layers:
             # Step 1, AAC: robot node update (eqs. 4-6) and the edge messages H_edges (eq. 7).
             msg = phi(layer.ac1, hg, he)
@@ -212,6 +230,8 @@ class DGNNGA(nn.Module):
                 parts.append(attend(layer.att(he), h_edges, entries))
             if cfg.compare_costs:
                 parts.append(compare)
+            if cfg.claims:
+                parts.append(claim_features(layer.claim(h_edges)[..., 0], kept, others, cheaper, m))
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).
             hg = update(cfg, hg, phi(layer.gc, hg, *parts))
             # Step 4, AEU: edge embeddings (eq. 11).
@@ -233,7 +253,7 @@ class DGNNGA(nn.Module):
         eye = torch.eye(n, dtype=torch.bool, device=kept.device)
         others = keeps & (adjacency & ~eye)[:, :, None, :]
         degree = adjacency.sum(-1).to(lc.dtype) - 1
-        return comparison_features(lc, nbr_lc, others, degree)
+        return comparison_features(lc, nbr_lc, others, degree), others, others & (nbr_lc < lc[..., None])
 
 
 def to_model_file(model: DGNNGA, meta: dict | None = None) -> ModelFile:

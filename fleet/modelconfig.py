@@ -30,12 +30,19 @@ class ModelConfig:
     cost_scale: float = 1.0  # fleet-wide constant dividing costs for edge_features="cost"
     residual: bool = False  # h <- h + phi(...) for h^r, h^g, h^e in every layer (deeper stacks train)
     norm: bool = False  # parameter-free layer norm of each robot's own vectors after every update
+    # ACC also weighs the neighbours' claims on each goal: robot k's claim on goal j is the softmax
+    # over k's kept goals of a learned score of what k published (its H_edges), so a receiver computes
+    # it from the message; robot i reads its own claim, the claims of its neighbours on the goal
+    # (summed, summed over the cheaper ones, the largest). An auction's demand, learned; no extra bytes.
+    claims: bool = False
 
     def __post_init__(self) -> None:
         if self.edge_features not in ("cost", "local"):
             raise ValueError(f"edge_features must be 'cost' or 'local', got {self.edge_features!r}")
         if self.aggregate not in ("mean", "meanmax", "meanatt"):
             raise ValueError(f"aggregate must be 'mean', 'meanmax' or 'meanatt', got {self.aggregate!r}")
+        if self.claims and not self.compare_costs:
+            raise ValueError("claims needs compare_costs (the cheaper neighbours are told by their log-costs)")
         if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
             raise ValueError(f"invalid model configuration {self}")
 
@@ -48,8 +55,12 @@ class ModelConfig:
         return 4 if self.compare_costs else 0
 
     @property
+    def claim_inputs(self) -> int:
+        return 4 if self.claims else 0
+
+    @property
     def acc_width(self) -> int:
-        return self.features * (1 if self.aggregate == "mean" else 2) + self.compare_inputs
+        return self.features * (1 if self.aggregate == "mean" else 2) + self.compare_inputs + self.claim_inputs
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -86,6 +97,10 @@ VARIANTS: dict[str, ModelConfig] = {
     "fleet-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True),
     "fleet-res-att": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="meanatt", compare_costs=True,
                                  residual=True),
+    # "fleet-res" with the neighbours' claims in ACC (issue 8, session 8): the same message. At an
+    # equal budget (4,000 graphs x 6 epochs) it decoded 62.5 % right at N = 50 where "fleet" did 48.7.
+    "fleet-claims": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
+                                residual=True, claims=True),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

@@ -66,13 +66,18 @@ class Weights:
         self.dec = self._mlp("dec", (cfg.features,))
         f = cfg.features
         # The inputs of each phi, in fleet.model's order: gc reads h^g, then each ACC part.
-        acc = (f,) * (1 if cfg.aggregate == "mean" else 2) + ((cfg.compare_inputs,) if cfg.compare_costs else ())
+        acc = ((f,) * (1 if cfg.aggregate == "mean" else 2) + ((cfg.compare_inputs,) if cfg.compare_costs else ())
+               + ((cfg.claim_inputs,) if cfg.claims else ()))
         inputs = {"ac1": (f, f), "ac2": (f, f), "ac3": (f, f), "gc": (f, *acc), "eu": (f, f, f)}
         self.layers = [{name: self._mlp(f"layers.{i}.{name}", widths) for name, widths in inputs.items()}
                        for i in range(cfg.rounds)]
         if cfg.aggregate == "meanatt":  # the query matrix, transposed for x @ w
             for i, layer in enumerate(self.layers):
                 layer["att"] = np.asarray(self._w[f"layers.{i}.att.weight"]).T.copy()
+        if cfg.claims:  # the claim score: weight [F], bias
+            for i, layer in enumerate(self.layers):
+                layer["claim"] = (np.asarray(self._w[f"layers.{i}.claim.weight"])[0].copy(),
+                                  float(np.asarray(self._w[f"layers.{i}.claim.bias"])[0]))
 
     def _mlp(self, prefix: str, widths: tuple[int, ...]):
         w = self._w
@@ -165,7 +170,7 @@ class RobotDGNN:
         if not received:
             self._heard_entries = (np.zeros(0, dtype=np.int64), np.zeros((0, f)), np.zeros((k, 0)))
             self._match = _Match.none(k)
-            return self._match, np.zeros((k, f))
+            return self._match, np.zeros((k, f)), np.zeros((0, f))
         try:
             goal_parts = [m.goals for m in received]
             goals = np.concatenate(goal_parts)
@@ -186,7 +191,7 @@ class RobotDGNN:
             match = self._match = self._match_goals(sizes, goals, lcs)
         heard_emb = emb[match.ours]
         self._heard_entries = (match.where, heard_emb, match.pick)  # for the attention (meanatt)
-        return match, match.pick @ heard_emb
+        return match, match.pick @ heard_emb, emb
 
     def _match_goals(self, sizes: list[int], goals: np.ndarray, lcs: np.ndarray) -> _Match:
         k = self.kept.shape[0]
@@ -207,7 +212,27 @@ class RobotDGNN:
         pick = np.zeros((k, ours.size), dtype=np.float32)  # 0/1: exact in any product; keeps H's float32 sums
         pick[where, np.arange(ours.size)] = 1.0
         compare = comparison_features(self.lc, nbr_lc.T, hears.T, d) if self.cfg.compare_costs else None
-        return _Match(sizes, goals.copy(), lcs.copy(), ours, where, pick, 1.0 + hears.sum(0), compare)
+        if self.cfg.claims and min(sizes) < 1:
+            raise ValueError("a neighbour's message keeps no goal")
+        starts = np.cumsum([0] + sizes[:-1])
+        cheaper = (lcs[ours] - self.lc[where]) < 0  # as comparison_features tells a cheaper neighbour
+        return _Match(sizes, goals.copy(), lcs.copy(), ours, where, pick, 1.0 + hears.sum(0), compare, starts,
+                      owner, cheaper.astype(np.float64))
+
+    def _claims(self, claim, match: _Match, emb: np.ndarray, own_h: np.ndarray) -> np.ndarray:
+        """claims (fleet.model.claim_features): our claim on each kept goal and our neighbours' (summed,
+        summed over the cheaper, the largest), each claim the softmax of a score over its robot's row."""
+        w, b = claim
+        own = softmax(own_h @ w + b)
+        k = own.shape[0]
+        if not match.sizes:
+            return np.stack([own, np.zeros(k), np.zeros(k), np.zeros(k)], -1)
+        score = emb @ w + b  # every entry heard [E]
+        e = np.exp(score - np.maximum.reduceat(score, match.starts)[match.owner])
+        p = (e / np.add.reduceat(e, match.starts)[match.owner])[match.ours]
+        heard = match.pick * p  # [K, E']: each entry's claim in its slot's row (claims are > 0)
+        largest = heard.max(1) if p.size else np.zeros(k)
+        return np.stack([own, heard.sum(1), heard @ match.cheaper, largest], -1)
 
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
@@ -241,7 +266,7 @@ class RobotDGNN:
         cfg = self.cfg
         layer = self.w.layers[self.round]
         own_h = self._h_edges
-        match, h_sum = self._heard(received)
+        match, h_sum, emb = self._heard(received)
         parts = [(own_h + h_sum) / match.count[:, None]]
         if cfg.aggregate == "meanmax":
             parts.append(self._neighbour_max(received, own_h))
@@ -249,6 +274,8 @@ class RobotDGNN:
             parts.append(self._attend(self.he @ layer["att"], own_h))
         if cfg.compare_costs:
             parts.append(match.compare)
+        if cfg.claims:
+            parts.append(self._claims(layer["claim"], match, emb, own_h))
         msg = apply(layer["ac1"], self.hg, self.he)
         hr_new = self._update(self.hr, apply(layer["ac2"], self.hr, msg.mean(0)))
         self.hg = self._update(self.hg, apply(layer["gc"], self.hg, *parts))
@@ -284,15 +311,24 @@ class _Match:
     pick: np.ndarray  # float [K, E']: one-hot, slot <- entry (sums the entries' H per slot)
     count: np.ndarray  # float [K]: 1 + the neighbours keeping each slot's goal (the mean's divisor)
     compare: np.ndarray | None  # float [K, compare_inputs] (compare_costs), else None
+    starts: np.ndarray  # int [D]: where each message's entries start
+    owner: np.ndarray  # int [E]: which message each entry came from
+    cheaper: np.ndarray  # float [E'] 0/1: the entry's robot is cheaper for the goal than we are
 
     @classmethod
     def none(cls, k: int) -> _Match:
-        return cls([], np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64),
-                   np.zeros(0, dtype=np.int64), np.zeros((k, 0)), np.ones(k),
-                   comparison_features(np.zeros(k), np.zeros((k, 0)), np.zeros((k, 0), dtype=bool), 0))
+        empty = np.zeros(0, dtype=np.int64)
+        return cls([], empty, np.zeros(0), empty, empty, np.zeros((k, 0)), np.ones(k),
+                   comparison_features(np.zeros(k), np.zeros((k, 0)), np.zeros((k, 0), dtype=bool), 0),
+                   empty, empty, np.zeros(0))
 
     def same(self, sizes: list[int], goals: np.ndarray, log_costs: np.ndarray) -> bool:
         return sizes == self.sizes and np.array_equal(goals, self.goals) and np.array_equal(log_costs, self.log_costs)
+
+
+def softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max())
+    return e / e.sum()
 
 
 def comparison_features(own_lc: np.ndarray, nbr_lc: np.ndarray, others: np.ndarray, degree: int) -> np.ndarray:
