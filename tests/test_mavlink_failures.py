@@ -229,6 +229,17 @@ def test_a_quick_reboot_unseen_by_the_link_is_seen_by_the_boot_clock(rig):
     assert ap.health() == ("ok", None)
 
 
+def test_a_reboot_of_a_vehicle_up_for_under_a_second_is_seen(rig):
+    # Its boot clock goes back by less than the 1 s that tells a reboot from reordered packets while
+    # they flow; after the reboot's silence a smaller step back is one.
+    sim, ap = rig("px4", start=False)
+    ap.start()
+    wait_until(lambda: ap.telemetry.local_boot_ms > 900, "the boot clock past 0.9 s", status=ap.status)
+    sim.reboot(1.0)
+    wait_until(lambda: sim.first_event("booted") is not None, "the vehicle to boot again")
+    wait_until(lambda: ap.telemetry.boots == 1, "the reboot seen", status=ap.status)
+
+
 def test_a_tcp_reconnect_asks_for_telemetry_again(rig):
     # A link that streams nothing until asked, every time a client connects (harsher than SITL, whose
     # rates live as long as the vehicle): the agent must ask again on every reconnect, not only on a reboot.

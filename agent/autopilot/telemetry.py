@@ -28,6 +28,13 @@ from agent.frames import FleetFrame, GeodeticPoint, VehicleFrame, origin_from_po
 
 log = logging.getLogger("fleet.autopilot")
 
+# A reboot is the boot clock going back by more than BOOT_BACK_MS while messages flow (a MAVLink
+# router or two radio paths reorder packets by less), by more than BOOT_BACK_AFTER_SILENCE_MS on the
+# first message after BOOT_SILENCE_S without one (a reboot is silent for longer than that).
+BOOT_BACK_MS = 1000
+BOOT_BACK_AFTER_SILENCE_MS = 250
+BOOT_SILENCE_S = 0.5
+
 
 class Telemetry:
     """The vehicle's state as last heard, fed by the connection's dispatch (all under the link's lock)."""
@@ -55,6 +62,7 @@ class Telemetry:
         self.battery_t = 0.0
         self.boots = 0  # reboots seen: the vehicle's boot clock went back
         self._boot_ms_seen: int | None = None
+        self._boot_heard_at = -math.inf  # when a boot clock was last heard (monotonic)
         self.reported_origin: GeodeticPoint | None = None
         self.derived_origin: GeodeticPoint | None = None
         self._frame_cache: tuple = (None, None)
@@ -129,15 +137,21 @@ class Telemetry:
             self.battery_t = time.monotonic()
 
     def _boot_clock(self, boot_ms: int) -> None:
-        """A boot clock that goes back by more than 1 s is a new boot (a reboot, maybe unseen by the link:
-        a UDP vehicle back before link_timeout). Small steps back are reordered packets, not reboots."""
-        if self._boot_ms_seen is not None and boot_ms < self._boot_ms_seen - 1000:
+        """A boot clock that goes back is a new boot (a reboot, maybe unseen by the link: a UDP vehicle
+        back before link_timeout). Small steps back are reordered packets, not reboots: 1 s of them
+        while the messages flow; after a silence (as a reboot makes one) 0.25 s, so that a vehicle
+        that reboots after a second or two of being up is seen too."""
+        now = time.monotonic()
+        seen = self._boot_ms_seen
+        after_silence = now - self._boot_heard_at >= BOOT_SILENCE_S
+        back = seen is not None and boot_ms < seen - (BOOT_BACK_AFTER_SILENCE_MS if after_silence else BOOT_BACK_MS)
+        if back:
             self.boots += 1
             self.battery_percent = None  # a battery swapped meanwhile: wait for the new reading
             log.warning("system %d: the vehicle rebooted (its boot clock went from %.1f s to %.1f s)",
-                        self.config.system_id, self._boot_ms_seen / 1000, boot_ms / 1000)
-        self._boot_ms_seen = boot_ms if self._boot_ms_seen is None else (
-            boot_ms if boot_ms < self._boot_ms_seen - 1000 else max(boot_ms, self._boot_ms_seen))
+                        self.config.system_id, seen / 1000, boot_ms / 1000)
+        self._boot_ms_seen = boot_ms if seen is None or back else max(boot_ms, seen)
+        self._boot_heard_at = now
 
     def _maybe_derive_origin(self) -> None:
         """Without home_offset or GPS_GLOBAL_ORIGIN, infer the EKF origin from both position messages once."""
