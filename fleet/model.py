@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fleet.modelconfig import COMPARE_CLIP, ModelConfig
+from fleet.modelconfig import CLAIM_CLIP, COMPARE_CLIP, ModelConfig
 from fleet.modelfile import ModelFile, read_model_file
 
 
@@ -69,7 +69,7 @@ def claim_features(score: torch.Tensor, kept: torch.Tensor, others: torch.Tensor
     score of its goals; its claims are their softmax over its row. others, cheaper bool [B, N(i), K,
     N(k)]: robot k is a neighbour of i that keeps i's goal (and is cheaper for it)."""
     b, n, k = kept.shape
-    claim = torch.softmax(score, -1)
+    claim = torch.softmax(score.clamp(-CLAIM_CLIP, CLAIM_CLIP), -1)
     dense = claim.new_zeros(b, n, goals).scatter(2, kept, claim)  # [B, N(k), M]
     nbr = torch.gather(dense[:, None].expand(b, n, n, goals), 3,
                        kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)  # [B, N(i), K, N(k)]
@@ -171,7 +171,7 @@ class Layer(nn.Module):
         if cfg.aggregate == "meanatt":
             self.att = nn.Linear(f, f, bias=False)  # robot i's query from its own edge embedding
         if cfg.claims:
-            self.claim = nn.Linear(f, 1)  # a robot's score of each of its goals, from what it publishes
+            self.claim = nn.Linear(f, cfg.claims)  # a robot's scores of each of its goals, from what it publishes
 
 
 class DGNNGA(nn.Module):
@@ -231,7 +231,8 @@ class DGNNGA(nn.Module):
             if cfg.compare_costs:
                 parts.append(compare)
             if cfg.claims:
-                parts.append(claim_features(layer.claim(h_edges)[..., 0], kept, others, cheaper, m))
+                scores = layer.claim(h_edges)  # [B, N, K, heads]
+                parts += [claim_features(scores[..., h], kept, others, cheaper, m) for h in range(cfg.claims)]
             # Step 3, GAC: robot i's copy of each goal embedding (eq. 10).
             hg = update(cfg, hg, phi(layer.gc, hg, *parts))
             # Step 4, AEU: edge embeddings (eq. 11).

@@ -10,6 +10,9 @@ from pathlib import Path
 # The cost comparison with a neighbour is clipped to this many nats either way: a neighbour
 # e^4 times cheaper or dearer for a goal is as good as "much cheaper" or "much dearer".
 COMPARE_CLIP = 4.0
+# A claim score is clipped to this either way before its softmax: exp stays finite in float32 without
+# a shift by each row's largest (what a robot's own scores reach is far inside it).
+CLAIM_CLIP = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,13 +37,18 @@ class ModelConfig:
     # over k's kept goals of a learned score of what k published (its H_edges), so a receiver computes
     # it from the message; robot i reads its own claim, the claims of its neighbours on the goal
     # (summed, summed over the cheaper ones, the largest). An auction's demand, learned; no extra bytes.
-    claims: bool = False
+    # The number of such scores (heads); 0: none. (A model file's `true` is one head.)
+    claims: int = 0
 
     def __post_init__(self) -> None:
         if self.edge_features not in ("cost", "local"):
             raise ValueError(f"edge_features must be 'cost' or 'local', got {self.edge_features!r}")
         if self.aggregate not in ("mean", "meanmax", "meanatt"):
             raise ValueError(f"aggregate must be 'mean', 'meanmax' or 'meanatt', got {self.aggregate!r}")
+        if isinstance(self.claims, bool):
+            object.__setattr__(self, "claims", int(self.claims))
+        if not isinstance(self.claims, int) or self.claims < 0:
+            raise ValueError(f"claims must be a whole number of heads >= 0, got {self.claims!r}")
         if self.claims and not self.compare_costs:
             raise ValueError("claims needs compare_costs (the cheaper neighbours are told by their log-costs)")
         if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
@@ -56,7 +64,7 @@ class ModelConfig:
 
     @property
     def claim_inputs(self) -> int:
-        return 4 if self.claims else 0
+        return 4 * self.claims
 
     @property
     def acc_width(self) -> int:
@@ -100,7 +108,11 @@ VARIANTS: dict[str, ModelConfig] = {
     # "fleet-res" with the neighbours' claims in ACC (issue 8, session 8): the same message. At an
     # equal budget (4,000 graphs x 6 epochs) it decoded 62.5 % right at N = 50 where "fleet" did 48.7.
     "fleet-claims": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
-                                residual=True, claims=True),
+                                residual=True, claims=1),
+    # The same with three claim scores a robot (three softmaxes over its row): 4,000 graphs x 6 epochs
+    # decoded 66.3 % right at N = 50 where one score did 62.5 (two: 64.3).
+    "fleet-claims3": ModelConfig(edges_per_robot=8, edge_features="local", aggregate="mean", compare_costs=True,
+                                 residual=True, claims=3),
 }
 
 # Each phi of the paper, with its input width as a multiple of F (plus extra scalars) and its kind.

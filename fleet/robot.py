@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fleet.modelconfig import COMPARE_CLIP, ModelConfig
+from fleet.modelconfig import CLAIM_CLIP, COMPARE_CLIP, ModelConfig
 from fleet.modelfile import ModelFile, read_model_file
 
 
@@ -74,10 +74,10 @@ class Weights:
         if cfg.aggregate == "meanatt":  # the query matrix, transposed for x @ w
             for i, layer in enumerate(self.layers):
                 layer["att"] = np.asarray(self._w[f"layers.{i}.att.weight"]).T.copy()
-        if cfg.claims:  # the claim score: weight [F], bias
+        if cfg.claims:  # the claim scores: weight [F, heads], bias [heads]
             for i, layer in enumerate(self.layers):
-                layer["claim"] = (np.asarray(self._w[f"layers.{i}.claim.weight"])[0].copy(),
-                                  float(np.asarray(self._w[f"layers.{i}.claim.bias"])[0]))
+                layer["claim"] = (np.asarray(self._w[f"layers.{i}.claim.weight"], dtype=np.float32).copy(),
+                                  np.asarray(self._w[f"layers.{i}.claim.bias"], dtype=np.float32).copy())
 
     def _mlp(self, prefix: str, widths: tuple[int, ...]):
         w = self._w
@@ -215,24 +215,37 @@ class RobotDGNN:
         if self.cfg.claims and min(sizes) < 1:
             raise ValueError("a neighbour's message keeps no goal")
         starts = np.cumsum([0] + sizes[:-1])
+        # For the claims: our entries slot after slot, where each slot's run starts, which slots have one.
+        order = np.argsort(where, kind="stable")
+        slots, slot_starts = np.unique(where[order], return_index=True)
         cheaper = (lcs[ours] - self.lc[where]) < 0  # as comparison_features tells a cheaper neighbour
+        row_size = sizes[0] if all(size == sizes[0] for size in sizes) else 0
         return _Match(sizes, goals.copy(), lcs.copy(), ours, where, pick, 1.0 + hears.sum(0), compare, starts,
-                      owner, cheaper.astype(np.float64))
+                      owner, row_size, ours[order], slots, slot_starts, cheaper[order].astype(np.float32))
 
-    def _claims(self, claim, match: _Match, emb: np.ndarray, own_h: np.ndarray) -> np.ndarray:
+    def _claims(self, claim, match: _Match, emb: np.ndarray, own_h: np.ndarray) -> list[np.ndarray]:
         """claims (fleet.model.claim_features): our claim on each kept goal and our neighbours' (summed,
-        summed over the cheaper, the largest), each claim the softmax of a score over its robot's row."""
-        w, b = claim
-        own = softmax(own_h @ w + b)
-        k = own.shape[0]
-        if not match.sizes:
-            return np.stack([own, np.zeros(k), np.zeros(k), np.zeros(k)], -1)
-        score = emb @ w + b  # every entry heard [E]
-        e = np.exp(score - np.maximum.reduceat(score, match.starts)[match.owner])
-        p = (e / np.add.reduceat(e, match.starts)[match.owner])[match.ours]
-        heard = match.pick * p  # [K, E']: each entry's claim in its slot's row (claims are > 0)
-        largest = heard.max(1) if p.size else np.zeros(k)
-        return np.stack([own, heard.sum(1), heard @ match.cheaper, largest], -1)
+        summed over the cheaper, the largest), each claim the softmax of a score over its robot's row.
+        Heads first and in float32, as the messages (and the batched model) are; the scores clipped
+        as the batched model clips them, so that no shift by a row's largest is needed."""
+        w, b = claim  # float32 [heads, F], [heads]
+        own = softmax(np.clip(w @ own_h.T + b[:, None], -CLAIM_CLIP, CLAIM_CLIP))  # [heads, K]
+        heads, k = own.shape
+        out = np.zeros((heads, k, 4))
+        out[..., 0] = own
+        if match.sizes:
+            e = np.exp(np.clip(w @ emb.T + b[:, None], -CLAIM_CLIP, CLAIM_CLIP))  # every entry heard [heads, E]
+            if match.row_size:  # every message keeps as many goals: a [heads, D, K] block
+                total = e.reshape(heads, -1, match.row_size).sum(-1)[:, match.owner]
+            else:
+                total = np.add.reduceat(e, match.starts, axis=1)[:, match.owner]
+            p = (e / total)[:, match.by_slot]  # [heads, E'], the entries for our goals, slot after slot
+            slots, seg = match.slots, match.slot_starts
+            out[:, slots, 1] = np.add.reduceat(p, seg, axis=1)
+            out[:, slots, 2] = np.add.reduceat(p * match.cheaper, seg, axis=1)
+            out[:, slots, 3] = np.maximum.reduceat(p, seg, axis=1)
+        # [heads, K, 4] -> [K, 4 heads]: head after head, as the batched model concatenates them.
+        return [out.transpose(1, 0, 2).reshape(k, 4 * heads)]
 
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
@@ -275,7 +288,7 @@ class RobotDGNN:
         if cfg.compare_costs:
             parts.append(match.compare)
         if cfg.claims:
-            parts.append(self._claims(layer["claim"], match, emb, own_h))
+            parts += self._claims(layer["claim"], match, emb, own_h)
         msg = apply(layer["ac1"], self.hg, self.he)
         hr_new = self._update(self.hr, apply(layer["ac2"], self.hr, msg.mean(0)))
         self.hg = self._update(self.hg, apply(layer["gc"], self.hg, *parts))
@@ -313,22 +326,27 @@ class _Match:
     compare: np.ndarray | None  # float [K, compare_inputs] (compare_costs), else None
     starts: np.ndarray  # int [D]: where each message's entries start
     owner: np.ndarray  # int [E]: which message each entry came from
-    cheaper: np.ndarray  # float [E'] 0/1: the entry's robot is cheaper for the goal than we are
+    row_size: int  # the goals every message keeps when they all keep as many, else 0
+    by_slot: np.ndarray  # int [E']: `ours`, ordered by the slot each names
+    slots: np.ndarray  # int: the slots some neighbour keeps, increasing
+    slot_starts: np.ndarray  # int: where each of those slots' entries start in `by_slot`
+    cheaper: np.ndarray  # float [E'] 0/1, in `by_slot` order: the entry's robot is cheaper for the goal
 
     @classmethod
     def none(cls, k: int) -> _Match:
         empty = np.zeros(0, dtype=np.int64)
         return cls([], empty, np.zeros(0), empty, empty, np.zeros((k, 0)), np.ones(k),
                    comparison_features(np.zeros(k), np.zeros((k, 0)), np.zeros((k, 0), dtype=bool), 0),
-                   empty, empty, np.zeros(0))
+                   empty, empty, 0, empty, empty, empty, np.zeros(0))
 
     def same(self, sizes: list[int], goals: np.ndarray, log_costs: np.ndarray) -> bool:
         return sizes == self.sizes and np.array_equal(goals, self.goals) and np.array_equal(log_costs, self.log_costs)
 
 
 def softmax(x: np.ndarray) -> np.ndarray:
-    e = np.exp(x - x.max())
-    return e / e.sum()
+    """Over the last axis."""
+    e = np.exp(x - x.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
 
 
 def comparison_features(own_lc: np.ndarray, nbr_lc: np.ndarray, others: np.ndarray, degree: int) -> np.ndarray:

@@ -21,7 +21,7 @@ OPTION_SETS = {
     "fleet-res-norm": ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "norm": True}),
     "paper-norm": ModelConfig(norm=True),
     "meanmax-res-norm": ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "aggregate": "meanmax", "norm": True}),
-    "claims-res-att": ModelConfig(**{**VARIANTS["fleet-res-att"].to_dict(), "claims": True}),
+    "claims-res-att": ModelConfig(**{**VARIANTS["fleet-res-att"].to_dict(), "claims": 1}),
 }
 ALL_CONFIGS = {**VARIANTS, **OPTION_SETS}
 
@@ -69,7 +69,7 @@ def test_batched_equals_per_robot(variant, robots, goals, k):
             np.testing.assert_allclose(batched[b], alone, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("variant", ["fleet", "fleet-res-norm", "fleet-claims"])
+@pytest.mark.parametrize("variant", ["fleet", "fleet-res-norm", "fleet-claims3"])
 def test_locality_far_robots_do_not_matter_but_neighbours_do(variant):
     cfg = ModelConfig(**{**ALL_CONFIGS[variant].to_dict(), "rounds": 2})
     model = make_model(cfg, seed=1)
@@ -92,7 +92,7 @@ def test_locality_far_robots_do_not_matter_but_neighbours_do(variant):
     assert np.abs(batched_logits(model, Instances(near, adj[None]))[0, 0] - base).max() > 1e-6
 
 
-@pytest.mark.parametrize("variant", ["paper", "fleet", "fleet-res", "fleet-res-norm", "fleet-claims"])
+@pytest.mark.parametrize("variant", ["paper", "fleet", "fleet-res", "fleet-res-norm", "fleet-claims3"])
 def test_permutation_equivariance(variant):
     cfg = ALL_CONFIGS[variant]
     model = make_model(cfg, seed=2)
