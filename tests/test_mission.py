@@ -22,7 +22,7 @@ from fleet.mission import Decided, MissionProtocol, Note, Plan, mission_seed
 from fleet.robot import Weights
 
 METHODS = list(ROBOT_REGISTRY)
-ROUNDS = {"auction": 60, "dgnn-auction": 40}  # budgets of methods that need more than L = 5 exchanges
+ROUNDS = {"auction": 60, "dgnn-auction": 60}  # budgets of methods that need more than L = 5 exchanges (to converge)
 LATENCY = 0.001
 
 

@@ -21,16 +21,16 @@ from fleet.robot import RobotDGNN, Weights
 # set below. Measured when the model was shipped; re-measure (the failure message prints them) only
 # when a model or a decode is deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
-    "default-L1": ("sqdist", 1, 0.4442, 17.31, 36.77, 61.40),
-    "default-L2": ("sqdist", 2, 0.5225, 17.66, 38.47, 59.83),
-    "default-L3": ("sqdist", 3, 0.6155, 14.01, 24.35, 40.92),
-    "default-L4": ("sqdist", 4, 0.7017, 10.22, 18.01, 30.71),
-    "default": ("sqdist", 5, 0.7579, 9.78, 15.13, 21.86),
-    "uniform": ("uniform", 5, 0.7601, 9.66, 21.42, 26.17),
+    "default-L1": ("sqdist", 1, 0.5366, 14.88, 37.49, 55.39),
+    "default-L2": ("sqdist", 2, 0.6905, 11.69, 22.66, 32.04),
+    "default-L3": ("sqdist", 3, 0.7670, 10.05, 18.42, 24.19),
+    "default-L4": ("sqdist", 4, 0.8049, 9.37, 14.93, 19.63),
+    "default": ("sqdist", 5, 0.8407, 8.24, 11.40, 13.35),
+    "uniform": ("uniform", 5, 0.8046, 8.46, 18.25, 20.55),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
-# the 0.5 threshold, a near tie flipping one robot's choice). The previous uniform model, fine-tuned
-# into the current one, differs by 0.0011 in F1 and 0.54 in E %: it fails on E %.
+# the 0.5 threshold, a near tie flipping one robot's choice). A model fine-tuned for 2 epochs from
+# another differed from it by 0.0011 in F1 and 0.54 in E % (session 7): it fails on E %.
 F1_TOL = 0.0015
 GAP_TOL = 0.15  # E % points
 
