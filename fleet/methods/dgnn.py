@@ -4,9 +4,8 @@ matching decode over the robots within `decode_hops` hops in as many more exchan
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import copy
+from pathlib import Path
 
 import numpy as np
 import torch
