@@ -5,6 +5,7 @@ command sequences; the connection, telemetry and each autopilot's flight mode ar
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -88,6 +89,7 @@ class MavlinkAutopilot(Autopilot):
         self._start_error: str | None = None  # why the last start() failed (health: lost while it retries)
         self._battery_low = False
         self._boots_seen = 0
+        self._link_lost_at = -math.inf  # when the link was last declared lost (monotonic)
         self._intent_goal = False  # the agent's last word was "fly the goal" (not an action, not given up)
 
     @property
@@ -413,6 +415,7 @@ class MavlinkAutopilot(Autopilot):
         self._generation += 1  # abort any sequence
         self._streaming = False
         self._link_losses += 1
+        self._link_lost_at = time.monotonic()
         self._state = "link_lost"
         self._error = (f"autopilot link lost: no message from system {self.config.system_id} "
                        f"for {silent:.1f} s; failsafe action {action}")
@@ -622,8 +625,12 @@ class MavlinkAutopilot(Autopilot):
         self._boots_seen = self.telemetry.boots
         self._lost = None
         self._battery_low = False
-        log.warning("system %d: the vehicle rebooted (%s)", self.config.system_id, self._state)
-        if self._goal is not None and self._intent_goal and not self._handed_over and \
+        # Rebooted while the link was declared lost: the recovery met the fresh vehicle and already did
+        # what follows (the goal flown again from the ground), so it is not started a second time.
+        inside_loss = self._link_lost_at >= self.telemetry.last_boot_heard_before_reboot
+        log.warning("system %d: the vehicle rebooted (%s%s)", self.config.system_id, self._state,
+                    "; during the link loss, which the recovery handled" if inside_loss else "")
+        if self._goal is not None and self._intent_goal and not self._handed_over and not inside_loss and \
                 self.connection.connected and self._state != "link_lost":
             self._streaming = False
             self._expected_mode = None

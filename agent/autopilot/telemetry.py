@@ -63,6 +63,7 @@ class Telemetry:
         self.boots = 0  # reboots seen: the vehicle's boot clock went back
         self._boot_ms_seen: int | None = None
         self._boot_heard_at = -math.inf  # when a boot clock was last heard (monotonic)
+        self.last_boot_heard_before_reboot = -math.inf  # the old boot's last message (monotonic)
         self.reported_origin: GeodeticPoint | None = None
         self.derived_origin: GeodeticPoint | None = None
         self._frame_cache: tuple = (None, None)
@@ -146,6 +147,7 @@ class Telemetry:
         after_silence = now - self._boot_heard_at >= BOOT_SILENCE_S
         back = seen is not None and boot_ms < seen - (BOOT_BACK_AFTER_SILENCE_MS if after_silence else BOOT_BACK_MS)
         if back:
+            self.last_boot_heard_before_reboot = self._boot_heard_at
             self.boots += 1
             self.battery_percent = None  # a battery swapped meanwhile: wait for the new reading
             log.warning("system %d: the vehicle rebooted (its boot clock went from %.1f s to %.1f s)",
