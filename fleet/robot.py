@@ -17,6 +17,7 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.special import expit
 
 from fleet.modelconfig import CLAIM_CLIP, COMPARE_CLIP, ModelConfig
 from fleet.modelfile import ModelFile, read_model_file
@@ -304,7 +305,7 @@ class RobotDGNN:
     def scores(self) -> np.ndarray:
         """s_ij over all M goals: sigmoid of the decoder, 0 on goals this robot did not keep."""
         out = np.zeros(self.goal_count)
-        out[self.kept] = 1.0 / (1.0 + np.exp(-self.logits()))
+        out[self.kept] = expit(self.logits())  # the sigmoid, without exp's overflow at large -logits
         return out
 
     def choice(self) -> int:

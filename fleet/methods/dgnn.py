@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.special import expit
 
 from fleet.errors import FleetError
 from fleet.instances import Instances
@@ -72,7 +73,7 @@ class DGNNMethod(Method):
                 sl = slice(s, s + chunk)
                 logits[sl] = model(costs[sl], adjacency[sl], kept_t[sl]).numpy()
         scores = np.zeros((b, n, m), dtype=np.float32)
-        np.put_along_axis(scores, kept, 1.0 / (1.0 + np.exp(-logits)), axis=2)
+        np.put_along_axis(scores, kept, expit(logits), axis=2)  # no overflow where holds make logits very negative
         if self.decode == "match":
             room = decode_room(self.msg_bytes, k)
             choice = match_decisions(kept, logits, inst.adjacency, self.decode_hops, room)
