@@ -62,6 +62,13 @@ def comparison_features(own_lc: torch.Tensor, nbr_lc: torch.Tensor, others: torc
                         cnt / degree.clamp(min=1)[..., None]], -1)
 
 
+def at_kept_goals(dense: torch.Tensor, kept: torch.Tensor) -> torch.Tensor:
+    """What every robot k has at each of robot i's kept goals: dense [B, N(k), M] -> [B, N(i), K, N(k)]."""
+    b, n, k = kept.shape
+    m = dense.shape[-1]
+    return torch.gather(dense[:, None].expand(b, n, n, m), 3, kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)
+
+
 def claim_features(score: torch.Tensor, kept: torch.Tensor, others: torch.Tensor, cheaper: torch.Tensor,
                    goals: int) -> torch.Tensor:
     """The claims on each robot's kept goals (ModelConfig.claims), [B, N, K, 4]: its own, and its
@@ -71,8 +78,7 @@ def claim_features(score: torch.Tensor, kept: torch.Tensor, others: torch.Tensor
     b, n, k = kept.shape
     claim = torch.softmax(score.clamp(-CLAIM_CLIP, CLAIM_CLIP), -1)
     dense = claim.new_zeros(b, n, goals).scatter(2, kept, claim)  # [B, N(k), M]
-    nbr = torch.gather(dense[:, None].expand(b, n, n, goals), 3,
-                       kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)  # [B, N(i), K, N(k)]
+    nbr = at_kept_goals(dense, kept)  # [B, N(i), K, N(k)]
     of = others.to(claim.dtype)
     return torch.stack([claim, (nbr * of).sum(-1), (nbr * cheaper.to(claim.dtype)).sum(-1),
                         (nbr * of).amax(-1) if n else claim.new_zeros(b, n, k)], -1)
@@ -247,10 +253,8 @@ class DGNNGA(nn.Module):
         m = present.shape[2]
         lc = log_costs(kept_costs)
         dense_lc = lc.new_zeros(b, n, m).scatter(2, kept, lc)  # [B, N(k), M]
-        nbr_lc = torch.gather(dense_lc[:, :, None].expand(b, n, n, m).transpose(1, 2), 3,
-                              kept[:, :, None].expand(b, n, n, k)).transpose(2, 3)  # [B, N(i), K, N(k)]
-        keeps = torch.gather(present[:, None].expand(b, n, n, m), 3,
-                             kept[:, :, None].expand(b, n, n, k)).transpose(2, 3) > 0
+        nbr_lc = at_kept_goals(dense_lc, kept)  # [B, N(i), K, N(k)]
+        keeps = at_kept_goals(present, kept) > 0
         eye = torch.eye(n, dtype=torch.bool, device=kept.device)
         others = keeps & (adjacency & ~eye)[:, :, None, :]
         degree = adjacency.sum(-1).to(lc.dtype) - 1

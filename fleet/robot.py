@@ -224,7 +224,7 @@ class RobotDGNN:
         return _Match(sizes, goals.copy(), lcs.copy(), ours, where, pick, 1.0 + hears.sum(0), compare, starts,
                       owner, row_size, ours[order], slots, slot_starts, cheaper[order].astype(np.float32))
 
-    def _claims(self, claim, match: _Match, emb: np.ndarray, own_h: np.ndarray) -> list[np.ndarray]:
+    def _claims(self, claim, match: _Match, emb: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """claims (fleet.model.claim_features): our claim on each kept goal and our neighbours' (summed,
         summed over the cheaper, the largest), each claim the softmax of a score over its robot's row.
         Heads first and in float32, as the messages (and the batched model) are; the scores clipped
@@ -246,7 +246,7 @@ class RobotDGNN:
             out[:, slots, 2] = np.add.reduceat(p * match.cheaper, seg, axis=1)
             out[:, slots, 3] = np.maximum.reduceat(p, seg, axis=1)
         # [heads, K, 4] -> [K, 4 heads]: head after head, as the batched model concatenates them.
-        return [out.transpose(1, 0, 2).reshape(k, 4 * heads)]
+        return out.transpose(1, 0, 2).reshape(k, 4 * heads)
 
     def _attend(self, query: np.ndarray, own_h: np.ndarray) -> np.ndarray:
         """meanatt: per kept goal, the softmax(q . H / sqrt F)-weighted sum of our H and the H of the
@@ -289,7 +289,7 @@ class RobotDGNN:
         if cfg.compare_costs:
             parts.append(match.compare)
         if cfg.claims:
-            parts += self._claims(layer["claim"], match, emb, own_h)
+            parts.append(self._claims(layer["claim"], match, emb, own_h))
         msg = apply(layer["ac1"], self.hg, self.he)
         hr_new = self._update(self.hr, apply(layer["ac2"], self.hr, msg.mean(0)))
         self.hg = self._update(self.hg, apply(layer["gc"], self.hg, *parts))
