@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import random
 import re
 import signal
 import socket
@@ -32,19 +33,42 @@ from fleet.errors import FleetError
 REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
-def free_ports(count: int) -> list[int]:
-    """Ports nobody listens on now (the OS picks them; a small race with other programs remains)."""
-    socks, ports = [], []
+def _ephemeral_range() -> tuple[int, int]:
+    """The ports the OS hands out for outgoing connections (Linux's default where it does not say)."""
     try:
-        for _ in range(count):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-            ports.append(s.getsockname()[1])
-    finally:
-        for s in socks:
-            s.close()
-    return ports
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def _bindable(port: int) -> bool:
+    """Nobody holds `port` on loopback, in TCP or UDP (a fleet listens in TCP; a MAVLink link in UDP)."""
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_ports(count: int) -> list[int]:
+    """`count` distinct ports nobody listens on now, chosen below the OS's ephemeral range. A port the
+    OS picked itself (bind to 0) is an ephemeral one: between its check and the agent's bind, another
+    agent's outgoing Zenoh connection could be given it as its local port (CI once saw "tcp/...: is in
+    use" so). Below the range only another listener can take it, which the check sees."""
+    low, _ = _ephemeral_range()
+    first = 10_000 if low > 12_000 else 1024
+    rng = random.SystemRandom()
+    ports: list[int] = []
+    for _ in range(100 * count):
+        if len(ports) == count:
+            return ports
+        port = rng.randrange(first, low)
+        if port not in ports and _bindable(port):
+            ports.append(port)
+    raise FleetError(f"no {count} free loopback ports between {first} and {low}")
 
 
 # Beyond this many robots on one machine, the fleet's timings are relaxed (the Zenoh lease here; the

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from groundstation.goals import GoalFileError, load_goals
-from groundstation.launch import launch, random_model
+from groundstation.launch import _bindable, _ephemeral_range, free_ports, launch, random_model
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -136,6 +136,21 @@ def test_conflict_left_by_a_split_graph_is_settled_in_flight(tmp_path):
         assert {rows["r0"]["goal"], rows["r1"]["goal"]} == {"near", "far"}, rows
         assert rows["r0"]["goal"] == decided["r0"] and rows["r1"]["status"] == "flying"
     assert "gave goal" in fl.log("r1") and "gave goal" not in fl.log("r0")
+
+
+def test_free_ports_are_distinct_bindable_and_never_ephemeral():
+    # An ephemeral port can be handed to another agent's outgoing connection before ours binds it.
+    import socket
+
+    low, high = _ephemeral_range()
+    ports = free_ports(60)
+    assert len(set(ports)) == 60 and all(p < low for p in ports)
+    held = socket.socket()
+    held.bind(("127.0.0.1", ports[0]))
+    held.listen()
+    with held:
+        assert not _bindable(ports[0])  # so a port a listener holds is never given out
+    assert _bindable(ports[0])
 
 
 def test_fleet_config_takes_one_autopilot_per_robot(tmp_path):
