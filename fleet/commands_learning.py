@@ -190,6 +190,8 @@ def train(
                                                 "more rounds gives its first layers)"),
     features: int | None = typer.Option(None, help="feature size F (default: the variant's)"),
     edges: int | None = typer.Option(None, help="goals kept per robot K (default: the variant's)"),
+    hidden: int | None = typer.Option(None, help="hidden width of every phi (default: the variant's; 0: F); "
+                                                 "costs compute on each robot, not message bytes"),
     threads: int = typer.Option(2, help="CPU threads for torch"),
     resume: bool = typer.Option(False, help="continue from the checkpoint beside --out"),
     as_json: bool = typer.Option(False, "--json", help="print the final metrics as JSON"),
@@ -217,6 +219,8 @@ def train(
         overrides["features"] = features
     if edges is not None:
         overrides["edges_per_robot"] = edges
+    if hidden is not None:
+        overrides["hidden"] = hidden
     try:
         model_cfg = dataclasses.replace(model_cfg, **overrides)
     except ValueError as exc:

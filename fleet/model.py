@@ -167,13 +167,13 @@ class Layer(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        f = cfg.features
+        f, h = cfg.features, cfg.hidden_width
         ml, ul = cfg.message_linear, cfg.update_linear
-        self.ac1 = mlp(2 * f, f, f, ml)
-        self.ac2 = mlp(2 * f, f, f, ul)
-        self.ac3 = mlp(2 * f, f, f, ml)
-        self.gc = mlp(f + cfg.acc_width, f, f, ul)
-        self.eu = mlp(3 * f, f, f, ul)
+        self.ac1 = mlp(2 * f, h, f, ml)
+        self.ac2 = mlp(2 * f, h, f, ul)
+        self.ac3 = mlp(2 * f, h, f, ml)
+        self.gc = mlp(f + cfg.acc_width, h, f, ul)
+        self.eu = mlp(3 * f, h, f, ul)
         if cfg.aggregate == "meanatt":
             self.att = nn.Linear(f, f, bias=False)  # robot i's query from its own edge embedding
         if cfg.claims:
@@ -185,9 +185,9 @@ class DGNNGA(nn.Module):
         super().__init__()
         self.cfg = cfg
         f = cfg.features
-        self.enc = mlp(cfg.edge_inputs, f, f)
+        self.enc = mlp(cfg.edge_inputs, cfg.hidden_width, f)
         self.layers = nn.ModuleList(Layer(cfg) for _ in range(cfg.rounds))
-        self.dec = mlp(f, f, 1)
+        self.dec = mlp(f, cfg.hidden_width, 1)
 
     def forward(self, costs: torch.Tensor, adjacency: torch.Tensor, kept: torch.Tensor) -> torch.Tensor:
         """costs [B, N, M] float, adjacency [B, N, N] bool, kept [B, N, K] long (keep_edges).

@@ -39,6 +39,9 @@ class ModelConfig:
     # (summed, summed over the cheaper ones, the largest). An auction's demand, learned; no extra bytes.
     # The number of such scores (heads); 0: none. (A model file's `true` is one head.)
     claims: int = 0
+    # The hidden width of every phi (Linear-ReLU-Linear); 0: F (the paper). Wider phis cost compute on
+    # each robot, not bytes: the message carries F-wide vectors whatever this is.
+    hidden: int = 0
 
     def __post_init__(self) -> None:
         if self.edge_features not in ("cost", "local"):
@@ -51,8 +54,14 @@ class ModelConfig:
             raise ValueError(f"claims must be a whole number of heads >= 0, got {self.claims!r}")
         if self.claims and not self.compare_costs:
             raise ValueError("claims needs compare_costs (the cheaper neighbours are told by their log-costs)")
+        if self.hidden < 0:
+            raise ValueError(f"hidden must be >= 0 (0: the F features), got {self.hidden!r}")
         if self.features < 1 or self.rounds < 0 or self.edges_per_robot < 1 or self.cost_scale <= 0:
             raise ValueError(f"invalid model configuration {self}")
+
+    @property
+    def hidden_width(self) -> int:
+        return self.hidden or self.features
 
     @property
     def edge_inputs(self) -> int:

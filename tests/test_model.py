@@ -22,6 +22,7 @@ OPTION_SETS = {
     "paper-norm": ModelConfig(norm=True),
     "meanmax-res-norm": ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "aggregate": "meanmax", "norm": True}),
     "claims-res-att": ModelConfig(**{**VARIANTS["fleet-res-att"].to_dict(), "claims": 1}),
+    "claims-wide": ModelConfig(**{**VARIANTS["fleet-claims"].to_dict(), "hidden": 48}),
 }
 ALL_CONFIGS = {**VARIANTS, **OPTION_SETS}
 
@@ -155,7 +156,7 @@ def test_model_file_round_trip(tmp_path):
 @pytest.mark.parametrize("name", sorted(VARIANTS))
 def test_config_files_mirror_the_dataclass(name):
     data = json.loads((CONFIG_DIR / f"{name}.json").read_text())
-    assert ModelConfig.from_dict(data) == VARIANTS[name]
+    assert data == VARIANTS[name].to_dict()  # every field written out: the file is the whole configuration
 
 
 def test_unknown_config_key_is_rejected():
@@ -188,6 +189,20 @@ def test_residual_and_norm_change_the_computation():
         outs[name] = per_robot_logits(Weights(to_model_file(model)), inst.costs[0], inst.adjacency[0])
     assert np.abs(outs["plain"] - outs["residual"]).max() > 1e-3
     assert np.abs(outs["plain"] - outs["norm"]).max() > 1e-3
+
+
+def test_a_wider_hidden_layer_widens_every_phi_but_not_the_message():
+    cfg = ModelConfig(**{**VARIANTS["fleet-claims"].to_dict(), "rounds": 2, "hidden": 48})
+    model = make_model(cfg)
+    hidden = {name: mod[0].out_features for name, mod in model.named_modules()
+              if isinstance(mod, torch.nn.Sequential)}
+    assert hidden and set(hidden.values()) == {48}, hidden
+    inst, _ = generate(1, 6, density=0.5, seed=1)
+    costs = inst.costs[0]
+    wide = RobotDGNN(Weights(to_model_file(model)), costs[0])
+    narrow = RobotDGNN(Weights(to_model_file(make_model(VARIANTS["fleet-claims"]))), costs[0])
+    # What goes on the wire is F wide per kept goal (K = 8 of the 6 goals) whatever the hidden width.
+    assert wide.message().embedding.shape == narrow.message().embedding.shape == (6, cfg.features)
 
 
 def test_a_neighbour_message_that_does_not_fit_is_refused():
