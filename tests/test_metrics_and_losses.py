@@ -62,13 +62,14 @@ def test_balanced_bce_hand_case():
 def test_tiny_training_run_beats_the_cheapest_goal_and_writes_its_files(tmp_path):
     cfg = TrainConfig(robots=(5,), graphs=1000, epochs=8, batch=50, val_graphs=200, cost="sqdist", row_ce=0.5,
                       threads=1)
-    model_cfg = ModelConfig(**{**VARIANTS["fleet-res"].to_dict(), "features": 16, "rounds": 2})
+    # The shipped configuration, smaller (fleet-res, without the claims, reached 0.625: too near the bar).
+    model_cfg = ModelConfig(**{**VARIANTS["fleet-claims"].to_dict(), "features": 16, "rounds": 2})
     meta = train(model_cfg, cfg, tmp_path / "m.npz")
     lines = [json.loads(x) for x in (tmp_path / "m.metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in lines] == list(range(1, 9))
     assert lines[-1]["loss"] < lines[0]["loss"]
     # The bar is a robot that just takes its cheapest goal, on the same validation set (0.55 here;
-    # a few seconds of training reach 0.68): training on wrong labels, or not at all, stays below it.
+    # these two seconds of training reach 0.687): training on wrong labels, or not at all, stays below it.
     val, = make_datasets(cfg, model_cfg.edges_per_robot, cfg.val_graphs, cfg.seed + 1)
     cheapest = float((val.label.float().argmax(-1) == val.costs.argmin(-1)).float().mean())
     assert 0.5 < cheapest < 0.6
