@@ -1075,7 +1075,11 @@ def _fly(opts, plan, ids, goal_ids, gs, fl, runner, vehicles, frames, faults, go
         distinct = len(set(live_goals.values())) == len(live_goals)
         faults_over = not runner.pending() and all(recovered(k, now) for k in losses) and \
             all(records[k].get("link_back_s") is not None or "error" in records[k] for k in reboots)
-        if at_goals and distinct and faults_over:
+        # Nobody still in a mission: a robot a fault hit during the assignment may decide late (a
+        # lost join leaves it waiting out round timeouts), and its goal can clash with one flown.
+        settled = all(st.get(r) is None or st[r].status not in BUSY for r in ids
+                      if r not in runner.killed and r not in runner.stopped)
+        if at_goals and distinct and faults_over and settled:
             errors.update(errors_now)
             break
         dead = _dead_agents(fl, runner.killed)

@@ -228,10 +228,11 @@ def test_every_message_fits_the_budget_and_the_budget_binds(name):
         for msg in sent:
             check_message(cls, msg, inst.robots, inst.goals)
     # ... and changes what the robots decide, or how many exchanges they need, somewhere. DGNN-GA's
-    # decode cuts far rows to their best entries first, and the session-8 model's choice is among
-    # them: on the 60-robot case no decision changes (the previous model's did), on 120 some do.
+    # decode cuts far rows to their best entries first, and the shipped model's choice is mostly among
+    # them: on the 60-robot case no decision changes, and the more the relays are cut the more do
+    # (session 9's model, L = 5: 0 of 120 robots changed, 25 of 150).
     if name == "dgnn":
-        inst = generate(1, 120, density=(0.2, 0.3), seed=9)[0]
+        inst = generate(1, 150, density=(0.2, 0.3), seed=9)[0]
     differ = False
     for rounds in sorted({rounds_for(name, 3), rounds_for(name, 30)}):
         unlimited = batched_method(name).assign(inst, rounds, seed=5)

@@ -25,7 +25,7 @@ PINNED = {
     "default-L2": ("sqdist", 2, 0.6905, 11.69, 22.66, 32.04),
     "default-L3": ("sqdist", 3, 0.7670, 10.05, 18.42, 24.19),
     "default-L4": ("sqdist", 4, 0.8049, 9.37, 14.93, 19.63),
-    "default": ("sqdist", 5, 0.8407, 8.24, 11.40, 13.35),
+    "default": ("sqdist", 5, 0.8478, 8.88, 11.44, 13.28),
     "uniform": ("uniform", 5, 0.8046, 8.46, 18.25, 20.55),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
