@@ -26,7 +26,7 @@ PINNED = {
     "default-L3": ("sqdist", 3, 0.7670, 10.05, 18.42, 24.19),
     "default-L4": ("sqdist", 4, 0.8049, 9.37, 14.93, 19.63),
     "default": ("sqdist", 5, 0.8478, 8.88, 11.44, 13.28),
-    "uniform": ("uniform", 5, 0.8046, 8.46, 18.25, 20.55),
+    "uniform": ("uniform", 5, 0.8087, 8.44, 16.52, 18.85),
 }
 # The computation is deterministic: the tolerances only absorb float32 summation order (a score at
 # the 0.5 threshold, a near tie flipping one robot's choice). A model fine-tuned for 2 epochs from
