@@ -53,22 +53,35 @@ def _bindable(port: int) -> bool:
     return True
 
 
-def free_ports(count: int) -> list[int]:
-    """`count` distinct ports nobody listens on now, chosen below the OS's ephemeral range. A port the
+def _safe_range() -> tuple[int, int]:
+    """[first, last) of the ports `free_ports` draws from: below the OS's ephemeral range. A port the
     OS picked itself (bind to 0) is an ephemeral one: between its check and the agent's bind, another
     agent's outgoing Zenoh connection could be given it as its local port (CI once saw "tcp/...: is in
-    use" so). Below the range only another listener can take it, which the check sees."""
+    use" so). Below the range only another listener can take it, which `_bindable` sees."""
     low, _ = _ephemeral_range()
-    first = 10_000 if low > 12_000 else 1024
+    return (10_000 if low > 12_000 else 1024), low
+
+
+def free_ports(count: int, step: int | None = None) -> list[int]:
+    """`count` distinct ports nobody listens on now, below the ephemeral range; with `step`, a series
+    base, base + step, ... (simulators listening at such a series, as SITL instances do)."""
+    first, last = _safe_range()
+    span = 0 if step is None else step * (count - 1)
     rng = random.SystemRandom()
     ports: list[int] = []
     for _ in range(100 * count):
+        if step is None:
+            port = rng.randrange(first, last)
+            if port not in ports and _bindable(port):
+                ports.append(port)
+        else:
+            base = rng.randrange(first, last - span)
+            series = [base + step * i for i in range(count)]
+            if all(map(_bindable, series)):
+                ports = series
         if len(ports) == count:
             return ports
-        port = rng.randrange(first, low)
-        if port not in ports and _bindable(port):
-            ports.append(port)
-    raise FleetError(f"no {count} free loopback ports between {first} and {low}")
+    raise FleetError(f"no {count} free loopback ports between {first} and {last}")
 
 
 # Beyond this many robots on one machine, the fleet's timings are relaxed (the Zenoh lease here; the

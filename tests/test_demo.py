@@ -22,7 +22,7 @@ from fleet.instances import hungarian, load
 from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
 from fleet.metrics import gap_percent
 from groundstation.demo import ARDUPILOT_SITL_HOME, agent_costs, costs_match, parse_faults, vehicle_urls
-from groundstation.launch import random_model
+from groundstation.launch import free_ports, random_model
 
 L = 5
 FLEET = [sys.executable, "-m", "fleet.cli"]
@@ -259,33 +259,12 @@ def test_stop_reboot_and_lossy_radio_are_applied_and_reported():
     assert sorted(result["goals_served"]) == ["g0", "g1", "g2", "g3"] and result["ok"], said
 
 
-def _free_base(step: int, count: int) -> int:
-    import random
-    import socket
-
-    for _ in range(100):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(count):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + step * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")
-
-
 def test_demo_flies_external_vehicles():
     """--vehicles: the demo starts no simulator; it flies MAVLink endpoints it is given (here simulated
     ArduPilots this test starts on known ports, as SITL would listen), the goals around where they are."""
     from agent.vehicle_sim import SimVehicle, sim_home
 
-    base = _free_base(10, 3)
+    base = free_ports(3, step=10)[0]
     sims = [SimVehicle(autopilot="ardupilot", instance=i, url=f"tcpin:127.0.0.1:{base + 10 * i}",
                        home=sim_home(ARDUPILOT_SITL_HOME, (3.0 * i, 1.0, 0.0)), speed=10.0, climb_speed=6.0).start()
             for i in range(3)]
