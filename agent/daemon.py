@@ -137,6 +137,8 @@ class Agent:
         self._last_order: tuple = (-math.inf, "", 0, "")  # newest goal set seen (wire.GoalSet.order)
         self._last_mission: str | None = None  # its mission id (a re-plan's own, not its base's)
         self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
+        self._answering: MissionProtocol | None = None  # the decided mission we fly: answers for its join
+        self._answers: list = []  # joins to publish once the lock is released
         self._early: dict[str, list] = collections.OrderedDict()
         self._early_seen: dict[str, float] = {}
         self._early_count = 0
@@ -260,6 +262,9 @@ class Agent:
                 self.counters.reject(reason, key, detail)
             for key, msg in read:
                 self._on_mission_message(key, msg)
+            answers, self._answers = self._answers, []
+        for msg in answers:  # published outside the lock: a put may block
+            self._publish(wire.message_key(msg), msg)
 
     def _on_state(self, sample) -> None:
         """Other robots' claims in flight (flight/*): kept for settling conflicts (read on the state tick)."""
@@ -603,6 +608,12 @@ class Agent:
             if msg.robot in self._hear_last and self._valid_decision(msg, self._last_goals):
                 self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"],
                                         self._last_goals)  # a decision that came after ours
+        elif (isinstance(msg, wire.Join) and self._answering is not None
+              and msg.mission == self._answering.goals.mission):
+            # A robot still at the barrier of the mission we fly may never have heard our join.
+            a = self._answering
+            a.receive(msg, time.monotonic())
+            self._answers.extend(a.answers(time.monotonic()))
         elif msg.mission in self._finished:
             self.counters.dropped["stale"] += 1
         else:
@@ -1005,6 +1016,7 @@ class Agent:
                 self._finished.append(goals.mission)
                 if self.mission is m:
                     self.mission = None
+                self._answering = m if m.result is not None else None
 
     def _kept_goal(self, goals: wire.GoalSet) -> tuple[str | None, str | None]:
         """(kept, current) for a new mission: the goal this robot flies to when the new goal set has

@@ -53,6 +53,9 @@ from fleet.methods.per_robot import (
 # A kept goal's robot prices every other goal at this many times (1 + its dearest cost) more.
 KEEP_FACTOR = 1e3
 MAX_CANDIDATES = 4  # messages kept per sender and exchange (duplicates, or forgeries before the real one)
+# A robot still waiting after this share of a phase's timeout repeats what it last sent: one lost
+# message then costs a fraction of a timeout instead of the link for that exchange (Plan.resend_share).
+RESEND_SHARE = 1 / 3
 
 Link = Callable[[str, str, tuple, tuple], bool]  # (robot a, robot b, position a, position b) -> they hear each other
 
@@ -122,6 +125,7 @@ class Plan:
     options: Mapping = dataclasses.field(default_factory=dict)  # method options (the dgnn weights)
     exchanges_max: int | None = None
     msg_bytes: int | None = None
+    resend_share: float = RESEND_SHARE  # a waiting robot repeats its messages after this share of a timeout; 0: never
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +168,12 @@ class MissionProtocol:
         self.invalid: collections.Counter = collections.Counter()
         self.dropped: collections.Counter = collections.Counter()
         self.timeouts = 0
+        self.resent = 0  # messages repeated while waiting (RESEND_SHARE)
+        self._sent: deque[wire.Exchange] = deque(maxlen=2)  # a neighbour may still be one exchange behind
+        self._finals: dict[str, wire.Exchange] = {}  # phase -> this robot's final message of it
+        self._asked = False  # a repeated join named this robot as missing
+        self._answered_at = -float("inf")
+        self._resend_at: float | None = None
         self._missed: set[tuple[str, int, str]] = set()  # (phase, exchange, neighbour) gone on without
         self._rejected = False
         self.participants: list[str] = []
@@ -222,11 +232,12 @@ class MissionProtocol:
             except ValueError as exc:
                 self.phase, self.refusal = "sat_out", f"goal set refused by {self.plan.method}: {exc}"
                 return [wire.Join(self.fleet, self.goals.mission, self.me, None, True), Note("warning", self.refusal)]
-            round0 = self._exchange("round", 0, self.robot.outgoing())
+            round0 = self._exchange("round", 0, self.robot.outgoing(), record=False)
         join = wire.Join(self.fleet, self.goals.mission, self.me, self.position, False, round0)
         self.joins[self.me] = join
         self.phase = "join"
         self._deadline = now + self.plan.barrier_timeout
+        self._resend_at = self._next_repeat(now, self._repeat_timeout())
         return [join]
 
     def receive(self, msg, now: float) -> None:
@@ -241,6 +252,8 @@ class MissionProtocol:
             self.dropped["not_participant"] += 1
             return
         if isinstance(msg, wire.Join):
+            if self.me in msg.missing:  # a robot at the barrier never heard our join: `answers`
+                self._asked = True
             if msg.robot in self.joins:
                 self.dropped["duplicate"] += 1
                 return
@@ -282,7 +295,10 @@ class MissionProtocol:
         self.ready.add(robot)
 
     def deadline(self) -> float | None:
-        return self._deadline if self.phase in ("join", "round", "resolve") else None
+        """When `poll` should be called at the latest: the phase's timeout, or the next repeat."""
+        if self.phase not in ("join", "round", "resolve"):
+            return None
+        return min(t for t in (self._deadline, self._resend_at) if t is not None)
 
     def can_advance(self) -> bool:
         """Whether `poll` would make progress now (what the I/O layer waits for, under its lock)."""
@@ -305,16 +321,60 @@ class MissionProtocol:
     def poll(self, now: float) -> list:
         """Advance as far as the messages received (and the clock) allow; returns what to publish
         (wire messages), Notes, and at the end one Decided."""
-        out: list = []
+        out: list = self.answers(now)
         while self.phase in ("join", "round", "resolve"):
             ready = self.can_advance()
             if not ready and (self._deadline is None or now < self._deadline):
+                if self._resend_at is not None and now >= self._resend_at:
+                    out.extend(self._repeats(now))
                 break
             if self.phase == "join":
                 self._after_barrier(now, ready, out)
             else:
                 self._finish_exchange(now, out)
         return out
+
+    def answers(self, now: float) -> list:
+        """This robot's join again, when a robot still at the barrier has said it never heard it
+        (its repeated join's `missing`); at most once per half repeat interval, so forged requests
+        cannot make it flood. Also after the decision: the I/O layer asks the mission it flies."""
+        if not self._asked or self.me not in self.joins or self.plan.resend_share <= 0:
+            return []
+        if now - self._answered_at < 0.5 * self.plan.resend_share * self._repeat_timeout():
+            return []
+        self._asked, self._answered_at = False, now
+        self.resent += 1
+        return [self.joins[self.me]]
+
+    def _repeats(self, now: float) -> list:
+        """What a robot still waiting sends again: its join while some robot may still be at the
+        barrier without it (the barrier, and the method's exchanges: the neighbour it waits for may
+        be stuck there), and its last two exchange messages (that neighbour may have lost the one
+        before, and be stuck there). Receivers drop what they have (`duplicate`, or silently for an
+        exchange they finished)."""
+        out: list = []
+        if self.phase == "join":  # naming whom it waits for, who answer even if they have decided
+            missing = sorted(r for r in self.expected if r not in self.joins and r in self.ready)
+            out.append(dataclasses.replace(self.joins[self.me], missing=tuple(missing[:wire.MAX_MISSING])))
+        elif self.phase == "round":
+            out.append(self.joins[self.me])
+        if self.phase != "join":
+            # A final message stands for every later exchange: a neighbour still in that phase
+            # may wait for it however far this robot has gone since.
+            out.extend(msg for msg in self._finals.values() if msg not in self._sent)
+            out.extend(self._sent)
+        self.resent += len(out)
+        self._resend_at = self._next_repeat(now, self._repeat_timeout())
+        return out
+
+    def _repeat_timeout(self) -> float:
+        """The timeout repeats are a share of: the round timeout, also at the barrier (the
+        neighbours of a robot stuck there give up on it after one round timeout)."""
+        return min(self.plan.round_timeout, self.plan.barrier_timeout)
+
+    def _next_repeat(self, now: float, timeout: float) -> float | None:
+        share = self.plan.resend_share
+        return now + share * timeout if share > 0 else None
 
     # ------------------------------------------------------------------ phases
 
@@ -359,6 +419,7 @@ class MissionProtocol:
             out.append(self._exchange(phase, 0, robot.outgoing()))
         self._exchange_started = now
         self._deadline = now + self.plan.round_timeout
+        self._resend_at = self._next_repeat(now, self.plan.round_timeout)
 
     def _finish_exchange(self, now: float, out: list) -> None:
         phase, e = self.phase, self.exchange
@@ -394,6 +455,7 @@ class MissionProtocol:
         out.append(self._exchange(phase, e + 1, robot.outgoing()))
         self._exchange_started = now
         self._deadline = now + self.plan.round_timeout
+        self._resend_at = self._next_repeat(now, self.plan.round_timeout)
 
     def _end_phase(self, now: float, out: list) -> None:
         if self.phase == "round":
@@ -418,7 +480,7 @@ class MissionProtocol:
 
     def _decide(self, now: float, out: list) -> None:
         self.phase = "decided"
-        self._deadline = None
+        self._deadline = self._resend_at = None
         m = len(self.goals.ids)
         goal, _ = self.resolution.resolver.claim()
         goal, self.choice = unpad(goal, m), unpad(self.choice, m)  # a hold column: this robot holds
@@ -430,7 +492,7 @@ class MissionProtocol:
                    "total_ms": round(1000 * (now - self.arrived), 3), "barrier_ms": round(self.barrier_ms, 3),
                    "rounds_ms": self.rounds_ms[:256], "resolve_rounds": res_rounds,
                    "exchanges_sent": (self.robot.exchange if self.robot else 0) + self.resolution.exchange,
-                   "timeouts": self.timeouts,
+                   "timeouts": self.timeouts, "resent": self.resent,
                    "neighbours": len(self.neighbours), "participants": len(self.participants)}
         self.result = wire.Done(self.fleet, self.goals.mission, self.me, goal,
                                 self.goals.ids[goal] if goal >= 0 else None, cost, self.choice, self.position,
@@ -484,9 +546,14 @@ class MissionProtocol:
     def _make_robot(self, ctx: RobotContext) -> RobotMethod:
         return self.cls(ctx, self.costs, **self.options)
 
-    def _exchange(self, phase: str, rnd: int, fields: dict, final: bool = False) -> wire.Exchange:
+    def _exchange(self, phase: str, rnd: int, fields: dict, final: bool = False, record: bool = True) -> wire.Exchange:
         method = self.plan.method if phase == "round" else ResolutionRobot.name
-        return wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
+        msg = wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
+        if record:  # kept for repeats (exchange 0 that rides on the join is repeated with it)
+            self._sent.append(msg)
+            if final:
+                self._finals[phase] = msg
+        return msg
 
     def _valid(self, msg: wire.Exchange) -> bool:
         """On arrival: the fleet's method, and the method's field schema."""

@@ -27,6 +27,7 @@ ID_PATTERN = r"[A-Za-z0-9_-]{1,32}"
 MISSION_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 MAX_PAYLOAD = 1 << 20  # bytes: a goal set of a few thousand goals fits; anything larger is refused
 MAX_GOALS = 4096
+MAX_MISSING = 256  # robots a repeated join names as not heard (a larger gap: the barrier times out)
 MAX_PRIORITY = 1000
 COMMANDS = ("land", "hold", "rtl")
 TENSOR_DTYPES = ("<f4", "<f8", "<i4", "<u2")  # <u2: indices and counts that stay below 65,536
@@ -355,6 +356,9 @@ class Join:
     position: tuple[float, float, float] | None
     sit_out: bool
     round0: Exchange | None = None
+    # A repeated join of a robot still at the barrier: the robots whose join it has not heard (each
+    # answers with its own join, also after it has decided: the one lost join was theirs).
+    missing: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -426,6 +430,8 @@ def encode(msg) -> bytes:
                                         "pos": _position(msg.position), "sit_out": bool(msg.sit_out)}
         if msg.round0 is not None:
             d["round0"] = _exchange_fields(msg.round0)
+        if msg.missing:
+            d["missing"] = list(msg.missing)
     elif isinstance(msg, Exchange):
         d = _base(_PHASE_KIND[msg.phase], msg.fleet) | {"mission": msg.mission, "robot": msg.robot,
                                                         "round": int(msg.round)} | _exchange_fields(msg)
@@ -642,7 +648,11 @@ def _join(k: Key, d: dict) -> Join:
         if sit_out:
             raise WireError("schema", "a robot that sits out sends no exchange 0")
         round0 = _exchange(Key("round", k.fleet, k.robot, k.mission, 0), _field(d, "round0", dict) | {"round": 0})
-    return Join(k.fleet, k.mission, k.robot, _pos(d, "pos", optional=sit_out), sit_out, round0)
+    missing = d.get("missing", [])
+    if not isinstance(missing, list) or len(missing) > MAX_MISSING or not all(
+            isinstance(r, str) and _ID.fullmatch(r) for r in missing):
+        raise WireError("schema", f"a join's missing is a list of at most {MAX_MISSING} robot ids")
+    return Join(k.fleet, k.mission, k.robot, _pos(d, "pos", optional=sit_out), sit_out, round0, tuple(missing))
 
 
 def _exchange(k: Key, d: dict) -> Exchange:

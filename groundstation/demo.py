@@ -1309,6 +1309,7 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
         "round_ms": round_ms,
         "round_ms_by_robot": rounds_by_robot,
         "round_timeouts": int(sum(d.timings.get("timeouts", 0) for d in done.values())),
+        "resent": int(sum(d.timings.get("resent", 0) for d in done.values())),  # repeats while waiting
         "resolve_rounds": max((int(d.timings.get("resolve_rounds", 0)) for d in done.values()), default=0),
         "assignment_ms": report.get("assignment_ms"),
     }

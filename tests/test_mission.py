@@ -9,7 +9,6 @@ also with lost, late, duplicated and reordered messages, and with robots that di
 from __future__ import annotations
 
 import heapq
-import itertools
 
 import numpy as np
 import pytest
@@ -18,12 +17,12 @@ from fleet import wire
 from fleet.instances import generate
 from fleet.methods import ROBOT_REGISTRY, robot_method
 from fleet.methods.per_robot import options_for, run_robots, shared_start
-from fleet.mission import Decided, MissionProtocol, Note, Plan, mission_seed
+from fleet.mission import MissionProtocol, Plan, mission_seed
+from fleet.netsim import SimulatedNetwork, instance_plan
 from fleet.robot import Weights
 
 METHODS = list(ROBOT_REGISTRY)
 ROUNDS = {"auction": 60, "dgnn-auction": 60}  # budgets of methods that need more than L = 5 exchanges (to converge)
-LATENCY = 0.001
 
 
 @pytest.fixture(scope="module")
@@ -31,91 +30,12 @@ def weights():
     return Weights.load()  # the shipped default model: what the fleet flies
 
 
-class Network:
-    """N protocols on one simulated network: every publication reaches every other robot (as on
-    Zenoh) after LATENCY, unless `lose(msg, receiver)`; `duplicate` delivers everything twice."""
-
-    def __init__(self, inst, b, method, weights, *, rounds=None, round_timeout=1.0, barrier_timeout=2.0,
-                 exchanges_max=None, lose=None, duplicate=False, shuffle_seed=None, dies=None, never_joins=(),
-                 mission="m1", priorities=None, keeps=None, currents=None):
-        n, m = inst.costs.shape[1:]
-        self.ids = [f"r{i}" for i in range(n)]
-        index = {r: i for i, r in enumerate(self.ids)}
-        adjacency = inst.adjacency[b]
-        self.goals = wire.GoalSet("t", mission, 1.0, tuple(f"g{j}" for j in range(m)),
-                                  np.c_[inst.goal_pos[b], np.full(m, 5.0)],
-                                  None if priorities is None else np.asarray(priorities, dtype=np.int64))
-        self.keeps = keeps or {}  # robot -> the goal id it is at and keeps
-        self.currents = currents or {}  # robot -> the goal id it flies to
-        self.positions = {r: (*inst.robot_pos[b, i], 0.0) for i, r in enumerate(self.ids)}
-        self.plan = Plan(tuple(self.ids), method, rounds or ROUNDS.get(method, 5),
-                         lambda a, c, pa, pc: bool(adjacency[index[a], index[c]]), barrier_timeout, round_timeout,
-                         {"weights": weights}, exchanges_max)
-        self.now = 0.0
-        self.protocols = {r: MissionProtocol(r, self.goals, self.plan, self.ids, self.now) for r in self.ids}
-        self.queue: list = []
-        self.seq = itertools.count()
-        self.lose, self.duplicate = lose, duplicate
-        self.rng = None if shuffle_seed is None else np.random.default_rng(shuffle_seed)
-        self.dies = dies or {}  # robot -> (phase, exchange): it dies right after publishing that
-        self.dead: set[str] = set()
-        self.never_joins = set(never_joins)
-        self.notes: list[Note] = []
-        self.decided: dict[str, wire.Done] = {}
-
-    def publish(self, sender, msg):
-        if sender in self.dead:
-            return
-        payload = wire.encode(msg)
-        for r in self.ids:
-            if r == sender or r in self.dead or (self.lose and self.lose(msg, r)):
-                continue
-            copies = 2 if self.duplicate else 1
-            for _ in range(copies):
-                delay = LATENCY * (1 + (self.rng.random() if self.rng is not None else 0))
-                heapq.heappush(self.queue, (self.now + delay, next(self.seq), r, wire.message_key(msg), payload))
-        if isinstance(msg, wire.Exchange) and self.dies.get(sender) == (msg.phase, msg.round):
-            self.dead.add(sender)
-            for r in self.ids:  # its ready token goes, after its last messages (as a crash's lease ends)
-                if r != sender:
-                    heapq.heappush(self.queue, (self.now + 10 * LATENCY, next(self.seq), r, "left", sender))
-
-    def handle(self, robot, out):
-        for item in out:
-            if isinstance(item, Note):
-                self.notes.append(item)
-            elif isinstance(item, Decided):
-                self.decided[robot] = item.done
-            else:
-                self.publish(robot, item)
-
-    def run(self, limit=120.0):
-        for r, p in self.protocols.items():
-            if r not in self.never_joins:
-                self.handle(r, p.start(self.positions[r], self.now, self.keeps.get(r), self.currents.get(r)))
-        live = [r for r in self.ids if r not in self.never_joins]
-        while self.now < limit:
-            while self.queue and self.queue[0][0] <= self.now:
-                _, _, r, key, payload = heapq.heappop(self.queue)
-                if r in self.dead or r in self.never_joins:
-                    continue
-                if key == "left":
-                    self.protocols[r].left(payload)
-                else:
-                    self.protocols[r].receive(wire.decode(key, payload), self.now)
-            for r in live:
-                p = self.protocols[r]
-                if r not in self.dead and p.result is None:
-                    self.handle(r, p.poll(self.now))
-            if all(self.protocols[r].result is not None or r in self.dead for r in live) and not self.queue:
-                return self
-            deadlines = [p.deadline() for r, p in self.protocols.items() if r in live and r not in self.dead]
-            upcoming = [t for t in deadlines if t is not None] + ([self.queue[0][0]] if self.queue else [])
-            self.now = max(self.now, min(upcoming, default=self.now))
-        raise AssertionError("the mission did not end")
-
-    def assignment(self):
-        return np.array([self.decided[r].goal if r in self.decided else -2 for r in self.ids])
+def Network(inst, b, method, weights, *, rounds=None, round_timeout=1.0, barrier_timeout=2.0, exchanges_max=None,
+            **network):
+    """The robots of instance b on a simulated network (fleet.netsim), the shipped model's weights."""
+    plan = instance_plan(inst, b, method, rounds or ROUNDS.get(method, 5), options={"weights": weights},
+                         round_timeout=round_timeout, barrier_timeout=barrier_timeout, exchanges_max=exchanges_max)
+    return SimulatedNetwork(inst, b, plan, **network)
 
 
 def reference(inst, b, method, weights, rounds=None, drop=None, exchanges_max=None, keep=None):
@@ -157,7 +77,9 @@ def test_duplicated_and_reordered_messages_change_nothing(method, weights):
 
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("late", [False, True])
-def test_a_lost_or_late_message_is_the_round_without_that_link(method, weights, late):
+def test_a_link_down_for_an_exchange_is_the_round_without_that_link(method, weights, late):
+    """Every copy of one exchange's message over one link is lost (or arrives after the
+    receiver's deadline), repeats included: the receiver goes on without it, as run_robots does."""
     inst = instances(seed=23)
     adjacency = inst.adjacency[0]
     sender, receiver = map(int, np.argwhere(adjacency & ~np.eye(6, dtype=bool))[0])
@@ -165,7 +87,7 @@ def test_a_lost_or_late_message_is_the_round_without_that_link(method, weights, 
     net = Network(inst, 0, method, weights, round_timeout=0.5)
     delivered = net.publish
 
-    def publish(s, msg):  # the one message goes missing, or arrives after the receiver's deadline
+    def publish(s, msg):  # the message goes missing, or arrives after the receiver's deadline
         hit = (isinstance(msg, wire.Exchange) and s == net.ids[sender] and (msg.phase, msg.round) == (phase, exchange))
         net.lose = (lambda m, r: r == net.ids[receiver]) if hit else None
         delivered(s, msg)
@@ -182,9 +104,74 @@ def test_a_lost_or_late_message_is_the_round_without_that_link(method, weights, 
     if p.robot.budget > exchange and not (robot_method(method).fixed_point and p.robot.exchanges_used() <= exchange):
         assert p.timeouts == 1
         assert any("went on without" in n.text for n in net.notes)
-        if late:
-            assert p.dropped["late"] == 1
+        if late:  # the first copy (and any repeat) came after the deadline: dropped as late
+            assert p.dropped["late"] >= 1
     assert net.assignment().tolist() == ref.assignment[0].tolist()
+
+
+def _lose_first(net, hit):
+    """Lose, for every receiver, the first publication of each message `hit(sender, msg)` picks;
+    what the sender repeats gets through."""
+    delivered, seen = net.publish, set()
+
+    def publish(s, msg):
+        key = (s, type(msg).__name__, getattr(msg, "phase", None), getattr(msg, "round", None))
+        first = hit(s, msg) and key not in seen
+        seen.add(key)
+        net.lose = (lambda m, r: True) if first else None
+        delivered(s, msg)
+        net.lose = None
+
+    net.publish = publish
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_lost_message_is_repeated_and_the_round_is_the_same(method, weights):
+    """One exchange message lost once, for everyone: the sender's neighbours wait, the sender
+    (waiting for them in turn) repeats its last messages after a third of the round timeout, and
+    the mission ends as if nothing was lost, well before the timeout would have passed."""
+    inst = instances(seed=23)
+    net = Network(inst, 0, method, weights, round_timeout=0.6)
+    _lose_first(net, lambda s, m: isinstance(m, wire.Exchange) and s == "r1" and (m.phase, m.round) == ("round", 1))
+    net.run()
+    assert net.assignment().tolist() == reference(inst, 0, method, weights).assignment[0].tolist()
+    assert sum(p.timeouts for p in net.protocols.values()) == 0
+    assert not [n for n in net.notes if n.level == "warning"]
+    assert sum(p.resent for p in net.protocols.values()) > 0
+
+
+def test_a_lost_join_is_repeated_and_every_robot_has_every_participant(weights):
+    """Session 9's demo flake: r3's join lost for everyone once. Without repeats the others went
+    on without r3 after the barrier timeout, and r3 waited out round timeouts with a graph nobody
+    else had. Now r3 repeats its join while it waits, and all agree on the participants."""
+    inst = instances(seed=27)
+    for method in ("dgnn", "dhba"):
+        net = Network(inst, 0, method, weights, barrier_timeout=1.5, round_timeout=0.6)
+        _lose_first(net, lambda s, m: isinstance(m, wire.Join) and s == "r3")
+        net.run()
+        assert all(p.participants == net.ids for p in net.protocols.values())
+        assert net.assignment().tolist() == reference(inst, 0, method, weights).assignment[0].tolist()
+        assert not [n for n in net.notes if n.level == "warning"]
+        assert net.now < 1.0  # a third of the barrier timeout, not all of it
+
+
+def test_a_robot_that_decided_still_answers_for_its_join(weights):
+    """A robot stuck at the barrier names in its repeated join the robots it never heard. One of
+    them that has decided (and flies; the agent keeps that mission to answer for it) publishes its
+    join again: once per half repeat interval, however often it is asked, and never when not named."""
+    inst = instances(seed=27)
+    net = Network(inst, 0, "dhba", weights, round_timeout=0.6).run()
+    a = net.protocols["r1"]
+    assert a.result is not None
+    t = net.now + 1.0
+    ask = wire.Join("t", "m1", "r4", net.positions["r4"], False, None, ("r0", "r1"))
+    a.receive(ask, t)
+    assert a.answers(t) == [a.joins["r1"]]
+    a.receive(ask, t + 0.01)
+    assert a.answers(t + 0.01) == []  # asked again at once: no flood
+    assert a.answers(t + 0.2) == [a.joins["r1"]]  # 0.1 s (half of a third of 0.6 s) later it answers
+    a.receive(wire.Join("t", "m1", "r4", net.positions["r4"], False, None, ("r2",)), t + 1.0)
+    assert a.answers(t + 1.0) == []  # not named
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -52,6 +52,8 @@ def messages():
     yield wire.join_key("demo", "m1", "r2"), wire.Join("demo", "m1", "r2", None, True)
     yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False,
                                                        round_msg(rnd=0))
+    yield wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False, None,
+                                                       ("r2", "r7"))  # a repeat at the barrier
     yield wire.round_key("demo", "m1", 3, "r1"), round_msg(rnd=3)
     yield wire.round_key("demo", "m1", 3, "r1"), wire.Exchange("demo", "m1", "r1", "round", 3, "cbaa", {
         "bids": np.array([-np.inf, -2.5]), "winners": np.array([2, 0], np.int32), "changed": 1}, True)
@@ -164,6 +166,10 @@ def bad_messages():
     yield "not_finite", *tamper(gk, goals, issued_at=math.inf)
     yield "schema", *tamper(wire.command_key("demo"), wire.Command("demo", "hold", None, 1.0, "x"),
                             command="selfdestruct")
+    jk, join = wire.join_key("demo", "m1", "r1"), wire.Join("demo", "m1", "r1", (1.0, 2.0, 0.0), False)
+    yield "schema", *tamper(jk, join, missing="r2")
+    yield "schema", *tamper(jk, join, missing=["r*"])
+    yield "schema", *tamper(jk, join, missing=[f"r{i}" for i in range(wire.MAX_MISSING + 1)])
 
 
 @pytest.mark.parametrize("reason,key,payload", list(bad_messages()), ids=lambda v: v if len(str(v)) < 40 else "")
