@@ -114,6 +114,7 @@ class FleetConfig:
     msg_bytes: int | None = 1400  # cap on one robot's message in one exchange (None: unlimited)
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
+    resend_share: float = 1 / 3  # a waiting robot repeats its messages after this share of round_timeout; 0: never
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
     decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)
@@ -196,6 +197,13 @@ def _number(data: dict, key: str, default: float, where: str, positive: bool = T
     return float(value)
 
 
+def _share(data: dict, key: str, default: float, where: str) -> float:
+    value = _number(data, key, default, where, positive=False)
+    if not 0 <= value < 1:
+        raise ConfigError(f"{where}: {key} must be in [0, 1) (0: never), got {value!r}")
+    return value
+
+
 def _path(base: Path, value: Any, key: str) -> Path | None:
     if value is None:
         return None
@@ -219,8 +227,8 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
-              "round_timeout", "barrier_timeout", "state_period", "model", "decode", "decode_hops", "zenoh", "certs",
-              "geofence",
+              "round_timeout", "barrier_timeout", "resend_share", "state_period", "model", "decode", "decode_hops",
+              "zenoh", "certs", "geofence",
               "goal_separation", "default_altitude", "reassign", "silence_failsafe", "signing", "clock_skew",
               "schema"}
 
@@ -359,6 +367,7 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         method=method, exchanges_max=caps["exchanges_max"], msg_bytes=caps["msg_bytes"],
         round_timeout=_number(data, "round_timeout", 0.5, where),
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
+        resend_share=_share(data, "resend_share", 1 / 3, where),
         state_period=_number(data, "state_period", 0.25, where),
         model=_path(base, data.get("model"), "model"), decode=decode, decode_hops=decode_hops,
         zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),

@@ -1222,7 +1222,7 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
             except ValueError as exc:
                 raise FleetError(f"the fleet config's msg_bytes: {exc}") from None
     return Plan(tuple(cfg.robot_ids), cfg.method, DEFAULT_ROUNDS if rounds is None else rounds, cfg.neighbours,
-                cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes)
+                cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes, cfg.resend_share)
 
 
 def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,

@@ -40,6 +40,8 @@ method: dhba           # what the agents run: dhba (default), dgnn, cbaa, lh, dc
 #   next unserved goal; delay: s that gathers losses close together into one re-plan
 round_timeout: 0.5     # s a round waits for a neighbour before going on without it
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
+resend_share: 0.33     # a robot still waiting repeats its messages after this share of round_timeout
+                       # (a lost message costs that, not the link for the exchange); 0: never
 state_period: 0.25     # s between state messages
 model: null            # model file; null = the one shipped with the package
 decode: match          # dgnn's decision: match (the best joint choice of the robots within

@@ -370,3 +370,24 @@ def test_a_robot_that_hears_nobody_keeps_the_goal_it_flies_to(method, weights):
     assert any("no neighbour heard, keeping goal" in n.text for n in net.notes)
     # r1 hears the others: its current goal does not bind it.
     assert net.assignment()[1:].tolist() == alone.assignment()[1:].tolist()
+
+
+def test_the_fleet_config_sets_the_repeats():
+    from agent import config as fleet_config
+    from agent.daemon import plan_from_config
+
+    base = {"fleet": "f", "robots": ["r0", "r1"], "method": "dhba"}
+    assert plan_from_config(fleet_config.from_dict(base)).resend_share == pytest.approx(1 / 3)
+    assert plan_from_config(fleet_config.from_dict({**base, "resend_share": 0})).resend_share == 0
+    for bad in (1, -0.1, "often", True, float("nan")):
+        with pytest.raises(fleet_config.ConfigError, match="resend_share must be"):
+            fleet_config.from_dict({**base, "resend_share": bad})
+
+
+def test_with_repeats_off_a_robot_never_repeats(weights):
+    """`resend_share: 0`: the protocol of before, a lost message is the round without that link."""
+    inst = instances(seed=23)
+    plan = instance_plan(inst, 0, "dhba", 5, round_timeout=0.6, resend_share=0.0)
+    net = SimulatedNetwork(inst, 0, plan, loss=0.2, seed=4).run()
+    assert sum(p.resent for p in net.protocols.values()) == 0
+    assert sum(p.timeouts for p in net.protocols.values()) > 0
