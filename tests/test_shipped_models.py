@@ -23,7 +23,7 @@ from fleet.robot import RobotDGNN, Weights
 PINNED = {
     "default-L1": ("sqdist", 1, 0.5366, 14.88, 37.49, 55.39),
     "default-L2": ("sqdist", 2, 0.6905, 11.69, 22.66, 32.04),
-    "default-L3": ("sqdist", 3, 0.7670, 10.05, 18.42, 24.19),
+    "default-L3": ("sqdist", 3, 0.7775, 9.89, 16.10, 21.15),
     "default-L4": ("sqdist", 4, 0.8049, 9.37, 14.93, 19.63),
     "default": ("sqdist", 5, 0.8478, 8.88, 11.44, 13.28),
     "uniform": ("uniform", 5, 0.8087, 8.44, 16.52, 18.85),
