@@ -53,6 +53,7 @@ from fleet.methods.per_robot import (
 # A kept goal's robot prices every other goal at this many times (1 + its dearest cost) more.
 KEEP_FACTOR = 1e3
 MAX_CANDIDATES = 4  # messages kept per sender and exchange (duplicates, or forgeries before the real one)
+MAX_ANSWERS = 2  # times a robot answers one neighbour's message of an exchange it is past
 # A robot still waiting after this share of a phase's timeout repeats what it last sent: one lost
 # message then costs a fraction of a timeout instead of the link for that exchange (Plan.resend_share).
 RESEND_SHARE = 1 / 3
@@ -172,6 +173,9 @@ class MissionProtocol:
         self._sent: deque[wire.Exchange] = deque(maxlen=2)  # a neighbour may still be one exchange behind
         self._finals: dict[str, wire.Exchange] = {}  # phase -> this robot's final message of it
         self._asked = False  # a repeated join named this robot as missing
+        self._asked_for: set[tuple[str, str, int]] = set()  # (neighbour, phase, exchange) it is behind at
+        self._answered: collections.Counter = collections.Counter()  # answers per such request
+        self._history: dict[tuple[str, int], wire.Exchange] = {}  # what this robot sent, by exchange
         self._answered_at = -float("inf")
         self._resend_at: float | None = None
         self._missed: set[tuple[str, int, str]] = set()  # (phase, exchange, neighbour) gone on without
@@ -269,10 +273,22 @@ class MissionProtocol:
             if self.hear is not None and msg.robot not in self.hear:
                 self.dropped["not_neighbour"] += 1
                 return
-            if (msg.phase, msg.round, msg.robot) in self._missed:  # we went on without it: too late
-                self.dropped["late"] += 1
-                return
             if self._past(msg.phase, msg.round):
+                # A neighbour behind us, repeating while it waits: perhaps for our message of that
+                # exchange (or our final one before it), which `answers` sends again.
+                if (self.hear is None or msg.robot in self.hear) and \
+                        self._answered[msg.robot, msg.phase, msg.round] < MAX_ANSWERS:
+                    self._asked_for.add((msg.robot, msg.phase, msg.round))
+                if (msg.final and msg.phase == self.phase and msg.robot not in self.final[msg.phase]
+                        and self._valid(msg) and self._checked(msg)):
+                    # A final message that comes after its exchange still stands for ours and later.
+                    self.final[msg.phase][msg.robot] = msg
+                    return
+                if (msg.phase, msg.round, msg.robot) in self._missed:  # we went on without it: too late
+                    self.dropped["late"] += 1
+                return
+            if (msg.phase, msg.round, msg.robot) in self._missed:
+                self.dropped["late"] += 1
                 return
             if not self._valid(msg):
                 return
@@ -335,16 +351,31 @@ class MissionProtocol:
         return out
 
     def answers(self, now: float) -> list:
-        """This robot's join again, when a robot still at the barrier has said it never heard it
-        (its repeated join's `missing`); at most once per half repeat interval, so forged requests
-        cannot make it flood. Also after the decision: the I/O layer asks the mission it flies."""
-        if not self._asked or self.me not in self.joins or self.plan.resend_share <= 0:
+        """What robots behind this one still need of it: its join, when a robot still at the
+        barrier has said it never heard it (its repeated join's `missing`), and its message of the
+        exchange a neighbour is still at (its repeats say so), or its final one before it. At most once per half repeat
+        interval, so forged requests cannot make it flood. Also after the decision: the I/O layer
+        asks the mission it flies."""
+        if not (self._asked or self._asked_for) or self.plan.resend_share <= 0:
             return []
         if now - self._answered_at < 0.5 * self.plan.resend_share * self._repeat_timeout():
             return []
+        out = [self.joins[self.me]] if self._asked and self.me in self.joins else []
+        for key in sorted(self._asked_for):
+            self._answered[key] += 1  # bounded: two robots past an exchange never answer each other for ever
+            _, phase, rnd = key
+            msg = self._history.get((phase, rnd))
+            if msg is None and phase == "round" and rnd == 0 and self.joins.get(self.me) is not None:
+                msg = self.joins[self.me] if self.joins[self.me].round0 is not None else None
+            fin = self._finals.get(phase)
+            if msg is None and fin is not None and fin.round <= rnd:
+                msg = fin
+            if msg is not None and msg not in out:
+                out.append(msg)
         self._asked, self._answered_at = False, now
-        self.resent += 1
-        return [self.joins[self.me]]
+        self._asked_for.clear()
+        self.resent += len(out)
+        return out
 
     def _repeats(self, now: float) -> list:
         """What a robot still waiting sends again: its join while some robot may still be at the
@@ -551,6 +582,7 @@ class MissionProtocol:
         msg = wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
         if record:  # kept for repeats (exchange 0 that rides on the join is repeated with it)
             self._sent.append(msg)
+            self._history[phase, rnd] = msg
             if final:
                 self._finals[phase] = msg
         return msg

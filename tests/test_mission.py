@@ -163,6 +163,7 @@ def test_a_robot_that_decided_still_answers_for_its_join(weights):
     net = Network(inst, 0, "dhba", weights, round_timeout=0.6).run()
     a = net.protocols["r1"]
     assert a.result is not None
+    a.answers(net.now + 0.5)  # what its neighbours' last repeats asked of it
     t = net.now + 1.0
     ask = wire.Join("t", "m1", "r4", net.positions["r4"], False, None, ("r0", "r1"))
     a.receive(ask, t)
