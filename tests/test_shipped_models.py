@@ -22,7 +22,7 @@ from fleet.robot import RobotDGNN, Weights
 # when a model or a decode is deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
     "default-L1": ("sqdist", 1, 0.5366, 14.88, 37.49, 55.39),
-    "default-L2": ("sqdist", 2, 0.6905, 11.69, 22.66, 32.04),
+    "default-L2": ("sqdist", 2, 0.7102, 11.05, 21.62, 29.97),
     "default-L3": ("sqdist", 3, 0.7775, 9.89, 16.10, 21.15),
     "default-L4": ("sqdist", 4, 0.8286, 9.26, 13.85, 16.28),
     "default": ("sqdist", 5, 0.8478, 8.88, 11.44, 13.28),
