@@ -41,7 +41,7 @@ from agent import signing
 from agent.config import FleetConfig, coordinates_error
 from fleet import wire
 from fleet.methods.per_robot import unpad
-from fleet.mission import Decided, MissionProtocol, Note, Plan
+from fleet.mission import Decided, MissionProtocol, Note, Plan, Resend
 from fleet.resolve import RobotResolver
 
 log = logging.getLogger("fleet.agent")
@@ -263,8 +263,17 @@ class Agent:
             for key, msg in read:
                 self._on_mission_message(key, msg)
             answers, self._answers = self._answers, []
-        for msg in answers:  # published outside the lock: a put may block
-            self._publish(wire.message_key(msg), msg)
+        for item in answers:  # published outside the lock: a put may block
+            self._resend(item)
+
+    def _resend(self, item: Resend) -> None:
+        """A repeat or an answer: an exchange to the robots it is for, a join to everyone."""
+        if isinstance(item.msg, wire.Exchange) and item.to is not None:
+            payload = wire.encode(item.msg)
+            for n in item.to:
+                self._put(wire.message_key(item.msg, to=n), payload)
+        else:
+            self._publish(wire.message_key(item.msg), item.msg)
 
     def _on_state(self, sample) -> None:
         """Other robots' claims in flight (flight/*): kept for settling conflicts (read on the state tick)."""
@@ -1056,6 +1065,8 @@ class Agent:
                 (log.warning if item.level == "warning" else log.info)("%s", item.text)
             elif isinstance(item, Decided):
                 self._decided(m, item.done)
+            elif isinstance(item, Resend):
+                self._resend(item)
             elif isinstance(item, wire.Exchange) and addressed(len(m.neighbours), len(m.participants)):
                 payload = wire.encode(item)  # encoded once, one put per neighbour
                 for n in m.neighbours:

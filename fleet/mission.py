@@ -138,6 +138,16 @@ class Note:
 
 
 @dataclasses.dataclass(frozen=True)
+class Resend:
+    """A message sent again, to the robots `to` only (None: to everyone, as a join always goes).
+    Repeats and answers are addressed: on a fleet where robots wait for a slow one (not for a lost
+    message), a broadcast repeat would cost every robot a decode per repeat and slow it further."""
+
+    msg: object
+    to: tuple[str, ...] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class Decided:
     done: wire.Done
 
@@ -293,6 +303,10 @@ class MissionProtocol:
             if not self._valid(msg):
                 return
             candidates = self.inbox[msg.phase].setdefault(msg.round, {}).setdefault(msg.robot, [])
+            if candidates and (msg.phase, msg.round) in self._history and \
+                    self._answered[msg.robot, msg.phase, msg.round] < MAX_ANSWERS:
+                # Its message again, of an exchange we sent ours for: it is waiting, perhaps for ours.
+                self._asked_for.add((msg.robot, msg.phase, msg.round))
             if len(candidates) >= MAX_CANDIDATES:
                 self.dropped["duplicate"] += 1
                 return
@@ -352,48 +366,58 @@ class MissionProtocol:
 
     def answers(self, now: float) -> list:
         """What robots behind this one still need of it: its join, when a robot still at the
-        barrier has said it never heard it (its repeated join's `missing`), and its message of the
-        exchange a neighbour is still at (its repeats say so), or its final one before it. At most once per half repeat
-        interval, so forged requests cannot make it flood. Also after the decision: the I/O layer
-        asks the mission it flies."""
-        if not (self._asked or self._asked_for) or self.plan.resend_share <= 0:
+        barrier has said it never heard it (its repeated join's `missing`; at most once per half
+        repeat interval, so forged requests cannot make it flood), and its message of the exchange
+        a neighbour is still at (its repeats say so), or its final one before it (at most
+        MAX_ANSWERS times per neighbour and exchange). Also after the decision: the I/O layer asks
+        the mission it flies."""
+        if self.plan.resend_share <= 0:
             return []
-        if now - self._answered_at < 0.5 * self.plan.resend_share * self._repeat_timeout():
-            return []
-        out = [self.joins[self.me]] if self._asked and self.me in self.joins else []
+        out = []
+        if self._asked and self.me in self.joins and \
+                now - self._answered_at >= 0.5 * self.plan.resend_share * self._repeat_timeout():
+            out.append(Resend(self.joins[self.me]))
+            self._asked, self._answered_at = False, now
+        wanted: dict[int, tuple[wire.Exchange, list[str]]] = {}  # id(message) -> it, the robots that need it
         for key in sorted(self._asked_for):
             self._answered[key] += 1  # bounded: two robots past an exchange never answer each other for ever
-            _, phase, rnd = key
+            robot, phase, rnd = key
             msg = self._history.get((phase, rnd))
-            if msg is None and phase == "round" and rnd == 0 and self.joins.get(self.me) is not None:
-                msg = self.joins[self.me] if self.joins[self.me].round0 is not None else None
             fin = self._finals.get(phase)
             if msg is None and fin is not None and fin.round <= rnd:
                 msg = fin
-            if msg is not None and msg not in out:
-                out.append(msg)
-        self._asked, self._answered_at = False, now
+            if msg is None and (phase, rnd) == ("round", 0) and self.joins.get(self.me) is not None:
+                if self.joins[self.me].round0 is not None and not out:  # exchange 0 rode on the join
+                    out.append(Resend(self.joins[self.me]))
+                continue
+            if msg is not None:
+                to = wanted.setdefault(id(msg), (msg, []))[1]
+                if robot not in to:
+                    to.append(robot)
+        out += [Resend(msg, tuple(to)) for msg, to in wanted.values()]
         self._asked_for.clear()
         self.resent += len(out)
         return out
 
     def _repeats(self, now: float) -> list:
-        """What a robot still waiting sends again: its join while some robot may still be at the
-        barrier without it (the barrier, and the method's exchanges: the neighbour it waits for may
-        be stuck there), and its last two exchange messages (that neighbour may have lost the one
-        before, and be stuck there). Receivers drop what they have (`duplicate`, or silently for an
-        exchange they finished)."""
+        """What a robot still waiting sends again. At the barrier, its join to everyone, naming the
+        robots it has not heard (they answer, `answers`). In an exchange, to the neighbours it
+        still waits for, its final messages and its last two exchange messages: such a neighbour
+        may have lost the one before and be stuck there (or, stuck at the barrier without our
+        join, it names us). Receivers drop what they have (`duplicate`, or silently for an
+        exchange they finished) and answer what they are past."""
         out: list = []
+        wait = self.awaiting()
         if self.phase == "join":  # naming whom it waits for, who answer even if they have decided
-            missing = sorted(r for r in self.expected if r not in self.joins and r in self.ready)
-            out.append(dataclasses.replace(self.joins[self.me], missing=tuple(missing[:wire.MAX_MISSING])))
-        elif self.phase == "round":
-            out.append(self.joins[self.me])
-        if self.phase != "join":
-            # A final message stands for every later exchange: a neighbour still in that phase
-            # may wait for it however far this robot has gone since.
-            out.extend(msg for msg in self._finals.values() if msg not in self._sent)
-            out.extend(self._sent)
+            missing = sorted(wait[3])
+            out.append(Resend(dataclasses.replace(self.joins[self.me], missing=tuple(missing[:wire.MAX_MISSING]))))
+        elif wait is not None and wait[3]:
+            # To the neighbours it still waits for only. A final message stands for every later
+            # exchange: a neighbour still in that phase may wait for it however far this robot
+            # has gone since.
+            to = tuple(sorted(wait[3]))
+            out.extend(Resend(msg, to) for msg in self._finals.values() if msg not in self._sent)
+            out.extend(Resend(msg, to) for msg in self._sent)
         self.resent += len(out)
         self._resend_at = self._next_repeat(now, self._repeat_timeout())
         return out

@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from fleet import wire
-from fleet.mission import Decided, MissionProtocol, Note, Plan
+from fleet.mission import Decided, MissionProtocol, Note, Plan, Resend
 
 LATENCY = 0.001  # s, one publication to one receiver
 
@@ -70,11 +70,12 @@ class SimulatedNetwork:
         self.published = 0  # deliveries attempted (publication x receiver)
         self.lost = 0
 
-    def publish(self, sender: str, msg) -> None:
+    def publish(self, sender: str, msg, to=None) -> None:
+        """To everyone but the sender, or to the robots `to` only."""
         if sender in self.dead:
             return
         payload = wire.encode(msg)
-        for r in self.ids:
+        for r in self.ids if to is None else to:
             if r == sender or r in self.dead:
                 continue
             self.published += 1
@@ -96,6 +97,8 @@ class SimulatedNetwork:
                 self.notes.append(item)
             elif isinstance(item, Decided):
                 self.decided[robot] = item.done
+            elif isinstance(item, Resend):
+                self.publish(robot, item.msg, item.to if isinstance(item.msg, wire.Exchange) else None)
             else:
                 self.publish(robot, item)
 

@@ -17,7 +17,7 @@ from fleet import wire
 from fleet.instances import generate
 from fleet.methods import ROBOT_REGISTRY, robot_method
 from fleet.methods.per_robot import options_for, run_robots, shared_start
-from fleet.mission import MissionProtocol, Plan, mission_seed
+from fleet.mission import MissionProtocol, Plan, Resend, mission_seed
 from fleet.netsim import SimulatedNetwork, instance_plan
 from fleet.robot import Weights
 
@@ -87,10 +87,10 @@ def test_a_link_down_for_an_exchange_is_the_round_without_that_link(method, weig
     net = Network(inst, 0, method, weights, round_timeout=0.5)
     delivered = net.publish
 
-    def publish(s, msg):  # the message goes missing, or arrives after the receiver's deadline
+    def publish(s, msg, to=None):  # the message goes missing, or arrives after the receiver's deadline
         hit = (isinstance(msg, wire.Exchange) and s == net.ids[sender] and (msg.phase, msg.round) == (phase, exchange))
         net.lose = (lambda m, r: r == net.ids[receiver]) if hit else None
-        delivered(s, msg)
+        delivered(s, msg, to)
         if hit and late:
             heapq.heappush(net.queue, (net.now + 0.6, next(net.seq), net.ids[receiver], wire.message_key(msg),
                                        wire.encode(msg)))
@@ -114,12 +114,12 @@ def _lose_first(net, hit):
     what the sender repeats gets through."""
     delivered, seen = net.publish, set()
 
-    def publish(s, msg):
+    def publish(s, msg, to=None):
         key = (s, type(msg).__name__, getattr(msg, "phase", None), getattr(msg, "round", None))
         first = hit(s, msg) and key not in seen
         seen.add(key)
         net.lose = (lambda m, r: True) if first else None
-        delivered(s, msg)
+        delivered(s, msg, to)
         net.lose = None
 
     net.publish = publish
@@ -138,6 +138,29 @@ def test_a_lost_message_is_repeated_and_the_round_is_the_same(method, weights):
     assert sum(p.timeouts for p in net.protocols.values()) == 0
     assert not [n for n in net.notes if n.level == "warning"]
     assert sum(p.resent for p in net.protocols.values()) > 0
+
+
+def test_repeats_go_to_the_neighbours_still_waited_for_only(weights):
+    """An exchange repeated goes to the neighbours whose message is still missing, never to the
+    whole fleet: robots that wait for a slow neighbour (not for a lost message) must not load
+    everyone with decodes."""
+    inst = instances(seed=23)
+    net = Network(inst, 0, "dhba", weights, round_timeout=0.6)
+    _lose_first(net, lambda s, m: isinstance(m, wire.Exchange) and s == "r1" and (m.phase, m.round) == ("round", 1))
+    handled, resends = net.handle, []
+
+    def handle(robot, out):
+        resends.extend((robot, item) for item in out if isinstance(item, Resend))
+        handled(robot, out)
+
+    net.handle = handle
+    net.run()
+    exchanges = [(robot, item) for robot, item in resends if isinstance(item.msg, wire.Exchange)]
+    assert exchanges
+    for robot, item in exchanges:
+        hears = set(net.protocols[robot].neighbours)
+        assert item.to and set(item.to) <= hears, (robot, item.to)
+    assert any(len(item.to) < len(net.protocols[robot].neighbours) for robot, item in exchanges)
 
 
 def test_a_lost_join_is_repeated_and_every_robot_has_every_participant(weights):
@@ -167,10 +190,10 @@ def test_a_robot_that_decided_still_answers_for_its_join(weights):
     t = net.now + 1.0
     ask = wire.Join("t", "m1", "r4", net.positions["r4"], False, None, ("r0", "r1"))
     a.receive(ask, t)
-    assert a.answers(t) == [a.joins["r1"]]
+    assert a.answers(t) == [Resend(a.joins["r1"])]
     a.receive(ask, t + 0.01)
     assert a.answers(t + 0.01) == []  # asked again at once: no flood
-    assert a.answers(t + 0.2) == [a.joins["r1"]]  # 0.1 s (half of a third of 0.6 s) later it answers
+    assert a.answers(t + 0.2) == [Resend(a.joins["r1"])]  # 0.1 s (half of a third of 0.6 s) later it answers
     a.receive(wire.Join("t", "m1", "r4", net.positions["r4"], False, None, ("r2",)), t + 1.0)
     assert a.answers(t + 1.0) == []  # not named
 
@@ -206,7 +229,7 @@ def test_invalid_messages_are_dropped_counted_and_change_nothing(weights):
     net = Network(inst, 0, "dgnn", weights)
     real = net.publish
 
-    def publish(s, msg):  # before each real exchange, a forged one under the same sender
+    def publish(s, msg, to=None):  # before each real exchange, a forged one under the same sender
         if isinstance(msg, wire.Exchange) and msg.phase == "round" and s == "r1":
             bad = [wire.Exchange(msg.fleet, msg.mission, s, "round", msg.round, "dhba", msg.fields),
                    wire.Exchange(msg.fleet, msg.mission, s, "round", msg.round, "dgnn",
@@ -215,7 +238,7 @@ def test_invalid_messages_are_dropped_counted_and_change_nothing(weights):
                                  msg.fields | {"goals": msg.fields["goals"] + 1000})]
             for forged in bad:
                 real(s, forged)
-        real(s, msg)
+        real(s, msg, to)
 
     net.publish = publish
     net.run()
@@ -231,12 +254,12 @@ def test_a_join_with_an_invalid_exchange_0_is_not_used_at_all(weights):
     net = Network(inst, 0, "dgnn", weights, barrier_timeout=0.5)
     real = net.publish
 
-    def publish(s, msg):
+    def publish(s, msg, to=None):
         if isinstance(msg, wire.Join) and s == "r2":
             r0 = msg.round0
             broken = wire.Exchange(r0.fleet, r0.mission, s, "round", 0, "dgnn", r0.fields | {"lc": r0.fields["lc"][:1]})
             msg = wire.Join(msg.fleet, msg.mission, s, msg.position, False, broken)
-        real(s, msg)
+        real(s, msg, to)
 
     net.publish = publish
     net.run()
