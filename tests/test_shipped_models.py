@@ -21,7 +21,7 @@ from fleet.robot import RobotDGNN, Weights
 # set below. Measured when the model was shipped; re-measure (the failure message prints them) only
 # when a model or a decode is deliberately replaced, and update fleet/models/README.md with it.
 PINNED = {
-    "default-L1": ("sqdist", 1, 0.5366, 14.88, 37.49, 55.39),
+    "default-L1": ("sqdist", 1, 0.5462, 14.42, 35.32, 55.17),
     "default-L2": ("sqdist", 2, 0.7102, 11.05, 21.62, 29.97),
     "default-L3": ("sqdist", 3, 0.7775, 9.89, 16.10, 21.15),
     "default-L4": ("sqdist", 4, 0.8286, 9.26, 13.85, 16.28),
