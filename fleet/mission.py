@@ -185,6 +185,7 @@ class MissionProtocol:
         self._asked = False  # a repeated join named this robot as missing
         self._asked_for: set[tuple[str, str, int]] = set()  # (neighbour, phase, exchange) it is behind at
         self._answered: collections.Counter = collections.Counter()  # answers per such request
+        self._seen: set[tuple[str, str, int]] = set()  # (sender, phase, exchange) of the messages filed
         self._history: dict[tuple[str, int], wire.Exchange] = {}  # what this robot sent, by exchange
         self._answered_at = -float("inf")
         self._resend_at: float | None = None
@@ -283,12 +284,14 @@ class MissionProtocol:
             if self.hear is not None and msg.robot not in self.hear:
                 self.dropped["not_neighbour"] += 1
                 return
+            key = (msg.robot, msg.phase, msg.round)
             if self._past(msg.phase, msg.round):
-                # A neighbour behind us, repeating while it waits: perhaps for our message of that
-                # exchange (or our final one before it), which `answers` sends again.
-                if (self.hear is None or msg.robot in self.hear) and \
-                        self._answered[msg.robot, msg.phase, msg.round] < MAX_ANSWERS:
-                    self._asked_for.add((msg.robot, msg.phase, msg.round))
+                # A neighbour behind us that repeats while it waits: perhaps for our message of that
+                # exchange (or our final one before it), which `answers` sends again. A first copy
+                # is only a slower neighbour's, as on any lossless run: no answer.
+                if key in self._seen and self._answered[key] < MAX_ANSWERS:
+                    self._asked_for.add(key)
+                self._seen.add(key)
                 if (msg.final and msg.phase == self.phase and msg.robot not in self.final[msg.phase]
                         and self._valid(msg) and self._checked(msg)):
                     # A final message that comes after its exchange still stands for ours and later.
@@ -303,10 +306,10 @@ class MissionProtocol:
             if not self._valid(msg):
                 return
             candidates = self.inbox[msg.phase].setdefault(msg.round, {}).setdefault(msg.robot, [])
-            if candidates and (msg.phase, msg.round) in self._history and \
-                    self._answered[msg.robot, msg.phase, msg.round] < MAX_ANSWERS:
+            if key in self._seen and (msg.phase, msg.round) in self._history and self._answered[key] < MAX_ANSWERS:
                 # Its message again, of an exchange we sent ours for: it is waiting, perhaps for ours.
-                self._asked_for.add((msg.robot, msg.phase, msg.round))
+                self._asked_for.add(key)
+            self._seen.add(key)
             if len(candidates) >= MAX_CANDIDATES:
                 self.dropped["duplicate"] += 1
                 return
@@ -604,7 +607,7 @@ class MissionProtocol:
     def _exchange(self, phase: str, rnd: int, fields: dict, final: bool = False, record: bool = True) -> wire.Exchange:
         method = self.plan.method if phase == "round" else ResolutionRobot.name
         msg = wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
-        if record:  # kept for repeats (exchange 0 that rides on the join is repeated with it)
+        if record:  # kept for repeats and answers (an exchange 0 that rides on the join goes with it)
             self._sent.append(msg)
             self._history[phase, rnd] = msg
             if final:

@@ -65,6 +65,7 @@ def test_protocol_equals_the_robots_run_apart(method, weights):
         assert [net.decided[r].choice for r in net.ids] == ref.choice[0].tolist()
         assert max(d.exchanges for d in net.decided.values()) == ref.exchanges[0]
         assert not [n for n in net.notes if n.level == "warning"]  # nothing timed out
+        assert all(p.resent == 0 for p in net.protocols.values())  # nothing lost: nothing repeated
 
 
 @pytest.mark.parametrize("method", METHODS)
