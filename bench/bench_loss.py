@@ -9,7 +9,7 @@ on the same instances and the same losses: robots that repeat their last message
 timeout while they wait (the default), and robots that never repeat (`resend_share: 0`). Printed per
 cell: the mission's duration (virtual s from the goal set to the last decision; round timeout 0.5 s,
 barrier 2 s), exchanges gone on without a neighbour per robot (timeouts), messages repeated per
-robot, goals chosen twice after the resolution, and E % (conflicts left over settled on the way).
+robot, robots sharing their goal after the resolution, and E % (conflicts left over settled on the way).
 Target (ours): with repeats, at 10 % loss, the duration at most half of that without, and E % no
 worse; at 0 % loss, the same decisions and no repeat.
 """
@@ -66,9 +66,9 @@ def main() -> None:
 
         options["weights"] = Weights.load()
     print(f"{'method':<8} {'N':>3} {'loss':>5} | {'duration s':>17} | {'timeouts/robot':>15} | "
-          f"{'repeats/robot':>13} | {'goals twice':>11} | {'E %':>13}")
+          f"{'repeats/robot':>13} | {'sharing goal':>12} | {'E %':>13}")
     print(f"{'':<8} {'':>3} {'':>5} | {'never':>8} {'repeat':>8} | {'never':>7} {'repeat':>7} | {'repeat':>13} | "
-          f"{'never':>5} {'rep.':>5} | {'never':>6} {'repeat':>6}")
+          f"{'never':>5} {'repeat':>6} | {'never':>6} {'repeat':>6}")
     verdicts = []
     for method in args.methods.split(","):
         for n in sizes:
@@ -77,7 +77,7 @@ def main() -> None:
                 rep = run_cell(method, n, loss, args.graphs, 1 / 3, options, args.seed + n)
                 print(f"{method:<8} {n:>3} {loss:>5.2f} | {never['s']:>8.2f} {rep['s']:>8.2f} | "
                       f"{never['timeouts']:>7.2f} {rep['timeouts']:>7.2f} | {rep['resent']:>13.2f} | "
-                      f"{never['twice']:>5.2f} {rep['twice']:>5.2f} | {never['gap']:>6.1f} {rep['gap']:>6.1f}",
+                      f"{never['twice']:>5.2f} {rep['twice']:>6.2f} | {never['gap']:>6.1f} {rep['gap']:>6.1f}",
                       flush=True)
                 if loss == 0:
                     verdicts.append((f"{method} N={n} lossless: same decisions, no repeat",
