@@ -404,15 +404,22 @@ def status(
 
                 Console().print(_status_table(rows))
             return
+        import signal
+        import threading
+
         from rich.live import Live
 
+        # Ctrl-C sets a flag instead of raising wherever the main thread is: a KeyboardInterrupt
+        # inside a lock the Zenoh callbacks take would leave it held, and closing the session
+        # then waits for those callbacks for ever.
+        stop = threading.Event()
+        previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
         try:
             with Live(_status_table(_status_rows(cfg, gs)), refresh_per_second=4) as live:
-                while True:
-                    time.sleep(0.25)
+                while not stop.wait(0.25):
                     live.update(_status_table(_status_rows(cfg, gs)))
-        except KeyboardInterrupt:
-            pass
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _command(name: str):
