@@ -137,8 +137,8 @@ class Agent:
         self._last_order: tuple = (-math.inf, "", 0, "")  # newest goal set seen (wire.GoalSet.order)
         self._last_mission: str | None = None  # its mission id (a re-plan's own, not its base's)
         self._finished: collections.deque = collections.deque(maxlen=64)  # mission ids no longer current
-        self._answering: MissionProtocol | None = None  # the decided mission we fly: answers for its join
-        self._answers: list = []  # joins to publish once the lock is released
+        self._answering: MissionProtocol | None = None  # the decided mission we fly: answers robots behind in it
+        self._answers: list = []  # its answers (Resend), published once the lock is released
         self._early: dict[str, list] = collections.OrderedDict()
         self._early_seen: dict[str, float] = {}
         self._early_count = 0
