@@ -613,19 +613,18 @@ class Agent:
             m.receive(msg, time.monotonic())
             if decision and msg.robot in m.final["resolve"]:
                 self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"], m.goals)
-        elif self._answering is not None and msg.mission == self._answering.goals.mission:
+        elif (answering := self._answering is not None and msg.mission == self._answering.goals.mission) or (
+                decision and self._last_goals is not None and msg.mission == self._last_goals.mission):
+            # The mission we decided (and fly, when `answering`: its protocol is kept for that).
             if decision and msg.robot in self._hear_last and self._valid_decision(msg, self._last_goals):
                 self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"],
                                         self._last_goals)  # a decision that came after ours
-            # A robot still at the barrier or behind us in the mission we fly repeats while it
-            # waits: it may never have heard our join, or our message of its exchange.
-            a = self._answering
-            a.receive(msg, time.monotonic())
-            self._answers.extend(a.answers(time.monotonic()))
-        elif decision and self._last_goals is not None and msg.mission == self._last_goals.mission:
-            if msg.robot in self._hear_last and self._valid_decision(msg, self._last_goals):
-                self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"],
-                                        self._last_goals)  # a decision that came after ours
+            if answering:
+                # A robot still at the barrier or behind us repeats while it waits: it may never
+                # have heard our join, or our message of its exchange.
+                now = time.monotonic()
+                self._answering.receive(msg, now)
+                self._answers.extend(self._answering.answers(now))
         elif msg.mission in self._finished:
             self.counters.dropped["stale"] += 1
         else:

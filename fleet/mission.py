@@ -180,13 +180,11 @@ class MissionProtocol:
         self.dropped: collections.Counter = collections.Counter()
         self.timeouts = 0
         self.resent = 0  # messages repeated while waiting (RESEND_SHARE)
-        self._sent: deque[wire.Exchange] = deque(maxlen=2)  # a neighbour may still be one exchange behind
-        self._finals: dict[str, wire.Exchange] = {}  # phase -> this robot's final message of it
         self._asked = False  # a repeated join named this robot as missing
         self._asked_for: set[tuple[str, str, int]] = set()  # (neighbour, phase, exchange) it is behind at
         self._answered: collections.Counter = collections.Counter()  # answers per such request
         self._seen: set[tuple[str, str, int]] = set()  # (sender, phase, exchange) of the messages filed
-        self._history: dict[tuple[str, int], wire.Exchange] = {}  # what this robot sent, by exchange
+        self._history: dict[tuple[str, int], wire.Exchange] = {}  # what this robot sent, by exchange, in order
         self._answered_at = -float("inf")
         self._resend_at: float | None = None
         self._missed: set[tuple[str, int, str]] = set()  # (phase, exchange, neighbour) gone on without
@@ -252,7 +250,7 @@ class MissionProtocol:
         self.joins[self.me] = join
         self.phase = "join"
         self._deadline = now + self.plan.barrier_timeout
-        self._resend_at = self._next_repeat(now, self._repeat_timeout())
+        self._resend_at = self._next_repeat(now)
         return [join]
 
     def receive(self, msg, now: float) -> None:
@@ -286,12 +284,7 @@ class MissionProtocol:
                 return
             key = (msg.robot, msg.phase, msg.round)
             if self._past(msg.phase, msg.round):
-                # A neighbour behind us that repeats while it waits: perhaps for our message of that
-                # exchange (or our final one before it), which `answers` sends again. A first copy
-                # is only a slower neighbour's, as on any lossless run: no answer.
-                if key in self._seen and self._answered[key] < MAX_ANSWERS:
-                    self._asked_for.add(key)
-                self._seen.add(key)
+                self._note_repeat(key, True)
                 if (msg.final and msg.phase == self.phase and msg.robot not in self.final[msg.phase]
                         and self._valid(msg) and self._checked(msg)):
                     # A final message that comes after its exchange still stands for ours and later.
@@ -300,16 +293,10 @@ class MissionProtocol:
                 if (msg.phase, msg.round, msg.robot) in self._missed:  # we went on without it: too late
                     self.dropped["late"] += 1
                 return
-            if (msg.phase, msg.round, msg.robot) in self._missed:
-                self.dropped["late"] += 1
-                return
             if not self._valid(msg):
                 return
+            self._note_repeat(key, (msg.phase, msg.round) in self._history)
             candidates = self.inbox[msg.phase].setdefault(msg.round, {}).setdefault(msg.robot, [])
-            if key in self._seen and (msg.phase, msg.round) in self._history and self._answered[key] < MAX_ANSWERS:
-                # Its message again, of an exchange we sent ours for: it is waiting, perhaps for ours.
-                self._asked_for.add(key)
-            self._seen.add(key)
             if len(candidates) >= MAX_CANDIDATES:
                 self.dropped["duplicate"] += 1
                 return
@@ -367,6 +354,18 @@ class MissionProtocol:
                 self._finish_exchange(now, out)
         return out
 
+    def _note_repeat(self, key: tuple[str, str, int], ours_sent: bool) -> None:
+        """A neighbour's message of an exchange seen before is a repeat: it is waiting, perhaps for
+        our message of that exchange (or our final one before it), which `answers` sends again. A
+        first copy is only a slower neighbour's, as on any lossless run: no answer."""
+        if key in self._seen and ours_sent and self._answered[key] < MAX_ANSWERS:
+            self._asked_for.add(key)
+        self._seen.add(key)
+
+    def _final(self, phase: str) -> wire.Exchange | None:
+        """This robot's final message of `phase`, if it sent one (it stands for every later exchange)."""
+        return next((m for m in self._history.values() if m.final and m.phase == phase), None)
+
     def answers(self, now: float) -> list:
         """What robots behind this one still need of it: its join, when a robot still at the
         barrier has said it never heard it (its repeated join's `missing`; at most once per half
@@ -386,7 +385,7 @@ class MissionProtocol:
             self._answered[key] += 1  # bounded: two robots past an exchange never answer each other for ever
             robot, phase, rnd = key
             msg = self._history.get((phase, rnd))
-            fin = self._finals.get(phase)
+            fin = self._final(phase)
             if msg is None and fin is not None and fin.round <= rnd:
                 msg = fin
             if msg is None and (phase, rnd) == ("round", 0) and self.joins.get(self.me) is not None:
@@ -419,10 +418,11 @@ class MissionProtocol:
             # exchange: a neighbour still in that phase may wait for it however far this robot
             # has gone since.
             to = tuple(sorted(wait[3]))
-            out.extend(Resend(msg, to) for msg in self._finals.values() if msg not in self._sent)
-            out.extend(Resend(msg, to) for msg in self._sent)
+            sent = list(self._history.values())  # the last two: a neighbour may be one exchange behind
+            out.extend(Resend(msg, to) for msg in sent[:-2] if msg.final)
+            out.extend(Resend(msg, to) for msg in sent[-2:])
         self.resent += len(out)
-        self._resend_at = self._next_repeat(now, self._repeat_timeout())
+        self._resend_at = self._next_repeat(now)
         return out
 
     def _repeat_timeout(self) -> float:
@@ -430,9 +430,9 @@ class MissionProtocol:
         neighbours of a robot stuck there give up on it after one round timeout)."""
         return min(self.plan.round_timeout, self.plan.barrier_timeout)
 
-    def _next_repeat(self, now: float, timeout: float) -> float | None:
+    def _next_repeat(self, now: float) -> float | None:
         share = self.plan.resend_share
-        return now + share * timeout if share > 0 else None
+        return now + share * self._repeat_timeout() if share > 0 else None
 
     # ------------------------------------------------------------------ phases
 
@@ -477,7 +477,7 @@ class MissionProtocol:
             out.append(self._exchange(phase, 0, robot.outgoing()))
         self._exchange_started = now
         self._deadline = now + self.plan.round_timeout
-        self._resend_at = self._next_repeat(now, self.plan.round_timeout)
+        self._resend_at = self._next_repeat(now)
 
     def _finish_exchange(self, now: float, out: list) -> None:
         phase, e = self.phase, self.exchange
@@ -513,7 +513,7 @@ class MissionProtocol:
         out.append(self._exchange(phase, e + 1, robot.outgoing()))
         self._exchange_started = now
         self._deadline = now + self.plan.round_timeout
-        self._resend_at = self._next_repeat(now, self.plan.round_timeout)
+        self._resend_at = self._next_repeat(now)
 
     def _end_phase(self, now: float, out: list) -> None:
         if self.phase == "round":
@@ -608,10 +608,7 @@ class MissionProtocol:
         method = self.plan.method if phase == "round" else ResolutionRobot.name
         msg = wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
         if record:  # kept for repeats and answers (an exchange 0 that rides on the join goes with it)
-            self._sent.append(msg)
             self._history[phase, rnd] = msg
-            if final:
-                self._finals[phase] = msg
         return msg
 
     def _valid(self, msg: wire.Exchange) -> bool:
