@@ -115,6 +115,7 @@ class FleetConfig:
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     resend_share: float = 1 / 3  # a waiting robot repeats its messages after this share of round_timeout; 0: never
+    refine_rounds: int = 4  # swap rounds of the refinement after the resolution (fleet.refine); 0: none
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
     decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)
@@ -204,6 +205,15 @@ def _share(data: dict, key: str, default: float, where: str) -> float:
     return value
 
 
+def _refine(data: dict, where: str) -> int:
+    from fleet.refine import DEFAULT_REFINE_ROUNDS, check_refine_rounds
+
+    try:
+        return check_refine_rounds(data.get("refine", DEFAULT_REFINE_ROUNDS))
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
 def _path(base: Path, value: Any, key: str) -> Path | None:
     if value is None:
         return None
@@ -227,8 +237,8 @@ def _zenoh_path(base: Path, value: Any, key: str) -> Path | None:
 
 
 KNOWN_KEYS = {"fleet", "robots", "neighbours", "ground_station", "rounds", "method", "exchanges_max", "msg_bytes",
-              "round_timeout", "barrier_timeout", "resend_share", "state_period", "model", "decode", "decode_hops",
-              "zenoh", "certs", "geofence",
+              "round_timeout", "barrier_timeout", "resend_share", "refine", "state_period", "model", "decode",
+              "decode_hops", "zenoh", "certs", "geofence",
               "goal_separation", "default_altitude", "reassign", "silence_failsafe", "signing", "clock_skew",
               "schema"}
 
@@ -367,7 +377,7 @@ def from_dict(data: Any, base: Path = Path("."), path: Path | None = None) -> Fl
         method=method, exchanges_max=caps["exchanges_max"], msg_bytes=caps["msg_bytes"],
         round_timeout=_number(data, "round_timeout", 0.5, where),
         barrier_timeout=_number(data, "barrier_timeout", 2.0, where),
-        resend_share=_share(data, "resend_share", 1 / 3, where),
+        resend_share=_share(data, "resend_share", 1 / 3, where), refine_rounds=_refine(data, where),
         state_period=_number(data, "state_period", 0.25, where),
         model=_path(base, data.get("model"), "model"), decode=decode, decode_hops=decode_hops,
         zenoh=_zenoh_path(base, data.get("zenoh"), "zenoh"),

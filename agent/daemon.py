@@ -41,7 +41,7 @@ from agent import signing
 from agent.config import FleetConfig, coordinates_error
 from fleet import wire
 from fleet.methods.per_robot import unpad
-from fleet.mission import Decided, MissionProtocol, Note, Plan, Resend
+from fleet.mission import PHASES, Decided, MissionProtocol, Note, Plan, Resend
 from fleet.resolve import RobotResolver
 
 log = logging.getLogger("fleet.agent")
@@ -607,11 +607,13 @@ class Agent:
             self.counters.reject("unknown_sender", key, f"robot {msg.robot!r} is not in the fleet")
             return
         m = self.mission
-        # A neighbour's final claim is its decision: kept for the assignment queryable.
-        decision = isinstance(msg, wire.Exchange) and msg.phase == "resolve" and msg.final
+        # A neighbour's final claim (of the resolution, or the refinement's swaps after it) is its
+        # decision: kept for the assignment queryable.
+        last = self.plan.last_phase()
+        decision = isinstance(msg, wire.Exchange) and msg.phase == last and msg.final
         if m is not None and msg.mission == m.goals.mission:
             m.receive(msg, time.monotonic())
-            if decision and msg.robot in m.final["resolve"]:
+            if decision and msg.robot in m.final[last]:
                 self._record_assignment(msg.mission, msg.robot, msg.fields["goal"], msg.fields["cost"], m.goals)
         elif (answering := self._answering is not None and msg.mission == self._answering.goals.mission) or (
                 decision and self._last_goals is not None and msg.mission == self._last_goals.mission):
@@ -862,12 +864,14 @@ class Agent:
     def _valid_decision(self, msg: wire.Exchange, goals: wire.GoalSet) -> bool:
         """A final claim that arrives after our decision, checked as the protocol checks claims."""
         from fleet.methods.per_robot import MessageError, ResolutionRobot, check_message, padded_goals
+        from fleet.refine import SwapRobot
 
+        cls = SwapRobot if self.plan.last_phase() == "swap" else ResolutionRobot
         try:
-            if msg.method != ResolutionRobot.name:
+            if msg.method != cls.name:
                 raise MessageError("method", msg.method)
             holds = padded_goals(len(goals.ids), len(self.fleet_ids))  # a claim may be a hold column
-            check_message(ResolutionRobot, msg.fields, len(self.fleet_ids), holds)
+            check_message(cls, msg.fields, len(self.fleet_ids), holds)
             goal, cost = int(msg.fields["goal"]), float(msg.fields["cost"])
             if not -1 <= goal < holds or (goal < 0) != math.isinf(cost) or cost < 0:
                 raise MessageError("range", "claim")
@@ -1051,8 +1055,8 @@ class Agent:
         while m.result is None:
             deadline = m.deadline()
             self._pump(math.inf if deadline is None else deadline, m.can_advance)
-            if m.phase in ("round", "resolve"):
-                self.status = "computing" if m.phase == "round" else "resolving"
+            if m.phase in PHASES:
+                self.status = {"round": "computing", "resolve": "resolving"}.get(m.phase, "refining")
             with self._wake:
                 out = m.poll(time.monotonic())
             self._emit(m, out)
@@ -1107,12 +1111,12 @@ class Agent:
                 if r in self._departed and r != self.id and self.cfg.reassign.on_loss:
                     self._triggers.append((time.monotonic(), f"lost {r}"))
             self._record_assignment(done.mission, self.id, done.goal, done.cost, m.goals)
-            for robot, claim in m.final["resolve"].items():  # neighbours that decided before us
+            for robot, claim in m.final[self.plan.last_phase()].items():  # neighbours that decided before us
                 self._record_assignment(done.mission, robot, claim.fields["goal"], claim.fields["cost"], m.goals)
             self._hear_last = m.hear or frozenset()
             self._absorb(m)
         self.goal, self.goal_id = (done.goal, done.goal_id) if done.goal >= 0 else (None, None)
-        self._flight = (m.goals.mission, m.goals, m.resolution.resolver)
+        self._flight = (m.goals.mission, m.goals, m.flight)
         if self.vehicle_lost is not None:  # lost while it ran: its goal is the others' now
             self.goal, self.goal_id, self._flight = None, None, None
             self.status, self.refusal = "vehicle_lost", self.vehicle_lost
@@ -1235,7 +1239,8 @@ def plan_from_config(cfg: FleetConfig) -> Plan:
             except ValueError as exc:
                 raise FleetError(f"the fleet config's msg_bytes: {exc}") from None
     return Plan(tuple(cfg.robot_ids), cfg.method, DEFAULT_ROUNDS if rounds is None else rounds, cfg.neighbours,
-                cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes, cfg.resend_share)
+                cfg.barrier_timeout, cfg.round_timeout, options, cfg.exchanges_max, cfg.msg_bytes, cfg.resend_share,
+                cfg.refine_rounds)
 
 
 def serve(cfg: FleetConfig, robot_id: str, zenoh_config, autopilot, plan: Plan,

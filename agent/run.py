@@ -37,8 +37,11 @@ def parse_exit_after(text: str | None) -> tuple[str, int] | None:
     if text is None:
         return None
     phase, _, exchange = text.partition(":")
-    if phase not in ("round", "resolve") or not exchange.isdigit():
-        raise FleetError(f"--exit-after must be round:K or resolve:K, got {text!r}")
+    from fleet import wire
+
+    if phase not in wire.EXCHANGE_PHASES or not exchange.isdigit():
+        raise FleetError(f"--exit-after must be PHASE:K with PHASE one of {', '.join(wire.EXCHANGE_PHASES)}, "
+                         f"got {text!r}")
     return phase, int(exchange)
 
 

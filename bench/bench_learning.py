@@ -15,7 +15,9 @@ What it prints, per generator:
    F1 / limit >= 0.9) and zero-shot at N = 100 and 200 (>= 0.8); E % after the decentralized
    resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode over
    three hops under the fleet's 1,400 B budget (the default, three exchanges more) and, beside it, over
-   one hop (session 6's, one exchange more) and with the paper's argmax.
+   one hop (session 6's, one exchange more) and with the paper's argmax; and "E % refined", with the
+   refinement the fleet runs after the resolution (fleet/refine.py, 4 swap rounds), whose figure is
+   what a fleet flies by default.
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
    (>= 85 %).
@@ -58,18 +60,22 @@ def test_set(gen_name: str, n: int, density: tuple[float, float], graphs: int, c
     return TestSet(n, density, inst, hungarian(inst.costs))
 
 
-def evaluate(path: Path, sets, rounds: int = 5, with_limit: bool = True, **decode):
-    """Cells of DGNN-GA under the fleet's default budget; `decode`: DGNNMethod's decode options."""
+def evaluate(path: Path, sets, rounds: int = 5, with_limit: bool = True, refine: bool = False, **decode):
+    """Cells of DGNN-GA under the fleet's default budget; `decode`: DGNNMethod's decode options;
+    `refine`: also E % after the fleet's refinement (`refined_gap_percent`)."""
     from fleet.evaluate import evaluate_choices, information_limit
     from fleet.methods._common import DEFAULT_MSG_BYTES
     from fleet.methods.dgnn import DGNNMethod
+    from fleet.refine import DEFAULT_REFINE_ROUNDS
 
     method = DGNNMethod(path, msg_bytes=DEFAULT_MSG_BYTES, **decode)
     cells = []
     for ts in sets:
         choice = method.choose(ts.inst, rounds, np.random.default_rng(0))
         cells.append(evaluate_choices("dgnn", ts, choice.assignment, choice.scores,
-                                      information_limit(ts.inst, rounds) if with_limit else None))
+                                      information_limit(ts.inst, rounds) if with_limit else None,
+                                      refine_rounds=DEFAULT_REFINE_ROUNDS if refine else 0,
+                                      msg_bytes=DEFAULT_MSG_BYTES))
     return cells
 
 
@@ -77,8 +83,8 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
                       results: dict, sizes=SQ_SIZES + ZERO_SHOT, other_decodes: bool = True) -> None:
     print(f"\n1. Squared distances, L = 5, generator `{gen_name}` ({graphs} graphs per cell; N = 100: "
           f"{large_graphs}, N = 200: {graphs_200})", flush=True)
-    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % 1 hop  E % argmax  limit E %  conflict-free %"
-          "  target")
+    print("     N  D_com %   F1 %  limit F1 %  F1/limit    E %  E % refined  E % 1 hop  E % argmax  limit E %"
+          "  conflict-free %  target")
     cells = []
     for n in sizes:
         for di, dens in enumerate(SQ_DENSITIES):
@@ -86,7 +92,7 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
             count = graphs_200 if n == 200 else large_graphs if n in ZERO_SHOT else graphs
             ts = test_set(gen_name, n, dens, count, "sqdist",
                           TEST_SEED + 100 * n + di + (0 if gen_name == "generate" else 50_000))
-            c, = evaluate(path, [ts])
+            c, = evaluate(path, [ts], refine=True)
             if other_decodes:
                 one_hop, = evaluate(path, [ts], with_limit=False, decode_hops=1)
                 paper, = evaluate(path, [ts], with_limit=False, decode="argmax")
@@ -99,7 +105,8 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
                           "generator": gen_name, "graphs": count,
                           "seconds": time.perf_counter() - t0})
             print(f"    {n:>3}  {100 * c.density:6.0f}  {100 * c.f1:5.1f}  {100 * c.limit_f1:9.1f}  {ratio:8.2f}  "
-                  f"{c.gap_percent:6.1f}  {one_hop.gap_percent:9.1f}  {paper.gap_percent:10.1f}  "
+                  f"{c.gap_percent:6.1f}  {c.refined_gap_percent:11.1f}  {one_hop.gap_percent:9.1f}  "
+                  f"{paper.gap_percent:10.1f}  "
                   f"{c.limit_gap_percent:8.1f}  "
                   f"{100 * c.conflict_free:14.0f}   "
                   f">= {target}{'  ok' if ratio >= target else '  MISSED'}", flush=True)
@@ -115,8 +122,10 @@ def squared_distances(gen_name: str, path: Path, graphs: int, large_graphs: int,
         if n not in sizes:
             continue
         c = next(c for c in cells if c["robots"] == n and c["density_bin"] == SQ_DENSITIES[1])
-        row(f"[{gen_name}] E % at N = {n}, D = 50 % (limit {c['limit_gap_percent']:.1f} %)",
+        row(f"[{gen_name}] E % at N = {n}, D = 50 %, resolution only (limit {c['limit_gap_percent']:.1f} %)",
             f"{c['gap_percent']:.1f} %", f"<= {target:.0f} %", c["gap_percent"] <= target)
+        row(f"[{gen_name}] E % at N = {n}, D = 50 %, refined as the fleet flies",
+            f"{c['refined_gap_percent']:.1f} %", f"<= {target:.0f} %", c["refined_gap_percent"] <= target)
 
 
 def uniform_costs(gen_name: str, path: Path, graphs: int, results: dict) -> None:

@@ -4,11 +4,12 @@
     nice -n 10 python bench/bench_methods.py --quick    # 100 per cell
 
 The fleet's defaults: L = 5 rounds (the shipped model's), 1,400 B per robot per exchange (one
-Wi-Fi / UDP frame), the shared resolution after the method's rounds. Instances from the second
+Wi-Fi / UDP frame), the shared resolution after the method's rounds, then the refinement with
+4 swap rounds (fleet/refine.py; `--refine 0`: the resolution alone, the table of before). Instances from the second
 generator (`fleet.instances.generate_varied`: the arena grows as 2 sqrt(N) + 4 m, half the goals
 clustered, radio disk graphs), which no model was trained on. Per method and cell: E % of the
 paths flown (after the resolution, conflicts left settled on the way), the conflict-free share at
-decision time, and the exchanges used in all (method + resolution; what the agents' latency is
+decision time, and the exchanges used in all (method + resolution + refinement; what the agents' latency is
 made of, one round trip each). The auction and its DGNN-GA warm start need far more than 5
 rounds: they are also run with a budget of 60 rounds, beside the others at 5.
 """
@@ -45,9 +46,13 @@ def main() -> None:
     ap.add_argument("--graphs", type=int, default=None)
     ap.add_argument("--methods", default=",".join(ROBOT_REGISTRY))
     ap.add_argument("--json", help="write the figures here too")
+    ap.add_argument("--refine", type=int, default=None, help="swap rounds of the refinement (default: the fleet's)")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
     methods = args.methods.split(",")
+    from fleet.refine import DEFAULT_REFINE_ROUNDS
+
+    refine = DEFAULT_REFINE_ROUNDS if args.refine is None else args.refine
     table: dict = {}
     for n in ROBOTS:
         for d in DENSITIES:
@@ -55,14 +60,15 @@ def main() -> None:
             best = hungarian(inst.costs)
             for name, rounds in runs(methods):
                 t0 = time.perf_counter()
-                res = get_method(name, msg_bytes=DEFAULT_MSG_BYTES).assign(inst, rounds)
+                res = get_method(name, msg_bytes=DEFAULT_MSG_BYTES).assign(inst, rounds, refine_rounds=refine,
+                                                                          msg_bytes=DEFAULT_MSG_BYTES)
                 flown = complete_on_the_way(res.assignment, inst.costs)
                 table[(name, rounds, n, d)] = {
                     "E": float(gap_percent(inst.costs, flown, best).mean()),
                     "conflict_free": float(res.conflict_free.mean()),
                     "exchanges": float(res.exchanges.mean()), "seconds": time.perf_counter() - t0}
     print(f"E % flown (mean) | conflict-free % at decision | exchanges in all (mean); {graphs} hidden-style "
-          f"instances per cell, L = {L}, {DEFAULT_MSG_BYTES} B per message")
+          f"instances per cell, L = {L}, {DEFAULT_MSG_BYTES} B per message, refinement: {refine} swap rounds")
     cells = [(n, d) for n in ROBOTS for d in DENSITIES]
     print(f"{'method':<22}" + "".join(f"{f'N={n} D={int(100 * d)}%':>22}" for n, d in cells) + f"{'mean E %':>10}")
     for name, rounds in runs(methods):

@@ -37,8 +37,12 @@ def assign(
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
+    refine: int = typer.Option(4, "--refine", help="after the resolution: settle what it left between robots "
+                               "that do not hear each other, then this many rounds of neighbour goal swaps "
+                               "(fleet/refine.py; the fleet's `refine`, default 4); 0: off"),
     exchanges_max: int | None = typer.Option(None, "--exchanges-max",
-                                             help="cap on message exchanges in all (method + resolution)"),
+                                             help="cap on message exchanges of the method and the resolution "
+                                                  "(the refinement comes after)"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
                                   "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
     as_json: bool = typer.Option(False, "--json", help="print a JSON summary"),
@@ -53,6 +57,12 @@ def assign(
     if exchanges_max is not None and exchanges_max < 0:
         raise FleetError(f"--exchanges-max must be >= 0, got {exchanges_max}")
     budget = cli_msg_bytes(msg_bytes)
+    from fleet.refine import check_refine_rounds
+
+    try:
+        refine = check_refine_rounds(refine)
+    except ValueError as exc:
+        raise FleetError(f"--{exc}") from None
     inst = load(inp)
     options = {}
     if method in ("dgnn", "dgnn-auction") and checkpoint is not None:
@@ -75,7 +85,8 @@ def assign(
         raise FleetError(str(exc)) from None
     t0 = time.perf_counter()
     try:
-        result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve, exchanges_max=exchanges_max)
+        result = m.assign(inst, rounds, seed=seed, resolve_conflicts=not no_resolve, exchanges_max=exchanges_max,
+                          refine_rounds=refine, msg_bytes=budget)
     except ValueError as exc:
         if "msg_bytes" not in str(exc):
             raise
@@ -87,6 +98,8 @@ def assign(
               "rounds_used": result.choice.rounds_used.astype(np.int64),
               "resolution_rounds": result.resolution_rounds.astype(np.int64),
               "exchanges": result.exchanges.astype(np.int64)}
+    if result.refine_exchanges is not None:
+        arrays["refine_exchanges"] = result.refine_exchanges.astype(np.int64)
     if result.choice.scores is not None:
         arrays["scores"] = result.choice.scores.astype(np.float32)
     if out.suffix != ".npz":  # numpy would add it; the path printed must be the one written
@@ -100,7 +113,8 @@ def assign(
     gap = gap_percent(inst.costs, result.assignment, hungarian(inst.costs))
     summary = {
         "method": method, "rounds": rounds, "instances": inst.batch, "robots": inst.robots,
-        "goals": inst.goals, "msg_bytes": budget, "seconds": round(seconds, 4),
+        "goals": inst.goals, "msg_bytes": budget, "refine": refine if not no_resolve else 0,
+        "seconds": round(seconds, 4),
         "conflict_free": float(result.conflict_free.mean()),
         "gap_percent_mean": float(gap.mean()), "exchanges_mean": float(result.exchanges.mean()),
         "exchanges_max": int(result.exchanges.max()), "out": str(out),
@@ -264,10 +278,13 @@ def evaluate(
     out: Path | None = typer.Option(None, "--out", help="folder for the PNG plot and results.json"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes; "
                                   "a model whose message does not fit is refused; 0 or 'none': unlimited"),
+    refine: int = typer.Option(4, "--refine", help="also E % after the refinement that follows the resolution "
+                               "in the fleet (this many swap rounds, fleet/refine.py); 0: not measured"),
     as_json: bool = typer.Option(False, "--json", help="print the cells as JSON"),
 ) -> None:
     """Evaluate DGNN-GA models as the paper does: F1 per team size and density, E %, conflict-free share.
-    E % is after the resolution: X is the mean message exchanges in all (L + resolution rounds)."""
+    E % is after the resolution: X is the mean message exchanges in all (L + resolution rounds); refined
+    E % and X add the refinement the fleet runs after it."""
     from rich.console import Console
     from rich.table import Table
 
@@ -289,6 +306,12 @@ def evaluate(
     if cost not in ("uniform", "sqdist"):
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
     budget = cli_msg_bytes(msg_bytes)
+    from fleet.refine import check_refine_rounds
+
+    try:
+        refine = check_refine_rounds(refine)
+    except ValueError as exc:
+        raise FleetError(f"--{exc}") from None
     models = {p.stem: p for p in checkpoint} if checkpoint else {"default": None}
     sent = {}
     for name, p in models.items():
@@ -301,7 +324,8 @@ def evaluate(
     sets = make_test_sets(sizes, bin_list, graphs, cost, seed)
     err = Console(stderr=True)
     with err.status("evaluating") as status:
-        cells = evaluate_models(models, sets, with_limit=limit, progress=lambda s: status.update(s))
+        cells = evaluate_models(models, sets, with_limit=limit, progress=lambda s: status.update(s),
+                                refine_rounds=refine, msg_bytes=budget)
     summary = summarize(cells)
     # Bytes of one robot's message per model (at the largest N), beside the budget it was held to.
     budgets = {"msg_bytes": budget, "message_bytes": sent}
@@ -316,13 +340,15 @@ def evaluate(
     console = Console()
     for model, per in summary.items():
         table = Table(title=f"{model}: {cost} costs, {graphs} graphs per cell")
-        for col in ("N", "density %", "F1 %", "limit F1 %", "decoded F1 %", "E %", "X", "limit E %", "limit X",
-                    "conflict-free %"):
+        for col in ("N", "density %", "F1 %", "limit F1 %", "decoded F1 %", "E %", "X", "refined E %", "refined X",
+                    "limit E %", "limit X", "conflict-free %"):
             table.add_column(col, justify="right")
         for c in (c for c in cells if c.model == model):
             table.add_row(str(c.robots), f"{100 * c.density:.0f}", f"{100 * c.f1:.1f}",
                           "-" if c.limit_f1 is None else f"{100 * c.limit_f1:.1f}", f"{100 * c.decoded_f1:.1f}",
                           f"{c.gap_percent:.1f}", "-" if c.exchanges is None else f"{c.exchanges:.1f}",
+                          "-" if c.refined_gap_percent is None else f"{c.refined_gap_percent:.1f}",
+                          "-" if c.refined_exchanges is None else f"{c.refined_exchanges:.1f}",
                           "-" if c.limit_gap_percent is None else f"{c.limit_gap_percent:.1f}",
                           "-" if c.limit_exchanges is None else f"{c.limit_exchanges:.1f}",
                           f"{100 * c.conflict_free:.0f}")

@@ -15,7 +15,7 @@ from fleet.errors import FleetError
 
 CSV_COLUMNS = ("method", "schedule", "robots", "rounds", "density", "density_measured", "comm_range", "runs",
                "mean", "q1", "median", "q3", "min", "max", "start_conflicts", "met_switches", "improve_switches",
-               "unmet_at_end", "arrived", "rounds_used", "converged", "exchanges", "msg_bytes", "seconds")
+               "unmet_at_end", "arrived", "rounds_used", "converged", "exchanges", "msg_bytes", "refine", "seconds")
 
 
 def register(app: typer.Typer) -> None:
@@ -58,12 +58,21 @@ def sim(
                                                  "ones, one per L (repeat the option)"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
                                   "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
+    refine: int = typer.Option(0, "--refine", help="swap rounds of a refinement of the start, as the fleet runs "
+                               "it (fleet/refine.py; the fleet and `fleet assign` default to 4); 0: the paper's "
+                               "start, as its Table II and Fig. 6"),
 ) -> None:
     """Drive the robots for T seconds with each method and score the paths driven (E %, eq. 16)."""
     from fleet import sim as fsim
     from fleet.commands_learning import cli_msg_bytes
 
     budget = cli_msg_bytes(msg_bytes)
+    from fleet.refine import check_refine_rounds
+
+    try:
+        refine = check_refine_rounds(refine)
+    except ValueError as exc:
+        raise FleetError(f"--{exc}") from None
     motion = fsim.Motion(duration=duration, dt=dt, speed=speed)
     rounds_list = _ints(rounds, "--rounds") if rounds else (fsim.QUICK_ROUNDS if quick else fsim.DEFAULT_ROUNDS)
     if min(rounds_list) < 0:
@@ -87,7 +96,8 @@ def sim(
         densities=(_floats(densities, "--densities") if densities
                    else (fsim.QUICK_DENSITIES if quick else fsim.DEFAULT_DENSITIES)),
         runs=runs if runs is not None else (fsim.QUICK_RUNS if quick else 100),
-        seed=seed, motion=motion, skip=skip, checkpoints=tuple(sorted(checkpoints.items())), msg_bytes=budget)
+        seed=seed, motion=motion, skip=skip, checkpoints=tuple(sorted(checkpoints.items())), msg_bytes=budget,
+        refine=refine)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -94,30 +94,42 @@ class Cell:
     # Mean message exchanges in all: the L rounds plus the resolution's (E % is at these, not at L).
     exchanges: float | None = None
     limit_exchanges: float | None = None
+    # E % and exchanges in all when the refinement (fleet.refine) follows the resolution, as the fleet runs it.
+    refined_gap_percent: float | None = None
+    refined_exchanges: float | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray):
+def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, refine_rounds: int = 0,
+                  msg_bytes: int | None = None):
     """The shared resolution as `Method.assign` runs it: with M < N goals the robots see the hold
-    columns (a robot that holds, -1, claims one), and who ends on one holds (-1)."""
+    columns (a robot that holds, -1, claims one), and who ends on one holds (-1). `refine_rounds`
+    > 0: the refinement follows (fleet.refine); its exchanges are added to `rounds`."""
     from fleet.methods.per_robot import pad_holds, unpad
     from fleet.resolve import count_conflicts
 
     b, n, m = costs.shape
-    if m >= n:
-        return resolve(choice, costs, adjacency)
-    # The k-th robot that holds claims hold column k (they are all alike; more holders than holds share).
-    rank = np.cumsum(choice < 0, axis=1) - 1
-    res = resolve(np.where(choice < 0, m + rank % (n - m), choice), pad_holds(costs, n), adjacency)
+    padded = costs if m >= n else pad_holds(costs, n)
+    if m < n:
+        # The k-th robot that holds claims hold column k (they are all alike; more holders than holds share).
+        rank = np.cumsum(choice < 0, axis=1) - 1
+        choice = np.where(choice < 0, m + rank % (n - m), choice)
+    res = resolve(choice, padded, adjacency)
+    if refine_rounds > 0:
+        from fleet.refine import refine
+
+        res.assignment, extra = refine(res.assignment, padded, adjacency, refine_rounds, msg_bytes)
+        res.rounds = res.rounds + extra
     res.assignment = unpad(res.assignment, m)
     res.conflicts = count_conflicts(res.assignment)  # robots that hold share no goal
     return res
 
 
 def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndarray | None,
-                     limit: np.ndarray | None, rounds: int | None = None) -> Cell:
+                     limit: np.ndarray | None, rounds: int | None = None, refine_rounds: int = 0,
+                     msg_bytes: int | None = None) -> Cell:
     inst = ts.inst
     label = ts.label
     decoded = one_hot(choice, inst.goals)
@@ -128,6 +140,11 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
                 float((res.conflicts == 0).mean()))
     if rounds is not None:
         cell.exchanges = float(rounds + res.rounds.mean())
+    if refine_rounds > 0:
+        refined = resolve_holds(choice, inst.costs, inst.adjacency, refine_rounds, msg_bytes)
+        cell.refined_gap_percent = float(gap_percent(inst.costs, refined.assignment, ts.optimal).mean())
+        if rounds is not None:
+            cell.refined_exchanges = float(rounds + refined.rounds.mean())
     if limit is not None:
         cell.limit_f1 = f1_score(one_hot(limit, inst.goals), label)
         lres = resolve_holds(limit, inst.costs, inst.adjacency)
@@ -138,7 +155,8 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
 
 
 def evaluate_models(models: dict[str, Path | None], sets: Sequence[TestSet], with_limit: bool = True,
-                    progress: Callable[[str], None] | None = None) -> list[Cell]:
+                    progress: Callable[[str], None] | None = None, refine_rounds: int = 0,
+                    msg_bytes: int | None = None) -> list[Cell]:
     """Evaluate each named model file (None: the shipped default) on every test set."""
     from fleet.methods.dgnn import DGNNMethod
 
@@ -156,7 +174,8 @@ def evaluate_models(models: dict[str, Path | None], sets: Sequence[TestSet], wit
                 if (si, rounds) not in limits:
                     limits[(si, rounds)] = information_limit(ts.inst, rounds)
                 limit = limits[(si, rounds)]
-            cells.append(evaluate_choices(name, ts, choice.assignment, choice.scores, limit, rounds))
+            cells.append(evaluate_choices(name, ts, choice.assignment, choice.scores, limit, rounds,
+                                          refine_rounds, msg_bytes))
     return cells
 
 

@@ -10,7 +10,8 @@ messages to publish and the decision out. No sockets, no threads, no clock of it
 
 The phases: the start barrier (every robot that was ready when the goal set came has joined, sat
 out or left), the method's exchanges (any RobotMethod of fleet.methods.ROBOT_REGISTRY), the
-shared conflict resolution (fleet.methods.per_robot.ResolutionRobot), the decision. Each exchange
+shared conflict resolution (fleet.methods.per_robot.ResolutionRobot), when the fleet's plan asks
+for it the refinement (fleet.refine: "settle", then "swap"), the decision. Each exchange
 waits for the neighbours' messages of that exchange, until a neighbour is known to have stopped
 (a `final` message or its decision stands for it), has left (its ready token is gone), or the
 round timeout passes; then it goes on without the missing ones, and says so. Late messages (of an
@@ -49,6 +50,10 @@ from fleet.methods.per_robot import (
     shared_start,
     unpad,
 )
+from fleet.refine import SettleRobot, SwapRobot, phase_contexts
+from fleet.resolve import RobotResolver
+
+PHASES = wire.EXCHANGE_PHASES  # round, resolve, settle, swap: the exchange phases, in order
 
 # A kept goal's robot prices every other goal at this many times (1 + its dearest cost) more.
 KEEP_FACTOR = 1e3
@@ -127,6 +132,11 @@ class Plan:
     exchanges_max: int | None = None
     msg_bytes: int | None = None
     resend_share: float = RESEND_SHARE  # a waiting robot repeats its messages after this share of a timeout; 0: never
+    refine_rounds: int = 0  # > 0: the refinement (fleet.refine) after the resolution, with this many swap rounds
+
+    def last_phase(self) -> str:
+        """The phase whose final message is a robot's decision (a claim: goal and cost)."""
+        return "swap" if self.refine_rounds > 0 else "resolve"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,13 +178,13 @@ class MissionProtocol:
         self.ready = set(ready) | {me}
         self.expected = set(self.ready)
         self.arrived = now
-        self.phase = "new"  # new, join, round, resolve, decided, sat_out
+        self.phase = "new"  # new, join, round, resolve, settle, swap, decided, sat_out
         self.joins: dict[str, wire.Join] = {}
         # phase -> exchange -> sender -> candidate messages, in arrival order: the first that passes
         # the method's checks when the exchange is processed is used (a forged or broken message
         # that came first cannot shut the real one out).
-        self.inbox: dict[str, dict[int, dict[str, list[wire.Exchange]]]] = {"round": {}, "resolve": {}}
-        self.final: dict[str, dict[str, wire.Exchange]] = {"round": {}, "resolve": {}}
+        self.inbox: dict[str, dict[int, dict[str, list[wire.Exchange]]]] = {p: {} for p in PHASES}
+        self.final: dict[str, dict[str, wire.Exchange]] = {p: {} for p in PHASES}
         self.done: dict[str, wire.Done] = {}
         self.invalid: collections.Counter = collections.Counter()
         self.dropped: collections.Counter = collections.Counter()
@@ -194,6 +204,9 @@ class MissionProtocol:
         self.hear: frozenset[str] | None = None  # neighbours, once the barrier is past
         self.robot: RobotMethod | None = None
         self.resolution: ResolutionRobot | None = None
+        self.settling: SettleRobot | None = None  # the refinement's phases (Plan.refine_rounds > 0)
+        self.swapping: SwapRobot | None = None
+        self.flight: RobotResolver | None = None  # the decision, as the in-flight resolution goes on from it
         self.position: tuple[float, float, float] | None = None
         self.costs: np.ndarray | None = None
         self.exchange = 0
@@ -316,7 +329,7 @@ class MissionProtocol:
 
     def deadline(self) -> float | None:
         """When `poll` should be called at the latest: the phase's timeout, or the next repeat."""
-        if self.phase not in ("join", "round", "resolve"):
+        if self.phase != "join" and self.phase not in PHASES:
             return None
         return min(t for t in (self._deadline, self._resend_at) if t is not None)
 
@@ -333,7 +346,7 @@ class MissionProtocol:
         mission = self.goals.mission
         if self.phase == "join":
             return "join", mission, 0, {r for r in self.expected if r not in self.joins and r in self.ready}
-        if self.phase in ("round", "resolve"):
+        if self.phase in PHASES:
             return self.phase, mission, self.exchange, {n for n in self.neighbours
                                                         if not (self._heard(self.phase, n) or self._gone(n))}
         return None
@@ -342,7 +355,7 @@ class MissionProtocol:
         """Advance as far as the messages received (and the clock) allow; returns what to publish
         (wire messages), Notes, and at the end one Decided."""
         out: list = self.answers(now)
-        while self.phase in ("join", "round", "resolve"):
+        while self.phase == "join" or self.phase in PHASES:
             ready = self.can_advance()
             if not ready and (self._deadline is None or now < self._deadline):
                 if self._resend_at is not None and now >= self._resend_at:
@@ -469,7 +482,7 @@ class MissionProtocol:
 
     def _start_phase(self, phase: str, now: float, out: list, first_sent: bool = False) -> None:
         self.phase, self.exchange, self.phase_started = phase, 0, now
-        robot = self.robot if phase == "round" else self.resolution
+        robot = self._robot_of(phase)
         if robot.done():  # a budget of 0 exchanges
             self._end_phase(now, out)
             return
@@ -481,7 +494,7 @@ class MissionProtocol:
 
     def _finish_exchange(self, now: float, out: list) -> None:
         phase, e = self.phase, self.exchange
-        robot = self.robot if phase == "round" else self.resolution
+        robot = self._robot_of(phase)
         received, missing = {}, []
         for n in self.neighbours:
             msg = self._take(phase, n)
@@ -504,8 +517,8 @@ class MissionProtocol:
             self.rounds_ms.append(round(1000 * (now - self._exchange_started), 3))
         if robot.done():
             # It stands by its last message: after a fixed point (its neighbours may not have seen
-            # it yet), and after the resolution, where its final claim is its decision.
-            if phase == "resolve" or robot.exchange < robot.budget:
+            # it yet), and after the resolution and the swaps, where its final claim is its decision.
+            if phase in ("resolve", "swap") or robot.exchange < robot.budget:
                 out.append(self._exchange(phase, e + 1, robot.outgoing(), final=True))
             self._end_phase(now, out)
             return
@@ -524,6 +537,16 @@ class MissionProtocol:
                                               self.choice)
             self._start_phase("resolve", now, out)
             return
+        if self.phase == "resolve" and self.plan.refine_rounds > 0:
+            settle_ctx, _ = phase_contexts(self._context(), self.plan.refine_rounds)
+            self.settling = SettleRobot(settle_ctx, self.costs, self.resolution.decision())
+            self._start_phase("settle", now, out)
+            return
+        if self.phase == "settle":
+            _, swap_ctx = phase_contexts(self._context(), self.plan.refine_rounds)
+            self.swapping = SwapRobot(swap_ctx, self.costs, self.settling.decision())
+            self._start_phase("swap", now, out)
+            return
         self._decide(now, out)
 
     def _refuse(self, now: float, out: list, reason: str) -> None:
@@ -534,28 +557,33 @@ class MissionProtocol:
         ctx = padded_context(RobotContext(self.index[self.me], len(self.participants), len(self.goals.ids),
                                           tuple(self.index[k] for k in self.neighbours), self.hops, 0))
         self.resolution = ResolutionRobot(ctx, self.costs, -1)
+        self.settling = self.swapping = None
         self._decide(now, out)
 
     def _decide(self, now: float, out: list) -> None:
         self.phase = "decided"
         self._deadline = self._resend_at = None
         m = len(self.goals.ids)
-        goal, _ = self.resolution.resolver.claim()
+        self.flight = self._flight_resolver()
+        goal, _ = self.flight.claim()
         goal, self.choice = unpad(goal, m), unpad(self.choice, m)  # a hold column: this robot holds
         # What the goal costs to fly to (the method may have seen penalties for a kept goal or priorities).
         cost = float(self.raw_costs[goal]) if goal >= 0 else float("inf")
         scores = self.robot.scores()[:m] if hasattr(self.robot, "scores") else np.zeros(0)
         res_rounds = self.resolution.exchanges_used()
+        refined = [r for r in (self.settling, self.swapping) if r is not None]
+        refine_used = sum(r.exchanges_used() for r in refined)
         timings = {"arrived": self.arrived + self.wall_offset, "decided": now + self.wall_offset,
                    "total_ms": round(1000 * (now - self.arrived), 3), "barrier_ms": round(self.barrier_ms, 3),
                    "rounds_ms": self.rounds_ms[:256], "resolve_rounds": res_rounds,
-                   "exchanges_sent": (self.robot.exchange if self.robot else 0) + self.resolution.exchange,
+                   "exchanges_sent": (self.robot.exchange if self.robot else 0) + self.resolution.exchange
+                   + sum(r.exchange for r in refined), "refine_exchanges": refine_used,
                    "timeouts": self.timeouts, "resent": self.resent,
                    "neighbours": len(self.neighbours), "participants": len(self.participants)}
         self.result = wire.Done(self.fleet, self.goals.mission, self.me, goal,
                                 self.goals.ids[goal] if goal >= 0 else None, cost, self.choice, self.position,
                                 np.asarray(scores, dtype=np.float32), tuple(self.participants), timings,
-                                self.plan.method, self.method_exchanges + res_rounds)
+                                self.plan.method, self.method_exchanges + res_rounds + refine_used)
         out.append(self.result)
         out.append(Decided(self.result))
 
@@ -601,21 +629,47 @@ class MissionProtocol:
                                            self.plan.msg_bytes, self.adjacency,
                                            exchanges_max=self.plan.exchanges_max))
 
+    def _robot_of(self, phase: str) -> RobotMethod | None:
+        """The robot of an exchange phase (None before the phase has started)."""
+        return {"round": self.robot, "resolve": self.resolution, "settle": self.settling,
+                "swap": self.swapping}[phase]
+
+    def _flight_resolver(self) -> RobotResolver:
+        """The decision as the in-flight resolution goes on from it: the resolution's resolver, or
+        after the refinement one on its goal that remembers the goals lost on the way there."""
+        if self.swapping is None:
+            return self.resolution.resolver
+        resolver = RobotResolver(self.resolution.resolver.robot_id, self.resolution.costs, self.swapping.decision())
+        resolver.lost = self.resolution.resolver.lost | self.settling.lost
+        if resolver.choice >= 0:
+            resolver.lost[resolver.choice] = False
+        return resolver
+
     def _make_robot(self, ctx: RobotContext) -> RobotMethod:
         return self.cls(ctx, self.costs, **self.options)
 
     def _exchange(self, phase: str, rnd: int, fields: dict, final: bool = False, record: bool = True) -> wire.Exchange:
-        method = self.plan.method if phase == "round" else ResolutionRobot.name
+        method = self._method_of(phase)
         msg = wire.Exchange(self.fleet, self.goals.mission, self.me, phase, rnd, method, fields, final)
         if record:  # kept for repeats and answers (an exchange 0 that rides on the join goes with it)
             self._history[phase, rnd] = msg
         return msg
 
+    def _class_of(self, phase: str) -> type[RobotMethod] | None:
+        refine = self.plan.refine_rounds > 0
+        return {"round": self.cls, "resolve": ResolutionRobot, "settle": SettleRobot if refine else None,
+                "swap": SwapRobot if refine else None}[phase]
+
+    def _method_of(self, phase: str) -> str:
+        return self.plan.method if phase == "round" else self._class_of(phase).name
+
     def _valid(self, msg: wire.Exchange) -> bool:
         """On arrival: the fleet's method, and the method's field schema."""
-        cls = self.cls if msg.phase == "round" else ResolutionRobot
-        want = self.plan.method if msg.phase == "round" else ResolutionRobot.name
+        cls = self._class_of(msg.phase)
         try:
+            if cls is None:
+                raise MessageError("phase", f"{msg.robot} sent a {msg.phase} exchange, this fleet does not refine")
+            want = self._method_of(msg.phase)
             if msg.method != want:
                 raise MessageError("method", f"{msg.robot} runs {msg.method!r}, this fleet {want!r}")
             # Bounds for any participant count (hold columns included); the method checks the rest.
@@ -629,8 +683,8 @@ class MissionProtocol:
     def _checked(self, msg: wire.Exchange) -> bool:
         """When its exchange is processed: the method's own checks, which may depend on the state
         the robot is in at that exchange (a stage of dgnn-auction, the mission's model)."""
-        robot = self.robot if msg.phase == "round" else self.resolution
-        if robot is None:  # a join before our own start: its exchange 0 is checked when taken
+        robot = self._robot_of(msg.phase)
+        if robot is None:  # a join before our own start, or a phase not started: checked when taken
             return True
         try:
             robot.check(msg.fields)
@@ -641,7 +695,7 @@ class MissionProtocol:
 
     def _past(self, phase: str, rnd: int) -> bool:
         """An exchange this robot has finished (neighbours may still be at it: nothing to count)."""
-        order = ("new", "join", "round", "resolve", "decided")
+        order = ("new", "join", *PHASES, "decided")
         if self.phase not in order or order.index(self.phase) > order.index(phase):
             return True
         return self.phase == phase and rnd < self.exchange
@@ -670,7 +724,7 @@ class MissionProtocol:
         if fin is not None and fin.round <= self.exchange:
             return fin.fields
         if phase == "resolve" and robot in self.done:
-            d = self.done[robot]  # finished before us: its decision is its claim from now on
+            d = self.done[robot]  # finished before us: its decision stands for its claim
             return {"goal": d.goal, "cost": d.cost}
         return None
 

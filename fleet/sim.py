@@ -467,11 +467,12 @@ def moving_round(method: str, goals: int, msg_bytes: int | None = None) -> Impro
 
 def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int | None, seed: int,
                motion: Motion = Motion(), checkpoint: str | None = None, msg_bytes: int | None = None,
-               **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
+               refine_rounds: int = 0, **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
     """One method on a batch of instances: its start, then the motion. Also returns what the
     method reported at the start (rounds used, converged) and the message exchanges of each run:
     the method's and the start resolution's, or for LH and D-CAPT their two a time step (request
-    and reply) until the run settled. `msg_bytes` caps one robot's message in one exchange."""
+    and reply) until the run settled. `msg_bytes` caps one robot's message in one exchange;
+    `refine_rounds` > 0: the start assignment is refined (fleet.refine) before the robots move."""
     b, n, m = inst.costs.shape
     rng = np.random.default_rng(seed)
     if method in MOVING_METHODS:
@@ -485,7 +486,8 @@ def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int
         info = {"rounds_used": np.full(b, motion.steps), "converged": np.zeros(b, dtype=bool),
                 "exchanges": per_round * outcome.steps_active}
         return outcome, info
-    result = _method(method, checkpoint, msg_bytes).assign(inst, int(rounds), seed=seed, resolve_conflicts=True)
+    result = _method(method, checkpoint, msg_bytes).assign(inst, int(rounds), seed=seed, resolve_conflicts=True,
+                                                           refine_rounds=refine_rounds, msg_bytes=msg_bytes)
     outcome = simulate(inst.robot_pos, inst.goal_pos, comm_range, result.assignment, motion, **sim_options)
     return outcome, {"rounds_used": result.choice.rounds_used, "converged": result.choice.converged,
                      "exchanges": result.exchanges}
@@ -506,6 +508,7 @@ class Grid:
     skip: frozenset[tuple[str, int]] = frozenset()  # (method, L) that cannot run here
     checkpoints: tuple[tuple[int, str], ...] = ()  # (L, DGNN-GA model file) instead of the shipped ones
     msg_bytes: int | None = DEFAULT_MSG_BYTES  # cap on one robot's message in one exchange (None: unlimited)
+    refine: int = 0  # swap rounds of the start's refinement (fleet.refine); 0: the paper's start
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -540,6 +543,7 @@ class Task:
     motion: Motion
     checkpoints: tuple[tuple[int, str], ...] = ()
     msg_bytes: int | None = DEFAULT_MSG_BYTES
+    refine: int = 0
 
 
 def instance_seed(seed: int, robots: int) -> int:
@@ -565,7 +569,7 @@ def run_task(task: Task) -> list[dict]:
         checkpoint = dict(task.checkpoints).get(rounds) if task.method == "dgnn" else None
         outcome, info = run_method(inst, comm_range, task.method, rounds,
                                    method_seed(task.seed, task.robots, task.density_index, task.method), task.motion,
-                                   checkpoint=checkpoint, msg_bytes=task.msg_bytes)
+                                   checkpoint=checkpoint, msg_bytes=task.msg_bytes, refine_rounds=task.refine)
         gap = outcome.gap
         q1, median, q3 = np.percentile(gap, [25, 50, 75])
         rows.append({
@@ -581,6 +585,7 @@ def run_task(task: Task) -> list[dict]:
             "arrived": float(np.isfinite(outcome.arrival).mean()),
             "rounds_used": float(np.mean(info["rounds_used"])), "converged": float(np.mean(info["converged"])),
             "exchanges": float(np.mean(info["exchanges"])), "msg_bytes": task.msg_bytes,
+            "refine": task.refine if task.method not in MOVING_METHODS else 0,
             "gaps": gap,
         })
     seconds = time.perf_counter() - t0
@@ -598,7 +603,7 @@ def tasks_for(grid: Grid) -> list[Task]:
         for robots in grid.robots:
             for k, density in enumerate(grid.densities):
                 tasks.append(Task(method, robots, float(density), k, rounds, grid.runs, grid.seed, grid.motion,
-                                  grid.checkpoints, grid.msg_bytes))
+                                  grid.checkpoints, grid.msg_bytes, grid.refine))
     return tasks
 
 

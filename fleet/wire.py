@@ -128,13 +128,23 @@ def _to(fleet: str, to: str | None) -> str:
     return prefix(fleet) if to is None else f"{prefix(fleet)}/to/{to}"
 
 
+# The phases of a mission's exchanges, in order: the method's rounds, the conflict resolution, and
+# the refinement's two (fleet.refine); each has its key segment and its message kind.
+EXCHANGE_PHASES = ("round", "resolve", "settle", "swap")
+
+
+def exchange_key(fleet: str, mission: str, phase: str, rnd: int, robot: str, to: str | None = None) -> str:
+    """An exchange of a phase, broadcast or (`to`) addressed to one neighbour."""
+    return f"{_to(fleet, to)}/mission/{mission}/{phase}/{rnd}/{robot}"
+
+
 def round_key(fleet: str, mission: str, rnd: int, robot: str, to: str | None = None) -> str:
     """A method exchange, broadcast or (`to`) addressed to one neighbour."""
-    return f"{_to(fleet, to)}/mission/{mission}/round/{rnd}/{robot}"
+    return exchange_key(fleet, mission, "round", rnd, robot, to)
 
 
 def claim_key(fleet: str, mission: str, rnd: int, robot: str, to: str | None = None) -> str:
-    return f"{_to(fleet, to)}/mission/{mission}/resolve/{rnd}/{robot}"
+    return exchange_key(fleet, mission, "resolve", rnd, robot, to)
 
 
 def done_key(fleet: str, mission: str, robot: str) -> str:
@@ -147,8 +157,7 @@ def message_key(msg, to: str | None = None) -> str:
     if isinstance(msg, Join):
         return join_key(msg.fleet, msg.mission, msg.robot)
     if isinstance(msg, Exchange):
-        make = round_key if msg.phase == "round" else claim_key
-        return make(msg.fleet, msg.mission, msg.round, msg.robot, to)
+        return exchange_key(msg.fleet, msg.mission, msg.phase, msg.round, msg.robot, to)
     if isinstance(msg, Done):
         return done_key(msg.fleet, msg.mission, msg.robot)
     raise TypeError(f"not a mission message: {type(msg).__name__}")
@@ -156,7 +165,7 @@ def message_key(msg, to: str | None = None) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Key:
-    kind: str  # goals, command, state, replan, join, round, claim, done
+    kind: str  # goals, command, state, replan, join, round, claim, settle, swap, done
     fleet: str
     robot: str | None = None
     mission: str | None = None
@@ -166,8 +175,8 @@ class Key:
 
 _KEY = re.compile(r"fleet/([^/]+)/([^/]+)/(?:gs/(goals|command)|(state|flight|replan|current)/([^/]+)"
                   r"|done/([^/]+)/([^/]+)"
-                  r"|(?:to/([^/]+)/)?mission/([^/]+)/(?:(join)/([^/]+)|(round|resolve)/([0-9]{1,4})/([^/]+)))")
-_CLAIM_KIND = {"round": "round", "resolve": "claim"}
+                  r"|(?:to/([^/]+)/)?mission/([^/]+)/(?:(join)/([^/]+)|(round|resolve|settle|swap)/([0-9]{1,4})/([^/]+)))")
+_CLAIM_KIND = {"round": "round", "resolve": "claim", "settle": "settle", "swap": "swap"}
 
 
 def parse_key(key: str) -> Key:
@@ -199,7 +208,7 @@ def parse_key(key: str) -> Key:
     return Key(_CLAIM_KIND[rr], fleet, _robot(rr_robot), mission, int(rnd), None if to is None else _robot(to))
 
 
-_PEEK_PHASES = frozenset(("round", "resolve", "join"))
+_PEEK_PHASES = frozenset((*EXCHANGE_PHASES, "join"))
 
 
 def peek_key(key: str) -> tuple[str, str, int, str] | None:
@@ -207,7 +216,7 @@ def peek_key(key: str) -> tuple[str, str, int, str] | None:
 
     For the agent's receive path, which files messages raw and must tell from the key alone whether
     one completes what it waits for; `parse_key` and `decode` judge the message when it is read.
-    The phase is the protocol's ("join", "round", "resolve"); a join's exchange is 0."""
+    The phase is the protocol's ("join" or one of EXCHANGE_PHASES); a join's exchange is 0."""
     parts = key.split("/")
     if len(parts) > 7 and parts[3] == "to":
         del parts[3:5]
@@ -363,15 +372,16 @@ class Join:
 
 @dataclasses.dataclass(frozen=True)
 class Exchange:
-    """One exchange of one robot: a round of the mission's method (`phase` "round") or of the
-    conflict resolution ("resolve"). `fields` are the method's message (fleet.methods.per_robot:
-    each method lists its fields; scalars are ints or floats, tensors numpy arrays). `final`: the
+    """One exchange of one robot: a round of the mission's method (`phase` "round"), of the
+    conflict resolution ("resolve"), or of the refinement ("settle", "swap"). `fields` are the
+    method's message (fleet.methods.per_robot: each method lists its fields; scalars are ints or
+    floats, tensors numpy arrays). `final`: the
     sender has stopped this phase and stands by this message for every later exchange of it."""
 
     fleet: str
     mission: str
     robot: str
-    phase: str  # "round" or "resolve"
+    phase: str  # one of EXCHANGE_PHASES
     round: int
     method: str
     fields: dict
@@ -456,7 +466,7 @@ def _goal_fields(msg: GoalSet) -> dict:
     return d
 
 
-_PHASE_KIND = {"round": "round", "resolve": "claim"}
+_PHASE_KIND = _CLAIM_KIND
 _KIND_PHASE = {v: k for k, v in _PHASE_KIND.items()}
 _DTYPE_NAME = {np.dtype(dt): dt for dt in TENSOR_DTYPES}
 
@@ -703,8 +713,7 @@ def _done(k: Key, d: dict) -> Done:
 
 
 _DECODERS = {"goals": _goals, "replan": _replan, "command": _command, "state": _state, "join": _join,
-             "round": _exchange,
-             "claim": _exchange, "done": _done}
+             "round": _exchange, "claim": _exchange, "settle": _exchange, "swap": _exchange, "done": _done}
 
 
 def decode_assignment(payload: bytes) -> dict:

@@ -714,7 +714,7 @@ class FaultRunner:
         self.stopped.clear()
 
 
-BUSY = ("joining", "computing", "resolving")  # a state in a mission that has not decided yet
+BUSY = ("joining", "computing", "resolving", "refining")  # a state in a mission that has not decided yet
 
 
 class Tracker:

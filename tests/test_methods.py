@@ -226,7 +226,7 @@ def test_fleet_assign_decode_argmax_is_the_papers_decision(tmp_path):
     inst.save(tmp_path / "x.npz")
     expected = get_method("dgnn", decode="argmax").assign(inst, 5)
     run = subprocess.run([sys.executable, "-m", "fleet.cli", "assign", "--method", "dgnn", "--decode", "argmax",
-                          "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "y.npz")],
+                          "--refine", "0", "--in", str(tmp_path / "x.npz"), "--out", str(tmp_path / "y.npz")],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     with np.load(tmp_path / "y.npz") as out:

@@ -15,6 +15,7 @@ from fleet.instances import Instances, generate, generate_varied, hops
 from fleet.methods import REGISTRY, ROBOT_REGISTRY, get_method, robot_method
 from fleet.methods._common import fields_bound, message_bytes
 from fleet.methods.per_robot import MessageError, check_message, contexts, run_robots, shared_start
+from fleet.refine import DEFAULT_REFINE_ROUNDS
 
 NAMES = list(ROBOT_REGISTRY)
 
@@ -509,7 +510,9 @@ def test_fleet_assign_takes_a_byte_budget(tmp_path):
         assert summary["msg_bytes"] == (None if text in ("none", "0") else int(text))
         results[text] = np.load(out)["assignment"]
     np.testing.assert_array_equal(results["none"], results["0"])
-    np.testing.assert_array_equal(results["380"], batched_method("dhba", 380).assign(inst, 3).assignment)
+    # As the fleet flies it: the resolution, then the refinement under the same budget.
+    expected = batched_method("dhba", 380).assign(inst, 3, refine_rounds=DEFAULT_REFINE_ROUNDS, msg_bytes=380)
+    np.testing.assert_array_equal(results["380"], expected.assignment)
     assert (results["380"] != results["none"]).any()
     for bad in ("abc", "-5", "100"):
         run, _ = assign(bad)

@@ -22,10 +22,12 @@ import zenoh
 
 from fleet import wire
 from fleet.instances import Instances, disk_graph, generate
-from fleet.methods import ROBOT_REGISTRY, robot_method
+from fleet.methods import ROBOT_REGISTRY, get_method, robot_method
+from fleet.methods._common import DEFAULT_MSG_BYTES
 from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS
 from fleet.methods.per_robot import options_for, run_robots, shared_start
 from fleet.mission import mission_seed
+from fleet.refine import DEFAULT_REFINE_ROUNDS
 from fleet.robot import Weights
 from groundstation.launch import launch, random_model
 
@@ -117,6 +119,30 @@ def test_agents_equal_fleet_assign_for_every_method(tmp_path, method, n, seed):
             np.testing.assert_allclose(d.scores, want["scores"][i], atol=1e-5)
 
 
+def test_agents_refine_as_fleet_assign_does(tmp_path):
+    """The refinement over Zenoh: on a sparse team whose resolution leaves two robots that do not hear
+    each other on one goal, the agents settle it and swap before take-off, as `fleet assign` does
+    by default, and differently from the resolution alone (`--refine 0`)."""
+    n = 10
+    inst, comm_range = generate(1, n, density=0.35, seed=53)
+    path = tmp_path / "instance.npz"
+    Instances(inst.costs, inst.adjacency, inst.robot_pos, inst.goal_pos).save(path)
+    with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), round_timeout=2.0, method="dgnn",
+                neighbours={"mode": "range", "range": float(comm_range[0])}) as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(inst.goal_pos[0]), fl.cfg.robot_ids)
+            done = gs.done[g.mission]
+    assert rep["decided"] == n, rep
+    want = fleet_assign(tmp_path, path, "dgnn", L, mission_seed(g.mission))
+    plain = get_method("dgnn", msg_bytes=DEFAULT_MSG_BYTES).assign(inst, L)
+    assert [done[f"r{i}"].goal for i in range(n)] == want["assignment"].tolist()
+    assert want["assignment"].tolist() != plain.assignment[0].tolist()
+    assert plain.conflicts[0] > 0 and len(set(want["assignment"].tolist())) == n
+    assert max(d.exchanges for d in done.values()) == want["exchanges"]
+    assert all(d.timings["refine_exchanges"] > 0 and d.timings["timeouts"] == 0 for d in done.values())
+
+
 @pytest.mark.parametrize("method", ["dgnn", "dhba", "auction"])
 @pytest.mark.parametrize("phase,exchange", [("round", 1), ("resolve", 0)])
 def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
@@ -141,13 +167,13 @@ def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
     assert "fault drill" in fl.log(f"r{victim}")
 
     def drop(ph, e, k, i):
-        return k == victim and ((ph == "resolve" and (phase == "round" or e > exchange))
+        return k == victim and (ph in ("settle", "swap") or (ph == "resolve" and (phase == "round" or e > exchange))
                                 or (ph == "round" and phase == "round" and e > exchange))
 
     cls = robot_method(method)
     ref = run_robots(cls, inst.costs, adjacency, rounds, drop=drop,
-                     start=shared_start(cls, 1, n, n, mission_seed(g.mission)),
-                     **options_for(cls, {"weights": Weights.load()}))
+                     start=shared_start(cls, 1, n, n, mission_seed(g.mission)), refine_rounds=DEFAULT_REFINE_ROUNDS,
+                     msg_bytes=DEFAULT_MSG_BYTES, **options_for(cls, {"weights": Weights.load()}))
     for i in range(n):
         if i != victim:
             assert done[f"r{i}"].goal == ref.assignment[0, i], i

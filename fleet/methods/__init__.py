@@ -77,11 +77,13 @@ class AssignResult:
     resolution_rounds: np.ndarray  # int [B]
     conflicts: np.ndarray  # int [B]: robots still sharing a goal with another at the end
     method_exchanges: np.ndarray  # int [B]: message exchanges of the method itself
+    refine_exchanges: np.ndarray | None = None  # int [B]: the refinement's (fleet.refine), when it ran
 
     @property
     def exchanges(self) -> np.ndarray:
-        """Message exchanges in all: the method's plus the resolution's."""
-        return self.method_exchanges + self.resolution_rounds
+        """Message exchanges in all: the method's, the resolution's and the refinement's."""
+        extra = 0 if self.refine_exchanges is None else self.refine_exchanges
+        return self.method_exchanges + self.resolution_rounds + extra
 
     @property
     def conflict_free(self) -> np.ndarray:
@@ -111,9 +113,13 @@ class Method:
         return used * self.exchanges_per_round
 
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
-               resolution_rounds: int | None = None, exchanges_max: int | None = None) -> AssignResult:
+               resolution_rounds: int | None = None, exchanges_max: int | None = None,
+               refine_rounds: int = 0, msg_bytes: int | None = None) -> AssignResult:
         """Choose with at most `rounds` rounds, then resolve; `exchanges_max` caps both together
         (the method gets min(rounds, cap // exchanges per round) rounds, the resolution the rest).
+        `refine_rounds` > 0: then the refinement (fleet.refine: settle what the resolution left
+        between robots that do not hear each other, then that many rounds of neighbour swaps, whose
+        messages keep to `msg_bytes`), which the cap does not count.
         With M < N goals both run on the costs padded with holds, and a robot on a hold column gets
         -1 (it holds) in the result: the same computation as the robots apart (`run_robots`)."""
         if rounds < 0:
@@ -136,8 +142,14 @@ class Method:
                 own = choice.robot_exchanges if self.fixed_point and choice.robot_exchanges is not None else None
                 own = np.broadcast_to(used[:, None], chosen.shape) if own is None else own
                 res = resolve_budgets(chosen, padded.costs, inst.adjacency, np.maximum(exchanges_max - own, 0))
+            refined = None
+            if refine_rounds > 0:
+                from fleet.refine import refine
+
+                res.assignment, refined = refine(res.assignment, padded.costs, inst.adjacency, refine_rounds,
+                                                 msg_bytes)
             final = unpad(res.assignment, m)
-            return AssignResult(final, choice, res.rounds, count_conflicts(final), used)
+            return AssignResult(final, choice, res.rounds, count_conflicts(final), used, refined)
         zero = np.zeros(inst.batch, dtype=np.int64)
         return AssignResult(choice.assignment.copy(), choice, zero, count_conflicts(choice.assignment), used)
 

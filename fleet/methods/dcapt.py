@@ -202,11 +202,16 @@ class DCAPTRobot(RobotMethod):
     exchanges_per_round = 2
     needs_start = True
 
-    def __init__(self, ctx: RobotContext, costs: np.ndarray):
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, goal: int | None = None):
+        """`goal`: the goal to start from (the refinement's settled one, fleet.refine); None: the
+        shared random start's."""
         super().__init__(ctx, costs)
-        check_start(ctx, "dcapt")
+        if goal is None:
+            check_start(ctx, "dcapt")
+        elif ctx.graph is None:
+            raise ValueError("dcapt needs the topology (ctx.graph)")
         self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
-        self.goal = int(ctx.start[ctx.robot])
+        self.goal = int(ctx.start[ctx.robot]) if goal is None else int(goal)
         self.proposal = -1
         self.goals_heard: dict[int, int] = {}
 

@@ -86,7 +86,8 @@ class DGNNMethod(Method):
         return np.full_like(choice.rounds_used, rounds + (self.decode_hops if self.decode == "match" else 0))
 
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
-               resolution_rounds: int | None = None, exchanges_max: int | None = None) -> AssignResult:
+               resolution_rounds: int | None = None, exchanges_max: int | None = None,
+               refine_rounds: int = 0, msg_bytes: int | None = None) -> AssignResult:
         """Method.assign, with the decode cut to what a cap on the exchanges leaves after the L rounds
         (`capped_decode`), as each robot apart cuts it."""
         decode, hops = capped_decode(self.decode, self.decode_hops,
@@ -96,7 +97,8 @@ class DGNNMethod(Method):
         if (decode, hops) != (self.decode, self.decode_hops):
             method = copy.copy(self)  # shares the loaded models
             method.decode, method.decode_hops = decode, hops
-        return Method.assign(method, inst, rounds, seed, resolve_conflicts, resolution_rounds, exchanges_max)
+        return Method.assign(method, inst, rounds, seed, resolve_conflicts, resolution_rounds, exchanges_max,
+                             refine_rounds, msg_bytes)
 
 
 def match_decisions(kept: np.ndarray, logits: np.ndarray, adjacency: np.ndarray, hops: int = 1,

@@ -1,0 +1,267 @@
+"""Refinement after the conflict resolution: settle what it left, then swap goals between neighbours.
+
+The resolution (fleet.resolve) settles the conflicts of one-hop neighbours only. Two robots that
+do not hear each other may keep the same goal, and on the way one of them then crosses the arena
+to whatever goal is still free: most of the optimality gap of every method at 50 robots comes
+from there, not from wrong choices. The refinement is two more phases of the same mission:
+
+1. **Settle** (`settle`, `SettleRobot`). Every robot relays a table: per goal, the best claim it
+   knows, (cost, robot) in lexicographic order (6 B a goal: float32 cost, <u2 robot). A robot
+   whose goal has a better claim somewhere in its part of the graph gives it up, remembers it as
+   lost, and claims its cheapest goal that nobody it knows of claims and it has not lost (none:
+   -1). The best claim on a goal belongs to a robot that still claims it (a robot gives up a goal
+   only to a better claim on it), so a goal in a table is taken. At the fixed point every robot's
+   goal is its own in every table of its part of the graph: no two robots that can reach each other
+   share a goal. The step is deterministic and exchange-independent, so robots stop at the fixed
+   point as the resolution does (`fleet.methods.per_robot.settled`).
+2. **Swap**: `rounds` rounds of D-CAPT's pair-wise goal switching (fleet.methods.dcapt) from the
+   settled goals: two neighbours swap when that lowers the sum of their costs. The total never
+   rises and no goal is duplicated.
+
+Measured on `generate_varied` instances (bench/bench_refine.py): after the resolution the gaps
+at 50 robots are tens of percent for DGNN-GA and CBAA, after the refinement a few.
+
+Costs inside the refinement are compared as float32 (what the table carries), ties to the lower
+robot index, so every robot and the batched form (`refine`) order claims the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+
+from fleet.methods.dcapt import DCAPTRobot
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
+
+# What the fleet and `fleet assign` run unless told otherwise: settle, then 4 swap rounds (8
+# exchanges). On generate_varied's N = 50 instances the gaps after 2 / 4 / 8 rounds were, for
+# DGNN-GA at D = 50 %, 4.7 / 2.3 / 2.2 % (21 % without): 4 rounds take nearly all of it.
+DEFAULT_REFINE_ROUNDS = 4
+MAX_REFINE_ROUNDS = 64
+
+NO_ROBOT = 0xFFFF  # the table's robot for a goal nobody is known to claim (<u2)
+_ID_BITS = 16
+# float32 bits of a non-negative float order like the floats: (bits << 16) | robot orders claims
+# by (cost, robot) as one int64, the order every robot and the batched form use.
+_NO_CLAIM = (int(np.float32(np.inf).view(np.int32)) << _ID_BITS) | NO_ROBOT
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def claim_keys(costs: np.ndarray, robots: np.ndarray) -> np.ndarray:
+    """The order of claims: int64 keys of (float32 cost, robot), smaller is better. costs [...]
+    finite >= 0 (above float32's range they saturate), robots int broadcastable to it."""
+    c = np.minimum(np.asarray(costs, dtype=np.float64), _F32_MAX).astype(np.float32)
+    return (c.view(np.int32).astype(np.int64) << _ID_BITS) | np.asarray(robots, dtype=np.int64)
+
+
+def key_fields(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Table keys [M] -> the message's (cost <f4 [M], robot <u2 [M]); no claim: (inf, NO_ROBOT)."""
+    robot = (keys & NO_ROBOT).astype("<u2")
+    cost = (keys >> _ID_BITS).astype(np.int32).view(np.float32).astype("<f4")
+    return cost, robot
+
+
+def fields_keys(cost: np.ndarray, robot: np.ndarray) -> np.ndarray:
+    none = robot == NO_ROBOT
+    keys = (np.asarray(cost, dtype=np.float32).view(np.int32).astype(np.int64) << _ID_BITS) | robot.astype(np.int64)
+    return np.where(none, _NO_CLAIM, keys)
+
+
+def check_refine_rounds(rounds) -> int:
+    """A number of swap rounds as given (0: no refinement); a clear ValueError when it is not one."""
+    if isinstance(rounds, bool) or not isinstance(rounds, int | np.integer) or not 0 <= rounds <= MAX_REFINE_ROUNDS:
+        raise ValueError(f"refine must be a whole number of swap rounds from 0 (off) to {MAX_REFINE_ROUNDS}, "
+                         f"got {rounds!r}")
+    return int(rounds)
+
+
+def settle_bytes(goals: int) -> int:
+    """An upper bound of one settle message's bytes (6 B a goal, the headers, the envelope)."""
+    from fleet.methods._common import fields_bound
+
+    return fields_bound({"cost": 4 * goals, "robot": 2 * goals}, ("changed",))
+
+
+def settle_budget(robots: int, goals: int, msg_bytes: int | None = None) -> int:
+    """Exchanges the settle phase may take: enough for any cascade it can run in practice (each
+    exchange of a change reaches one hop further; the fixed point ends it long before). 0 when its
+    table does not fit the per-message budget (above ~200 goals at 1,400 B): the swaps then start
+    from the resolution's goals, and conflicts left are settled on the way, as without it."""
+    if msg_bytes is not None and settle_bytes(goals) > msg_bytes:
+        return 0
+    return 2 * robots + 2
+
+
+@dataclasses.dataclass
+class Settled:
+    assignment: np.ndarray  # int [B, N]
+    exchanges: np.ndarray  # int [B]: exchanges to the fixed point (the last that changed something, + 1)
+
+
+def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_bytes: int | None = None) -> Settled:
+    """The settle phase on a batch, as the robots run it apart (`SettleRobot`): choice [B, N] (-1
+    none), costs [B, N, M] (holds included when M < N), adjacency [B, N, N]."""
+    choice = np.asarray(choice, dtype=np.int64)
+    b, n, m = costs.shape
+    budget = settle_budget(n, m, msg_bytes)
+    out = choice.copy()
+    used = np.zeros(b, dtype=np.int64)
+    ri = np.arange(n)
+    for bi in range(b):
+        c = choice[bi].copy()
+        own = claim_keys(costs[bi], ri[:, None])  # [N, M]: robot i's key on goal j
+        closed = adjacency[bi] | np.eye(n, dtype=bool)
+        table = np.full((n, m), _NO_CLAIM, dtype=np.int64)
+        lost = np.zeros((n, m), dtype=bool)
+        for e in range(budget):
+            has = c >= 0
+            msg = table.copy()
+            msg[ri[has], c[has]] = np.minimum(msg[ri[has], c[has]], own[ri[has], c[has]])
+            merged = np.where(closed[:, :, None], msg[None, :, :], _NO_CLAIM).min(axis=1)
+            mine = own[ri, np.maximum(c, 0)]
+            loses = has & (merged[ri, np.maximum(c, 0)] != mine)
+            lost[ri[loses], c[loses]] = True
+            needs = loses | ~has
+            masked = np.where(lost | (merged != _NO_CLAIM), np.inf, costs[bi])
+            best = masked.argmin(axis=1)
+            pick = np.where(np.isfinite(masked[ri, best]), best, -1)
+            new = np.where(needs, pick, c)
+            changed = (new != c).any() or (merged != table).any()
+            c, table = new, merged
+            if not changed:
+                break
+            used[bi] = e + 1
+        out[bi] = c
+    return Settled(out, used)
+
+
+class SettleRobot(RobotMethod):
+    """One robot's settle phase: its table of the best claim per goal, relayed each exchange."""
+
+    name = "settle"
+    fields = {"cost": Field("<f4", ("M",)), "robot": Field("<u2", ("M",))}
+    fixed_point = True
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, choice: int):
+        super().__init__(ctx, costs)
+        self.choice = int(choice)
+        self.own = claim_keys(self.costs, ctx.robot)
+        self.table = np.full(ctx.goals, _NO_CLAIM, dtype=np.int64)
+        self.lost = np.zeros(ctx.goals, dtype=bool)
+
+    def _keys(self) -> np.ndarray:
+        keys = self.table.copy()
+        if self.choice >= 0:
+            keys[self.choice] = min(keys[self.choice], self.own[self.choice])
+        return keys
+
+    def message(self) -> Message:
+        cost, robot = key_fields(self._keys())
+        return {"cost": cost, "robot": robot}
+
+    def check(self, msg: Message) -> None:
+        cost, robot = msg["cost"], msg["robot"]
+        if cost.shape != (self.ctx.goals,) or robot.shape != (self.ctx.goals,):
+            raise MessageError("shape", f"a settle table has one entry per goal ({self.ctx.goals})")
+        none = robot == NO_ROBOT
+        if (robot[~none] >= self.ctx.robots).any():
+            raise MessageError("range", "a claim's robot must be one of this mission")
+        if not (np.isinf(cost[none]).all() and np.isfinite(cost[~none]).all() and (cost[~none] >= 0).all()):
+            raise MessageError("range", "a claim costs a finite number >= 0, and no claim inf")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        merged = self._keys()
+        for msg in received.values():
+            merged = np.minimum(merged, fields_keys(msg["cost"], msg["robot"]))
+        choice = self.choice
+        loses = choice >= 0 and merged[choice] != self.own[choice]
+        if loses:
+            self.lost[choice] = True
+        if loses or choice < 0:
+            masked = np.where(self.lost | (merged != _NO_CLAIM), np.inf, self.costs)
+            best = int(masked.argmin())
+            choice = best if np.isfinite(masked[best]) else -1
+        changed = choice != self.choice or bool((merged != self.table).any())
+        self.choice, self.table = choice, merged
+        return changed
+
+    def decision(self) -> int:
+        return self.choice
+
+
+def _swap_base() -> int:
+    """Bytes of a swap message without its row: D-CAPT's, plus the cost of the robot's goal (a
+    float64 scalar and its name)."""
+    from fleet.methods import dcapt
+
+    return dcapt._BASE + 16
+
+
+def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rounds: int,
+           msg_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Settle, then `rounds` D-CAPT swap rounds: (assignment [B, N], exchanges [B]), as the robots
+    run it apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
+    from fleet.methods import dcapt
+    from fleet.methods._common import check_budget, row_capacity
+
+    settled = settle(assignment, costs, adjacency, check_budget(msg_bytes))
+    a = settled.assignment
+    cap = row_capacity(check_budget(msg_bytes), costs.shape[2], _swap_base())
+    for r in range(rounds):
+        a = dcapt.improve_round(a, costs, adjacency, r, cap=cap)
+    return a, settled.exchanges + SwapRobot.exchanges_per_round * rounds
+
+
+def phase_contexts(ctx: RobotContext, rounds: int) -> tuple[RobotContext, RobotContext]:
+    """A robot's contexts of the two phases, from its mission context: settle to its fixed point
+    (at most `settle_budget` exchanges), then `rounds` swap rounds. The refinement is not counted
+    against `exchanges_max` (a cap on the method and the resolution)."""
+    from fleet.methods._common import check_budget
+
+    return (dataclasses.replace(ctx, rounds=settle_budget(ctx.robots, ctx.goals, check_budget(ctx.msg_bytes)),
+                                exchanges_max=None),
+            dataclasses.replace(ctx, rounds=rounds, exchanges_max=None))
+
+
+def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int, drop=None) -> tuple[np.ndarray, int]:
+    """The refinement of one instance run robot by robot (the reference `refine` equals): ctxs the
+    robots' mission contexts, costs [N, M] (holds included), decisions [N] after the resolution.
+    `drop(phase, exchange, sender, receiver)` loses messages ("settle", "swap"). Returns the
+    decisions [N] and the exchanges that carried information."""
+    from fleet.methods.per_robot import run_exchanges
+
+    settling = [SettleRobot(phase_contexts(c, rounds)[0], costs[i], int(decisions[i])) for i, c in enumerate(ctxs)]
+    run_exchanges(settling, drop=None if drop is None else lambda e, k, i: drop("settle", e, k, i))
+    swapping = [SwapRobot(phase_contexts(c, rounds)[1], costs[i], r.decision())
+                for i, (c, r) in enumerate(zip(ctxs, settling, strict=True))]
+    run_exchanges(swapping, drop=None if drop is None else lambda e, k, i: drop("swap", e, k, i))
+    used = max(r.exchanges_used() for r in settling) + max(r.exchanges_used() for r in swapping)
+    return np.array([r.decision() for r in swapping], dtype=np.int64), used
+
+
+class SwapRobot(DCAPTRobot):
+    """One robot's swap phase: D-CAPT from its settled goal, each message with what that goal costs
+    it (`cost`, inf for none), so that its final message is its decision as a claim, as the
+    resolution's is (the agents keep their neighbours' decisions from it)."""
+
+    name = "swap"
+    fields = {**DCAPTRobot.fields, "cost": Field("float")}
+
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, goal: int):
+        super().__init__(ctx, costs, goal=goal)
+        from fleet.methods._common import check_budget, row_capacity
+
+        self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _swap_base())
+
+    def message(self) -> Message:
+        msg = super().message()
+        msg["cost"] = float(self.costs[self.goal]) if self.goal >= 0 else float("inf")
+        return msg
+
+    def check(self, msg: Message) -> None:
+        super().check(msg)
+        goal, cost = int(msg["goal"]), float(msg["cost"])
+        if (goal < 0) != bool(np.isinf(cost)) or cost < 0:
+            raise MessageError("range", "a goal's cost is finite and >= 0, none's inf")
