@@ -48,7 +48,7 @@ def run_once(args, checkpoint: Path, seed: int, tmp: Path) -> dict:
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     wall = time.monotonic() - t0
-    if proc.returncode not in (0, 1):
+    if proc.returncode not in (0, 1) or not proc.stdout.strip():  # 1 with no report: it ended before one
         raise SystemExit(f"fleet demo failed ({proc.returncode}): {proc.stderr[-2000:]}")
     result = json.loads(proc.stdout)
     result["ran_to_end"] = proc.returncode == 0

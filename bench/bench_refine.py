@@ -2,8 +2,10 @@
 
     python bench/bench_refine.py              # 100 graphs a cell (N = 100: 50, N = 200: 20)
     python bench/bench_refine.py --quick      # 20 graphs a cell, N <= 100
+    python bench/bench_refine.py --rounds 3,5 --sizes 50,100 --generators generate_varied  # the budget target
 
-Every method at the fleet's defaults (L = 5, DGNN-GA's L = 5 model, 1,400 B a message) on the
+Every method at the fleet's defaults (L = 5, DGNN-GA's L = 5 model, 1,400 B a message; `--rounds`
+other L, DGNN-GA with the shipped model for each) on the
 same instances, from seeds no training uses, from two generators: `generate` (the project's) and
 `generate_varied` (arena 2 sqrt(N) + 4 m, half the goals clustered), which no model was trained or
 tuned on. Per cell: E % (eq. 16, conflicts left completed on the way) after the resolution alone,
@@ -13,13 +15,14 @@ refinement adds (settle + 2 per swap round).
 Targets printed beside the figures:
 - the refinement never raises a cell's mean E % (ours: it only settles and swaps to lower totals);
 - issue 8's E % at D = 50 %, N = 10 / 20 / 50 <= 3 / 4 / 5 % for DGNN-GA, as the fleet flies it;
-- issue 8's budget target: DGNN-GA below DHBA and CBAA at 1,400 B, N in {50, 100}, every D, with
+- issue 8's budget target: DGNN-GA below DHBA and CBAA at 1,400 B, N in {50, 100}, every D and L, with
   both refined as the fleet flies them (and, for the record, without).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -54,19 +57,21 @@ def main() -> None:
     ap.add_argument("--sizes", default=None, help="team sizes (default 10,20,50,100,200; quick 10,20,50,100)")
     ap.add_argument("--methods", default="dgnn,dhba,cbaa")
     ap.add_argument("--generators", default="generate,generate_varied")
+    ap.add_argument("--rounds", default="5", help="L of every method, comma-separated (the budget target: 3,5)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     graphs = args.graphs or (20 if args.quick else 100)
     sizes = [int(v) for v in (args.sizes or ("10,20,50,100" if args.quick else "10,20,50,100,200")).split(",")]
     methods = args.methods.split(",")
+    rounds_list = [int(v) for v in args.rounds.split(",")]
     budget = DEFAULT_MSG_BYTES
     objs = {m: get_method(m, msg_bytes=budget) for m in methods}
     results = []
     print(f"E % after the resolution -> refined with {', '.join(map(str, SWAP_ROUNDS))} swap rounds "
           f"(the fleet's default {DEFAULT_REFINE_ROUNDS}); +X: exchanges the default refinement adds; "
-          f"L = 5, {budget} B a message", flush=True)
-    for gen_name in args.generators.split(","):
-        print(f"\ngenerator `{gen_name}`")
+          f"{budget} B a message", flush=True)
+    for gen_name, L in itertools.product(args.generators.split(","), rounds_list):
+        print(f"\ngenerator `{gen_name}`, L = {L}")
         print(f"  {'N':>3} {'D %':>4}  " + "  ".join(f"{m:>33}" for m in methods))
         for n in sizes:
             count = max(5, graphs // 2) if n == 100 else max(4, graphs // 5) if n >= 200 else graphs
@@ -76,15 +81,15 @@ def main() -> None:
                 cells = []
                 for m in methods:
                     t0 = time.perf_counter()
-                    plain = objs[m].assign(inst, 5)
+                    plain = objs[m].assign(inst, L)
                     base = float(gap_percent(inst.costs, plain.assignment, opt).mean())
                     refined, extra = {}, 0.0
                     for r in SWAP_ROUNDS:
-                        res = objs[m].assign(inst, 5, refine_rounds=r, msg_bytes=budget)
+                        res = objs[m].assign(inst, L, refine_rounds=r, msg_bytes=budget)
                         refined[r] = float(gap_percent(inst.costs, res.assignment, opt).mean())
                         if r == DEFAULT_REFINE_ROUNDS:
                             extra = float(res.refine_exchanges.mean())
-                    cells.append({"generator": gen_name, "method": m, "robots": n,
+                    cells.append({"generator": gen_name, "method": m, "robots": n, "rounds": L,
                                   "density": float(inst.density().mean()), "density_bin": dens, "graphs": count,
                                   "gap": base, "refined": refined, "refine_exchanges": extra,
                                   "seconds": time.perf_counter() - t0})
@@ -103,7 +108,7 @@ def main() -> None:
         if "dgnn" in methods:
             for n, target in GAP_TARGETS.items():
                 c = next((c for c in results if c["generator"] == gen_name and c["method"] == "dgnn"
-                          and c["robots"] == n and c["density_bin"] == DENSITIES[1]), None)
+                          and c["rounds"] == 5 and c["robots"] == n and c["density_bin"] == DENSITIES[1]), None)
                 if c is None:
                     continue
                 value = c["refined"][DEFAULT_REFINE_ROUNDS]
@@ -112,16 +117,15 @@ def main() -> None:
         if {"dgnn", "dhba", "cbaa"} <= set(methods):
             for refined in (True, False):
                 won = total = 0
-                for n in (50, 100):
-                    for dens in DENSITIES:
-                        pick = {c["method"]: c for c in results if c["generator"] == gen_name and c["robots"] == n
-                                and c["density_bin"] == dens}
-                        if len(pick) < 3:
-                            continue
-                        value = {m: (c["refined"][DEFAULT_REFINE_ROUNDS] if refined else c["gap"])
-                                 for m, c in pick.items()}
-                        total += 1
-                        won += value["dgnn"] < min(value["dhba"], value["cbaa"])
+                for L, n, dens in itertools.product(rounds_list, (50, 100), DENSITIES):
+                    pick = {c["method"]: c for c in results if c["generator"] == gen_name and c["robots"] == n
+                            and c["rounds"] == L and c["density_bin"] == dens}
+                    if len(pick) < 3:
+                        continue
+                    value = {m: (c["refined"][DEFAULT_REFINE_ROUNDS] if refined else c["gap"])
+                             for m, c in pick.items()}
+                    total += 1
+                    won += value["dgnn"] < min(value["dhba"], value["cbaa"])
                 if total:
                     row(f"[{gen_name}] cells N = 50, 100 where dgnn is below dhba and cbaa"
                         f"{', refined' if refined else ', resolution only'}", f"{won} of {total}",
