@@ -79,10 +79,28 @@ BARRIER_TIMEOUT = 3.0
 EXTERNAL_REACH = 200.0
 # ArduPilot SITL's default home (CMAC, Canberra); PX4 SITL's is agent.vehicle_sim.DEFAULT_HOME.
 ARDUPILOT_SITL_HOME = (-35.363261, 149.165230, 584.0)
-REBOOT_S = 4.0  # default silence of a reboot: longer than the agents' link_timeout (3 s), a real loss
+LINK_TIMEOUT = 3.0  # s of vehicle silence an agent calls a lost link (agent.autopilot's default)
 # After a robot is seen lost (its token gone), how long the demo waits for the survivors' re-plan
 # before it ends without one; and, when the loss is never seen, how long after the fault.
 REPLAN_WAIT = 6.0
+
+
+def demo_link_timeout(robots: int) -> float:
+    """The agents' link_timeout for the built-in vehicles: LINK_TIMEOUT up to CROWDED_FLEET robots
+    (groundstation.launch), 10 s beyond.
+    The vehicles are threads of the demo's one process; at 50 on two cores, with 50 agents beside
+    them, a vehicle went silent for 3-7 s now and then (measured while a mission refined). At 3 s
+    its agent called the link lost, withdrew its robot and offered it again when a position came:
+    every such flap a re-plan of the whole fleet, which loaded the machine more, until the demo
+    ended without a decision. A drone with its own autopilot does not go silent for want of CPU."""
+    from groundstation.launch import CROWDED_FLEET
+
+    return LINK_TIMEOUT if robots <= CROWDED_FLEET else 10.0
+
+
+def reboot_silence(robots: int) -> float:
+    """The default silence of a reboot fault: 1 s past the agents' link_timeout, a real loss."""
+    return demo_link_timeout(robots) + 1.0
 
 
 def demo_round_timeout(robots: int) -> float:
@@ -170,7 +188,7 @@ def parse_fault(spec: str, ids: list[str]) -> Fault:
     if kind == "stop" and not plus:
         raise FleetError(f"--fault {spec!r}: for how long? expected {form} (e.g. stop:{robot}@{at_text}+3)")
     if kind == "reboot" and not plus:
-        duration = REBOOT_S
+        duration = reboot_silence(len(ids))
     if duration is not None and not duration > 0:
         raise FleetError(f"--fault {spec!r}: the duration must be > 0 s, got {duration:g}")
     return Fault(kind, robot, at, duration, spec=spec)
@@ -423,7 +441,8 @@ def autopilot_entry(url: str, system_id: int, autopilot: str, opts: DemoOptions,
     """The agent's MavlinkAutopilot config for one vehicle, as a real drone's would be: the fleet
     origin, no home_offset (learnt from the vehicle), a geofence around the arena."""
     lo, hi = fleet_geofence(plan, opts.altitude)
-    rate = {} if opts.external else {"setpoint_hz": sim_rates(opts.robots)["setpoint_hz"]}
+    rate = {} if opts.external else {"setpoint_hz": sim_rates(opts.robots)["setpoint_hz"],
+                                     "link_timeout": demo_link_timeout(opts.robots)}
     return {"kind": "mavlink", "url": url, "system_id": system_id, "autopilot": autopilot, **rate,
             "origin": list(origin), "takeoff_alt": opts.altitude, "speed_max": opts.speed,
             "goal_tolerance": ARRIVAL_TOLERANCE,
@@ -907,7 +926,13 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
             def all_ready() -> bool:
                 return all(r in gs.ready and r in gs.states and gs.states[r].position is not None for r in ids)
 
+            next_query = t_ready + 10.0
             while not all_ready():
+                if time.monotonic() > next_query:  # a token the subscription missed (see query_ready)
+                    next_query = time.monotonic() + 10.0
+                    for robot in sorted(gs.query_ready()):
+                        typer.echo(f"note: {robot}'s ready token found by a query, not by the subscription",
+                                   err=True)
                 st, ready = dict(gs.states), set(gs.ready)
                 for row in rows:
                     row["state"], _ = _agent_state(st.get(row["robot"]))
@@ -1355,7 +1380,8 @@ def demo(
     fault: list[str] = typer.Option(
         [], "--fault", help="a fault, T s after the goals are sent (repeatable): kill:rK@T (its agent killed: "
                             "a drone lost), stop:rK@T+D (agent frozen D s), reboot:rK@T[+D] (its vehicle "
-                            f"reboots, silent D s, default {REBOOT_S:g}), drop:P (every agent loses that share "
+                            f"reboots, silent D s, default {reboot_silence(1):g}, {reboot_silence(100):g} beyond 20 "
+                            "robots), drop:P (every agent loses that share "
                             "of its mission messages)"),
     vehicles: list[str] = typer.Option(
         [], "--vehicles", help="fly external autopilots (PX4 / ArduPilot SITL, real drones) instead of the "

@@ -147,6 +147,24 @@ class GroundStation:
         with self._cond:
             return self._cond.wait_for(pred, timeout)
 
+    def query_ready(self, timeout: float = 1.0) -> set[str]:
+        """Ask the network for the ready tokens and add those our subscription has not reported;
+        returns the robots added. At 50 peers whose mesh is still forming, the subscription missed
+        a token now and then (seen: 3 agents ready in their logs, never ready here for 160 s)."""
+        found = set()
+        for reply in self.session.liveliness().get(wire.ready_key(self.cfg.fleet), timeout=timeout):
+            sample = reply.ok
+            if sample is not None:
+                found.add(str(sample.key_expr).rsplit("/", 1)[-1])
+        with self._cond:
+            added = (found & self._members) - self.ready
+            self.ready |= added
+            for robot in added:
+                self.left.pop(robot, None)
+            if added:
+                self._cond.notify_all()
+        return added
+
     def wait_ready(self, robots: list[str] | None = None, timeout: float = 10.0) -> set[str]:
         """Wait until `robots` (default: the whole fleet) are ready; returns who is."""
         want = set(robots if robots is not None else self.cfg.robot_ids)

@@ -318,6 +318,27 @@ def test_the_built_in_vehicles_slow_down_only_beyond_ten():
     assert sim_offboard_loss_timeout(50) > sim.offboard_loss_timeout
 
 
+def test_a_large_demo_calls_a_vehicle_lost_later_and_a_reboot_still_a_loss():
+    """Beyond 20 robots the built-in vehicles share the demo's process with 50 others: the agents
+    wait longer before they call a vehicle's link lost, and a reboot's default silence stays past it."""
+    from agent.autopilot.config import AutopilotConfig
+    from groundstation.demo import DemoOptions, autopilot_entry, demo_link_timeout, plan_instance
+
+    ids = [f"r{i}" for i in range(50)]
+    for n, ids_n in ((10, IDS), (50, ids)):
+        opts = DemoOptions(robots=n)
+        plan = plan_instance(opts, 3)
+        entry = autopilot_entry("udpout:127.0.0.1:14550", 1, "px4", opts, plan, (47.0, 8.0, 400.0))
+        assert entry["link_timeout"] == demo_link_timeout(n)
+        reboot, = parse_faults(["reboot:r2@3"], ids_n)
+        assert reboot.duration > entry["link_timeout"]  # a real loss, seen by the agent
+    assert demo_link_timeout(10) == AutopilotConfig.link_timeout < demo_link_timeout(50)
+    external = autopilot_entry("udpin:0.0.0.0:14540", 1, "px4", DemoOptions(robots=50,
+                               vehicles=("udpin:0.0.0.0:14540",)), plan_instance(DemoOptions(robots=50), 3),
+                               (47.0, 8.0, 400.0))
+    assert "link_timeout" not in external  # a real autopilot keeps the agents' default
+
+
 def test_a_large_demo_writes_a_longer_zenoh_lease_and_waits_past_it(tmp_path):
     """Up to 20 robots the agents get configs/zenoh-loopback.json5 as it is (3 s lease: a stopped
     agent is seen lost soon); beyond, the file written for them carries a 10 s lease, and the demo
