@@ -79,23 +79,23 @@ BARRIER_TIMEOUT = 3.0
 EXTERNAL_REACH = 200.0
 # ArduPilot SITL's default home (CMAC, Canberra); PX4 SITL's is agent.vehicle_sim.DEFAULT_HOME.
 ARDUPILOT_SITL_HOME = (-35.363261, 149.165230, 584.0)
-LINK_TIMEOUT = 3.0  # s of vehicle silence an agent calls a lost link (agent.autopilot's default)
 # After a robot is seen lost (its token gone), how long the demo waits for the survivors' re-plan
 # before it ends without one; and, when the loss is never seen, how long after the fault.
 REPLAN_WAIT = 6.0
 
 
 def demo_link_timeout(robots: int) -> float:
-    """The agents' link_timeout for the built-in vehicles: LINK_TIMEOUT up to CROWDED_FLEET robots
-    (groundstation.launch), 10 s beyond.
+    """The agents' link_timeout for the built-in vehicles: the autopilot config's default up to
+    CROWDED_FLEET robots (groundstation.launch), 10 s beyond.
     The vehicles are threads of the demo's one process; at 50 on two cores, with 50 agents beside
     them, a vehicle went silent for 3-7 s now and then (measured while a mission refined). At 3 s
     its agent called the link lost, withdrew its robot and offered it again when a position came:
     every such flap a re-plan of the whole fleet, which loaded the machine more, until the demo
     ended without a decision. A drone with its own autopilot does not go silent for want of CPU."""
+    from agent.autopilot.config import AutopilotConfig
     from groundstation.launch import CROWDED_FLEET
 
-    return LINK_TIMEOUT if robots <= CROWDED_FLEET else 10.0
+    return AutopilotConfig.link_timeout if robots <= CROWDED_FLEET else 10.0
 
 
 def reboot_silence(robots: int) -> float:

@@ -136,12 +136,17 @@ class GroundStation:
         robot = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.ready.add(robot)
-                self.left.pop(robot, None)
+                self._mark_ready({robot})
             else:
                 self.ready.discard(robot)
                 self.left[robot] = time.time()
             self._cond.notify_all()
+
+    def _mark_ready(self, robots: set[str]) -> None:
+        """Robots seen ready (under the lock)."""
+        self.ready |= robots
+        for robot in robots:
+            self.left.pop(robot, None)
 
     def wait(self, pred, timeout: float) -> bool:
         with self._cond:
@@ -158,10 +163,8 @@ class GroundStation:
                 found.add(str(sample.key_expr).rsplit("/", 1)[-1])
         with self._cond:
             added = (found & self._members) - self.ready
-            self.ready |= added
-            for robot in added:
-                self.left.pop(robot, None)
             if added:
+                self._mark_ready(added)
                 self._cond.notify_all()
         return added
 
