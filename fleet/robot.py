@@ -17,7 +17,6 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.special import expit
 
 from fleet.modelconfig import CLAIM_CLIP, COMPARE_CLIP, ModelConfig
 from fleet.modelfile import ModelFile, read_model_file
@@ -31,6 +30,12 @@ class RoundMessage:
     embedding: np.ndarray  # float [K, F]: its H_edges for those goals
     log_costs: np.ndarray  # float [K]: log(c + 1e-6) for those goals (used when compare_costs)
 
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """1 / (1 + e^-x) without exp's overflow at large |x| (what scipy's expit computes; importing
+    scipy.special would cost every agent 0.2 s of start-up and its memory)."""
+    e = np.exp(-np.abs(x))
+    return np.where(np.asarray(x) >= 0, 1 / (1 + e), e / (1 + e))
 
 def keep_edges(costs: np.ndarray, k: int) -> np.ndarray:
     """Each robot's K cheapest goals, cheapest first (ties by goal index): int [..., K]."""
@@ -305,7 +310,7 @@ class RobotDGNN:
     def scores(self) -> np.ndarray:
         """s_ij over all M goals: sigmoid of the decoder, 0 on goals this robot did not keep."""
         out = np.zeros(self.goal_count)
-        out[self.kept] = expit(self.logits())  # the sigmoid, without exp's overflow at large -logits
+        out[self.kept] = sigmoid(self.logits())
         return out
 
     def choice(self) -> int:

@@ -432,6 +432,9 @@ def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):
         # Issue 13's budget per agent: the daemon runs without the command line's imports (typer's
         # pydantic) and without scipy.optimize (fleet.lsap); either would take it past 80 MB.
         assert rss / 1024 < 80
+        # Nor scipy.special (the decoder's sigmoid is numpy's): 0.2 s more start-up for every agent.
+        maps = open(f"/proc/{pid}/maps").read()
+        assert "/scipy/special/" not in maps and "/scipy/linalg/" not in maps
         codes = fl.stop()
     assert codes == {"r0": 0, "r1": 0}
 

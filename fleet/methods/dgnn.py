@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.special import expit
 
 from fleet.errors import FleetError
 from fleet.instances import Instances
@@ -19,7 +18,7 @@ from fleet.methods._common import check_budget
 from fleet.methods.dgnn_robot import DEFAULT_DECODE_HOPS, capped_decode, check_decode, check_round_budget
 from fleet.model import from_model_file
 from fleet.modelfile import model_for_rounds, read_model_file
-from fleet.robot import keep_edges
+from fleet.robot import keep_edges, sigmoid
 
 # Floats one inference chunk may hold in its largest tensor (~0.4 GB in float32).
 CHUNK_FLOATS = 1e8
@@ -73,7 +72,7 @@ class DGNNMethod(Method):
                 sl = slice(s, s + chunk)
                 logits[sl] = model(costs[sl], adjacency[sl], kept_t[sl]).numpy()
         scores = np.zeros((b, n, m), dtype=np.float32)
-        np.put_along_axis(scores, kept, expit(logits), axis=2)  # no overflow where holds make logits very negative
+        np.put_along_axis(scores, kept, sigmoid(logits), axis=2)  # no overflow where holds make logits very negative
         if self.decode == "match":
             room = decode_room(self.msg_bytes, k)
             choice = match_decisions(kept, logits, inst.adjacency, self.decode_hops, room)
