@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.rejoin import DEFAULT_HOLD, HOLD_MAX
 from fleet.errors import FleetError
 from fleet.wire import ID_PATTERN
 
@@ -99,6 +100,9 @@ class Reassign:
     arrived: str = "keep"  # robots at their goals: keep them (others re-plan around), or replan too
     queue: bool = False  # a robot at its goal takes the next unserved goal (its goal counts as done)
     delay: float = 0.05  # s: losses and joins this close together make one re-plan
+    # s a vehicle back from a loss must stay usable before its robot is offered again; doubles with
+    # each loss soon after an offer (agent.rejoin), so a flapping link does not re-plan the fleet
+    rejoin_hold: float = DEFAULT_HOLD
 
 
 @dataclasses.dataclass(frozen=True)
@@ -391,7 +395,8 @@ def _reassign(raw: Any, where: str) -> Reassign:
     if raw is None:
         return Reassign()
     if not isinstance(raw, dict):
-        raise ConfigError(f"{where}: reassign must be a mapping (on_loss, on_join, arrived, queue, delay)")
+        raise ConfigError(f"{where}: reassign must be a mapping (on_loss, on_join, arrived, queue, delay, "
+                          "rejoin_hold)")
     known = {f.name for f in dataclasses.fields(Reassign)}
     unknown = set(raw) - known
     if unknown:
@@ -402,7 +407,11 @@ def _reassign(raw: Any, where: str) -> Reassign:
     if raw.get("arrived", "keep") not in ARRIVED_POLICIES:
         raise ConfigError(f"{where}: reassign.arrived must be one of {ARRIVED_POLICIES}, got {raw['arrived']!r}")
     delay = _number(raw, "delay", 0.05, f"{where}: reassign", positive=False)
-    return Reassign(**{k: raw[k] for k in ("on_loss", "on_join", "arrived", "queue") if k in raw}, delay=delay)
+    hold = _number(raw, "rejoin_hold", DEFAULT_HOLD, f"{where}: reassign", positive=False)
+    if not 0 <= hold <= HOLD_MAX:
+        raise ConfigError(f"{where}: reassign.rejoin_hold must be from 0 to {HOLD_MAX:g} s, got {hold!r}")
+    return Reassign(**{k: raw[k] for k in ("on_loss", "on_join", "arrived", "queue") if k in raw}, delay=delay,
+                    rejoin_hold=hold)
 
 
 def load(path: str | Path) -> FleetConfig:

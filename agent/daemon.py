@@ -39,6 +39,7 @@ import numpy as np
 
 from agent import signing
 from agent.config import FleetConfig, coordinates_error
+from agent.rejoin import RejoinGate
 from fleet import wire
 from fleet.methods.per_robot import unpad
 from fleet.mission import PHASES, Decided, MissionProtocol, Note, Plan, Resend
@@ -178,6 +179,8 @@ class Agent:
         self._live = None
         self._alone_since: float | None = None  # monotonic: since when no other robot is alive
         self._rejoin = False  # it sat a mission out for want of a position: offer itself again when it has one
+        self._rejoin_gate = RejoinGate(cfg.reassign.rejoin_hold)  # when a returned vehicle is offered again
+        self._back_note: str | None = None  # its vehicle is back and the gate holds it: for the state
         self._sat_out: collections.deque = collections.deque(maxlen=64)  # missions it sat out unseen
         self.session = None
         # Who sent what (agent.signing): None when the fleet does not sign (plain loopback).
@@ -662,6 +665,7 @@ class Agent:
             log.info("sitting out mission %s: its goal set did not reach this agent", mission)
             self._sat_out.append(mission)
             self._rejoin = True  # once the others decided, it offers itself again (a re-plan takes it in)
+            self._rejoin_gate.lost(time.monotonic())
             self._publish(wire.join_key(self.cfg.fleet, mission, self.id),
                           wire.Join(self.cfg.fleet, mission, self.id, None, True))
 
@@ -734,11 +738,14 @@ class Agent:
         try:
             pos = self.autopilot.position_enu()
         except Exception:
-            return
+            pos = None
         if pos is None or not np.isfinite(np.asarray(pos, dtype=np.float64)).all():
+            self._rejoin_gate.unusable()
+            return
+        if not self._rejoin_gate.usable(time.monotonic()):
             return
         self._rejoin = False
-        log.info("vehicle position back: offering this robot to the fleet again")
+        log.info("vehicle position back for %.1f s: offering this robot to the fleet again", self._rejoin_gate.current)
         self._set_ready(False)
         self._set_ready(True)
 
@@ -778,14 +785,26 @@ class Agent:
             verdict, reason = "lost", f"autopilot health unknown: {exc}"
         if verdict == "lost" and self.vehicle_lost is None:
             self.vehicle_lost = reason or "vehicle lost"
+            self._rejoin_gate.lost(time.monotonic())
             log.error("vehicle lost (%s): leaving the fleet's missions, its goal goes to the others",
                       self.vehicle_lost)
             self._set_ready(False)
             self.goal, self.goal_id, self._flight = None, None, None
             self.status, self.refusal = "vehicle_lost", self.vehicle_lost
+        elif verdict != "ok" and self.vehicle_lost is not None:
+            self._rejoin_gate.unusable()
+            self._back_note = None
         elif verdict == "ok" and self.vehicle_lost is not None:
-            log.info("vehicle back (was: %s): ready for missions again", self.vehicle_lost)
-            self.vehicle_lost = None
+            now, gate = time.monotonic(), self._rejoin_gate
+            if not gate.usable(now):
+                # It stays out (and its state says so) until the hold has passed: a flapping link
+                # would otherwise cost the fleet two re-plans a flap.
+                if self._back_note is None:
+                    log.info("vehicle back: offering this robot again after %.1f s up", gate.current)
+                self._back_note = f"back, offered again in {gate.left(now):.1f} s if it stays up"
+                return
+            log.info("vehicle back for %.1f s (was: %s): ready for missions again", gate.current, self.vehicle_lost)
+            self.vehicle_lost, self._back_note = None, None
             self.status, self.refusal = "idle", None
             self._set_ready(True)
 
@@ -845,7 +864,8 @@ class Agent:
         if self.replan_info is not None:
             info["replan"] = self.replan_info
         if self.status == "vehicle_lost" and self.vehicle_lost:
-            info["error"] = self.vehicle_lost[:256]
+            note = self._back_note
+            info["error"] = (self.vehicle_lost if note is None else f"{self.vehicle_lost}; {note}")[:256]
         mission = self.mission.goals.mission if self.mission else self._last_mission
         cost = None  # our claim in flight: only for the goal of the mission the state names
         f = self._flight
@@ -1046,11 +1066,15 @@ class Agent:
 
     def _run(self, m: MissionProtocol) -> None:
         if m.phase == "sat_out":
+            if self.vehicle_lost is not None and not m.refusal:
+                self.status = "vehicle_lost"  # it sat out for want of its vehicle: its state says so
+                return
             self.status, self.refusal = ("goal_refused", m.refusal) if m.refusal else ("sat_out", None)
             if m.refusal:
                 self._hold_here()
-            elif self.vehicle_lost is None:
+            else:
                 self._rejoin = True  # no position yet (a vehicle rebooting): offered again once it has one
+                self._rejoin_gate.lost(time.monotonic())
             return
         while m.result is None:
             deadline = m.deadline()

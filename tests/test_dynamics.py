@@ -51,6 +51,42 @@ def optimal_cost(robot_pos, goal_pos) -> float:
     return float(costs[r, c].sum())
 
 
+def test_a_flapping_vehicle_is_offered_after_a_hold_that_doubles_with_each_flap():
+    """agent.rejoin, driven with times: a vehicle back is offered after `hold` s usable; a loss
+    within the window of an offer doubles the hold (up to hold_max); a steady minute resets it."""
+    from agent.rejoin import RejoinGate
+
+    gate = RejoinGate(hold=2.0, hold_max=8.0, window=60.0)
+    gate.lost(0.0)
+    assert not gate.usable(10.0) and gate.left(11.0) == pytest.approx(1.0)
+    gate.unusable()  # the link went out again before the hold: the streak starts over
+    assert not gate.usable(11.5) and not gate.usable(13.0) and gate.usable(13.5)
+    holds = []
+    for t in (20.0, 40.0, 60.0, 80.0):  # lost each time within a minute of the last offer
+        gate.lost(t)
+        holds.append(gate.current)
+        assert not gate.usable(t + 1.0) and gate.usable(t + 1.0 + gate.current)
+    assert holds == [4.0, 8.0, 8.0, 8.0]
+    gate.lost(200.0)  # more than a minute after the last offer: the first hold again
+    assert gate.current == 2.0 and gate.flaps == 0
+    instant = RejoinGate(hold=0.0)
+    instant.lost(0.0)
+    instant.lost(0.5)
+    assert instant.usable(0.6)
+
+
+def test_the_fleet_config_sets_the_rejoin_hold():
+    from agent import config as fleet_config
+    from agent.rejoin import DEFAULT_HOLD
+
+    base = {"fleet": "f", "robots": ["r0", "r1"]}
+    assert fleet_config.from_dict(base).reassign.rejoin_hold == DEFAULT_HOLD
+    assert fleet_config.from_dict({**base, "reassign": {"rejoin_hold": 0}}).reassign.rejoin_hold == 0.0
+    for bad in (-1, 1000, "soon", True):
+        with pytest.raises(fleet_config.ConfigError, match="rejoin_hold must be"):
+            fleet_config.from_dict({**base, "reassign": {"rejoin_hold": bad}})
+
+
 @pytest.mark.parametrize("method", ["dhba", "dgnn"])
 def test_a_lost_robots_goal_is_reassigned_and_a_robot_back_takes_one(tmp_path, method):
     """r1 dies after the decision: the three survivors re-plan the four goals at once (the
@@ -263,8 +299,10 @@ def test_fewer_goals_than_robots_a_holding_robot_takes_a_lost_robots_goal(tmp_pa
 def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_is_back(tmp_path):
     """Three agents flying simulated PX4s over MAVLink. r1's radio to its vehicle goes silent past
     the autopilot's grace: its agent withdraws (state vehicle_lost with the reason), the others
-    re-plan its goal. The link comes back, the vehicle reports ok: r1 takes part again."""
+    re-plan its goal. The link comes back and, within the rejoin hold, goes out once more (a flap):
+    r1 is not offered for it. Back for the whole hold, r1 takes part again: one join, not two."""
     from agent.vehicle_sim import DEFAULT_HOME, SimVehicle
+    from groundstation.launch import write_fleet_config
 
     homes = np.array([[0.0, 0.0, 0.0], [8.0, 0.0, 0.0], [16.0, 0.0, 0.0]])
     sims = [SimVehicle(autopilot="px4", url="udpin:127.0.0.1:0", speed=10.0, climb_speed=6.0, heartbeat_hz=5.0,
@@ -273,9 +311,11 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
               "offboard_prestream": 0.3, "takeoff_alt": 2.0, "speed_max": 10.0,
               "link_timeout": 1.0, "link_lost_grace_s": 1.0, "goal_tolerance": 0.3} for s in sims]
     ids = {"r0", "r1", "r2"}
+    cfg = _with_reassign(write_fleet_config(tmp_path, homes.tolist(), autopilot=links, round_timeout=2.0,
+                                            geofence={"min": [-50, -50, 0], "max": [50, 50, 30]}),
+                         rejoin_hold=3.0)
     try:
-        with launch(tmp_path, homes.tolist(), autopilot=links, round_timeout=2.0,
-                    geofence={"min": [-50, -50, 0], "max": [50, 50, 30]}) as fl:
+        with launch(tmp_path, config=cfg) as fl:
             with fl.ground_station(watch_state=True) as gs:
                 gs.wait_ready()
                 assert gs.wait(lambda: all(gs.states.get(r) is not None and gs.states[r].position is not None
@@ -290,14 +330,32 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
                 assert "link" in gs.states["r1"].info["error"]
                 mid, done = latest_replan(gs, g.mission, {"r0", "r2"}, 15)
                 assert len({d.goal_id for d in done.values()}) == 2
-                # The radio is back: the vehicle is healthy again and r1 is re-planned in.
+                # The radio is back, and r1 waits out the hold (its state says so) ...
+                held = gs.wait(lambda: "offered again in" in gs.states["r1"].info.get("error", ""), 15)
+                assert held, (gs.states["r1"].status, gs.states["r1"].info.get("error"))
+                sims[1].drop_link(3.0)  # ... during which it goes out again: no offer for that
+                # Back for good: r1 is re-planned in once the hold has passed.
                 mid2, done2 = latest_replan(gs, g.mission, ids, 30)
                 assert mid2 != mid
+                with_r1 = [m for m, d in replans_of(gs, g.mission).items() if "r1" in d]
+                assert with_r1 == [mid2], with_r1
             assert "joined r1" in fl.log("r0") + fl.log("r2")
-            assert "vehicle lost" in fl.log("r1")
+            log1 = fl.log("r1")
+            assert "vehicle lost" in log1 and log1.count("autopilot link recovered") == 2, log1
+            # Offered a whole hold after the link's last return, not at the end of the first streak.
+            back = [_log_time(line) for line in log1.splitlines() if "autopilot link recovered" in line][-1]
+            offered = [_log_time(line) for line in log1.splitlines() if "vehicle back for 3.0 s" in line]
+            assert len(offered) == 1 and offered[0] - back >= 2.5, (back, offered)
     finally:
         for s in sims:
             s.stop()
+
+
+def _log_time(line: str) -> float:
+    """The time of an agent's log line (its logging format starts with the local date and time)."""
+    import datetime
+
+    return datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
 
 def _home_at(origin, offset):
