@@ -19,12 +19,17 @@ def fleet(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 
 
 def test_every_command_has_help():
-    top = fleet("--help")
+    from typer.testing import CliRunner
+
+    from fleet.cli import app
+
+    top = fleet("--help")  # the installed command itself
     assert top.returncode == 0
+    runner = CliRunner()
     for cmd in ("assign", "generate", "train", "eval", "sim", "demo", "agent", "goals", "status"):
         assert cmd in top.stdout, cmd
-        run = fleet(cmd, "--help")
-        assert run.returncode == 0, (cmd, run.stderr)
+        run = runner.invoke(app, [cmd, "--help"], terminal_width=200)  # in-process: the same app
+        assert run.exit_code == 0 and "Usage" in run.output, (cmd, run.output)
 
 
 def test_train_then_eval_then_assign(tmp_path):

@@ -313,7 +313,7 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
     ids = {"r0", "r1", "r2"}
     cfg = _with_reassign(write_fleet_config(tmp_path, homes.tolist(), autopilot=links, round_timeout=2.0,
                                             geofence={"min": [-50, -50, 0], "max": [50, 50, 30]}),
-                         rejoin_hold=3.0)
+                         rejoin_hold=2.0)
     try:
         with launch(tmp_path, config=cfg) as fl:
             with fl.ground_station(watch_state=True) as gs:
@@ -323,7 +323,7 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
                 g = gs.publish_goals(["a", "b", "c"], positions3(homes[:, :2] + [0.0, 6.0], 3.0))
                 rep = gs.collect(g, ids, 20)
                 assert rep["decided"] == 3
-                sims[1].drop_link(8.0)
+                sims[1].drop_link(5.0)
                 lost = gs.wait(lambda: gs.states.get("r1") is not None and gs.states["r1"].status == "vehicle_lost",
                                15)
                 assert lost, gs.states.get("r1")
@@ -333,7 +333,7 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
                 # The radio is back, and r1 waits out the hold (its state says so) ...
                 held = gs.wait(lambda: "offered again in" in gs.states["r1"].info.get("error", ""), 15)
                 assert held, (gs.states["r1"].status, gs.states["r1"].info.get("error"))
-                sims[1].drop_link(3.0)  # ... during which it goes out again: no offer for that
+                sims[1].drop_link(2.0)  # ... during which it goes out again: no offer for that
                 # Back for good: r1 is re-planned in once the hold has passed.
                 mid2, done2 = latest_replan(gs, g.mission, ids, 30)
                 assert mid2 != mid
@@ -344,8 +344,8 @@ def test_a_robot_whose_vehicle_is_lost_hands_its_goal_over_and_rejoins_when_it_i
             assert "vehicle lost" in log1 and log1.count("autopilot link recovered") == 2, log1
             # Offered a whole hold after the link's last return, not at the end of the first streak.
             back = [_log_time(line) for line in log1.splitlines() if "autopilot link recovered" in line][-1]
-            offered = [_log_time(line) for line in log1.splitlines() if "vehicle back for 3.0 s" in line]
-            assert len(offered) == 1 and offered[0] - back >= 2.5, (back, offered)
+            offered = [_log_time(line) for line in log1.splitlines() if "vehicle back for 2.0 s" in line]
+            assert len(offered) == 1 and offered[0] - back >= 1.5, (back, offered)
     finally:
         for s in sims:
             s.stop()

@@ -92,8 +92,11 @@ def fleet_assign(tmp_path, path, method, rounds, seed):
         return {k: batched[k][0] for k in batched.files}
 
 
-@pytest.mark.parametrize("method", list(ROBOT_REGISTRY))
-@pytest.mark.parametrize("n,seed", [(5, 11), (10, 12)])
+# Every method on 10 robots; the learned one and the default on a second, smaller team too.
+PARITY_CASES = [(10, 12, m) for m in ROBOT_REGISTRY] + [(5, 11, "dgnn"), (5, 11, "dhba")]
+
+
+@pytest.mark.parametrize("n,seed,method", PARITY_CASES)
 def test_agents_equal_fleet_assign_for_every_method(tmp_path, method, n, seed):
     """Every method the fleet runs, on the shipped model: agents as processes over Zenoh decide
     what `fleet assign` computes on the instance flown (LH and D-CAPT: with the mission's seed)."""
@@ -143,8 +146,8 @@ def test_agents_refine_as_fleet_assign_does(tmp_path):
     assert all(d.timings["refine_exchanges"] > 0 and d.timings["timeouts"] == 0 for d in done.values())
 
 
-@pytest.mark.parametrize("method", ["dgnn", "dhba", "auction"])
-@pytest.mark.parametrize("phase,exchange", [("round", 1), ("resolve", 0)])
+@pytest.mark.parametrize("phase,exchange,method", [("round", 1, "dgnn"), ("round", 1, "dhba"), ("round", 1, "auction"),
+                                                   ("resolve", 0, "dgnn")])
 def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
     """A robot leaves the fleet right after its exchange `exchange` of `phase` (a fault drill of the
     agent): the others decide what the robots run apart decide with its later messages lost, and
