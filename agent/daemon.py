@@ -181,6 +181,7 @@ class Agent:
         self._rejoin = False  # it sat a mission out for want of a position: offer itself again when it has one
         self._rejoin_gate = RejoinGate(cfg.reassign.rejoin_hold)  # when a returned vehicle is offered again
         self._back_note: str | None = None  # its vehicle is back and the gate holds it: for the state
+        self._dones: dict[str, bytes] = {}  # mission -> its Done as published, the last 16 (oldest first)
         self._sat_out: collections.deque = collections.deque(maxlen=64)  # missions it sat out unseen
         self.session = None
         # Who sent what (agent.signing): None when the fleet does not sign (plain loopback).
@@ -370,6 +371,15 @@ class Agent:
         log.warning("a liveliness token of %s is on the network but nobody answers for it with its key: "
                     "a forged token, starting", self.id)
         return False
+
+    def _on_done_query(self, query) -> None:
+        # A ground station whose subscription missed our decision asks for it again (seen at 50 peers
+        # on two cores: 14 decisions never reached the station, each logged by its agent).
+        mission = str(query.key_expr).split("/")[-2]
+        payload = self._dones.get(mission)
+        if payload is not None:
+            key = wire.done_key(self.cfg.fleet, mission, self.id)
+            query.reply(key, payload, attachment=None if self.keys is None else self.keys.attach(key, payload))
 
     def _on_current(self, query) -> None:
         standing = self._standing  # replaced whole, never changed in place: a consistent snapshot
@@ -1098,6 +1108,12 @@ class Agent:
                 payload = wire.encode(item)  # encoded once, one put per neighbour
                 for n in m.neighbours:
                     self._put(wire.message_key(item, to=n), payload)
+            elif isinstance(item, wire.Done):
+                key, payload = wire.message_key(item), wire.encode(item)
+                self._put(key, payload)
+                self._dones[item.mission] = payload  # served again to whoever missed it (_on_done_query)
+                if len(self._dones) > 16:
+                    self._dones.pop(next(iter(self._dones)))
             else:
                 self._publish(wire.message_key(item), item)
             if isinstance(item, wire.Exchange) and (item.phase, item.round) == self.exit_after:
@@ -1194,6 +1210,7 @@ class Agent:
                          live.declare_subscriber(wire.prefix(fleet) + "/alive/*", self._on_liveliness, history=True)]
             queryable = session.declare_queryable(wire.assignment_key(fleet, self.id), self._on_query)
             current = session.declare_queryable(wire.current_key(fleet, self.id), self._on_current)
+            dones = session.declare_queryable(wire.done_key(fleet, "*", self.id), self._on_done_query)
             if self._already_running(session, live):
                 from fleet.errors import FleetError
 
@@ -1227,7 +1244,7 @@ class Agent:
                 log.info("robot %s stopping", self.id)
             finally:
                 ready = self._ready_token
-                for obj in ([ready] if ready else []) + [alive, queryable, current] + live_subs + subs:
+                for obj in ([ready] if ready else []) + [alive, queryable, current, dones] + live_subs + subs:
                     try:
                         obj.undeclare()
                     except Exception:

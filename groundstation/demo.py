@@ -114,6 +114,19 @@ def demo_round_timeout(robots: int) -> float:
     return ROUND_TIMEOUT if robots <= CROWDED_FLEET else 5.0
 
 
+def demo_state_period(robots: int) -> float:
+    """How often each agent publishes its state: the fleet config's default (0.25 s) up to
+    CROWDED_FLEET robots (groundstation.launch), 1 s beyond.
+    The ground station shares the demo's process with the built-in vehicles; at 50 robots on two
+    cores, 200 states a second reached it faster than it read them, and the decisions queued behind
+    them arrived up to 3 min late (a demo waited 190 s for decisions the agents had logged after 12 s,
+    another ended after 555 s without 14 of them). The demo's view needs no more than one a second."""
+    from agent.config import FleetConfig
+    from groundstation.launch import CROWDED_FLEET
+
+    return FleetConfig.state_period if robots <= CROWDED_FLEET else 1.0
+
+
 def detect_wait(robots: int) -> float:
     """How long after a kill or stop the demo waits to see the robot go: past the agents' Zenoh lease
     (groundstation.launch.loopback_lease_ms: 3 s, 10 s beyond CROWDED_FLEET), with room for a loaded host."""
@@ -463,6 +476,7 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, links: list[
     neighbours = {"mode": "all"} if plan.comm_range is None else {"mode": "range", "range": plan.comm_range}
     return write_fleet_config(workdir, positions, fleet="demo", model=model, neighbours=neighbours,
                               round_timeout=demo_round_timeout(opts.robots), barrier_timeout=BARRIER_TIMEOUT,
+                              state_period=demo_state_period(opts.robots),
                               geofence={"min": lo, "max": hi}, rounds=opts.rounds, method=opts.method,
                               autopilot=[autopilot_entry(u, s, autopilot, opts, plan, origin) for u, s in links])
 
@@ -972,7 +986,12 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                     return [r for r in ids if r not in done_now and not replanned(r) and r not in hit
                             and r in gs.ready and not (r in joins and joins[r].sit_out)]
 
-                gs.wait(lambda: not undecided(), timeout)
+                deadline = time.monotonic() + timeout
+                while not gs.wait(lambda: not undecided(), min(10.0, max(0.0, deadline - time.monotonic()))):
+                    if time.monotonic() >= deadline:
+                        break
+                    for robot in sorted(gs.query_done(goals.mission)):  # decisions the subscription missed
+                        typer.echo(f"note: {robot}'s decision found by a query, not by the subscription", err=True)
                 late = undecided()
                 report = gs.collect(goals, set(gs.done[goals.mission]) & set(ids), 0.0)  # the report of those in
                 seconds["assign"] = time.monotonic() - t_assign

@@ -168,6 +168,25 @@ class GroundStation:
                 self._cond.notify_all()
         return added
 
+    def query_done(self, mission: str, timeout: float = 2.0) -> set[str]:
+        """Ask the agents for their decisions of `mission` and add those our subscription has not
+        reported; returns the robots added. The replies are the decisions as published, checked as
+        any other (fleet member, signature, schema). At 50 peers on two cores the subscription missed
+        14 decisions of one mission that their agents had logged, and the demo waited for them in vain."""
+        import zenoh
+
+        with self._cond:
+            before = set(self.done[mission])
+        try:
+            for reply in self.session.get(wire.done_key(self.cfg.fleet, mission, "*"), timeout=timeout,
+                                          consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is not None:
+                    self._on_sample(reply.ok)
+        except Exception:  # a session closing under us: nothing found
+            pass
+        with self._cond:
+            return set(self.done[mission]) - before
+
     def wait_ready(self, robots: list[str] | None = None, timeout: float = 10.0) -> set[str]:
         """Wait until `robots` (default: the whole fleet) are ready; returns who is."""
         want = set(robots if robots is not None else self.cfg.robot_ids)
@@ -240,7 +259,8 @@ class GroundStation:
             done, joins = self.done[mid], self.joins[mid]
             return all(r in done or r not in self.ready or (r in joins and joins[r].sit_out) for r in robots)
 
-        self.wait(settled, timeout)
+        if not self.wait(settled, timeout):  # our subscription may have missed some: ask the agents
+            self.query_done(mid)
         members = set(self.cfg.robot_ids)  # a robot of another config on the same key is not ours
         with self._cond:
             done = {r: d for r, d in self.done[mid].items() if r in members}

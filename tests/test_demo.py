@@ -318,11 +318,20 @@ def test_the_built_in_vehicles_slow_down_only_beyond_ten():
     assert sim_offboard_loss_timeout(50) > sim.offboard_loss_timeout
 
 
-def test_a_large_demo_calls_a_vehicle_lost_later_and_a_reboot_still_a_loss():
+def test_a_large_demo_calls_a_vehicle_lost_later_and_a_reboot_still_a_loss(tmp_path):
     """Beyond 20 robots the built-in vehicles share the demo's process with 50 others: the agents
-    wait longer before they call a vehicle's link lost, and a reboot's default silence stays past it."""
+    wait longer before they call a vehicle's link lost, and a reboot's default silence stays past it.
+    They publish their states once a second, not four times (the ground station shares that process)."""
+    from agent import config as fleet_config
     from agent.autopilot.config import AutopilotConfig
-    from groundstation.demo import DemoOptions, autopilot_entry, demo_link_timeout, plan_instance
+    from groundstation.demo import DemoOptions, autopilot_entry, demo_link_timeout, plan_instance, write_demo_config
+
+    for n, period in ((10, fleet_config.FleetConfig.state_period), (50, 1.0)):
+        opts = DemoOptions(robots=n)
+        plan = plan_instance(opts, 3)
+        links = [(f"udpout:127.0.0.1:{14550 + i}", i + 1) for i in range(n)]
+        path = write_demo_config(tmp_path / str(n), opts, plan, links, None, (47.0, 8.0, 400.0))
+        assert fleet_config.load(path).state_period == period
 
     ids = [f"r{i}" for i in range(50)]
     for n, ids_n in ((10, IDS), (50, ids)):

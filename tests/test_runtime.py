@@ -428,6 +428,27 @@ def test_late_agent_joins_the_next_mission_and_a_restarted_one_is_re_planned_in(
         assert "(joined r0)" in fl.log("r0")
 
 
+def test_a_station_that_missed_the_decisions_gets_them_from_the_agents(tmp_path):
+    """A ground station that was not listening when the robots decided (here: started after the
+    mission; at 50 peers a subscription missed some) asks the agents: each serves its decision as
+    published, checked like any other; nothing for a mission it does not know."""
+    positions = [[0, 0, 0], [3, 0, 0], [0, 3, 0]]
+    with launch(tmp_path, positions, round_timeout=2.0, method="dhba") as fl:
+        with fl.ground_station() as gs:
+            gs.wait_ready()
+            g, rep = run_mission(gs, positions3(np.array([[1.0, 1.0], [4.0, 1.0], [1.0, 4.0]])), fl.cfg.robot_ids)
+            heard = {r: wire.encode(d) for r, d in gs.done[g.mission].items()}
+        assert rep["decided"] == 3
+        with fl.ground_station(listen=()) as late:
+            late.wait_ready()
+            assert not late.done[g.mission]
+            assert late.query_done(g.mission) == {"r0", "r1", "r2"}
+            assert {r: wire.encode(d) for r, d in late.done[g.mission].items()} == heard and late.invalid == 0
+            assert late.query_done("m0-nothing") == set()
+            rep_late = late.collect(g, {"r0", "r1", "r2"}, 0.0)  # what `fleet goals send` reports
+        assert rep_late["decided"] == 3 and rep_late["assignment"] == rep["assignment"]
+
+
 def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):
     with launch(tmp_path, [[0, 0, 0], [3, 0, 0]], model=model) as fl:
         pid = fl.procs["r0"].pid
