@@ -216,8 +216,7 @@ def train(
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from fleet.modelconfig import VARIANTS, ModelConfig
-    from fleet.train import TrainConfig, parse_sizes
-    from fleet.train import train as run_training
+    from fleet.trainconfig import TrainConfig, parse_sizes
 
     if config is not None:
         try:
@@ -245,6 +244,8 @@ def train(
                       density=(density_min, density_max), cost=cost, alpha=alpha, beta=beta, matching=matching,
                       row_ce=row_ce, labels=labels, val_graphs=val_graphs, threads=threads,
                       init=None if init is None else str(init))
+    from fleet.train import train as run_training  # torch: only once the options are known to be good
+
     with Progress(TextColumn("[bold]training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
                   TextColumn("epoch {task.fields[epoch]}"), TimeRemainingColumn(), transient=as_json) as bar:
         task = bar.add_task("train", total=None, epoch=0)
@@ -288,14 +289,12 @@ def evaluate(
     from rich.console import Console
     from rich.table import Table
 
-    from fleet.evaluate import DEFAULT_BINS, PAPER_TABLE1_NT10, evaluate_models, make_test_sets, plot_cells, summarize
     from fleet.modelfile import read_model_file
-    from fleet.train import parse_sizes
+    from fleet.trainconfig import parse_sizes
 
     sizes = parse_sizes(robots)
-    if bins == "paper":
-        bin_list = DEFAULT_BINS
-    else:
+    bin_list = None  # "paper": fleet.evaluate's DEFAULT_BINS, once it is imported
+    if bins != "paper":
         try:
             edges = [float(v) for v in bins.split(",")]
         except ValueError:
@@ -321,7 +320,9 @@ def evaluate(
         if budget is not None and sent[name] > budget:
             raise FleetError(f"model {name} sends {sent[name]} B a message at N = {max(sizes)}, "
                              f"over --msg-bytes {budget}")
-    sets = make_test_sets(sizes, bin_list, graphs, cost, seed)
+    from fleet.evaluate import DEFAULT_BINS, PAPER_TABLE1_NT10, evaluate_models, make_test_sets, plot_cells, summarize
+
+    sets = make_test_sets(sizes, DEFAULT_BINS if bin_list is None else bin_list, graphs, cost, seed)
     err = Console(stderr=True)
     with err.status("evaluating") as status:
         cells = evaluate_models(models, sets, with_limit=limit, progress=lambda s: status.update(s),
