@@ -45,6 +45,22 @@ def test_a_link_lost_past_the_grace_hands_the_goal_over_and_the_vehicle_is_held_
     fly_to(ap, [0.0, 2.0, 3.0])
 
 
+@pytest.mark.parametrize("autopilot,flight_mode", [("ardupilot", "GUIDED"), ("px4", "OFFBOARD")])
+def test_a_goal_after_a_hold_switches_mode_whatever_a_late_heartbeat_said(rig, autopilot, flight_mode):
+    """A heartbeat the vehicle sent before it took the hold can arrive after the hold's ACK and leave
+    the link's record at the flight mode while the vehicle holds. The next goal is still flown: the
+    link asks for its mode whatever the record says (seen in a full test run on ArduPilot: the goal
+    never flown, the vehicle then called overridden)."""
+    sim, ap = rig(autopilot)
+    fly_to(ap, [3.0, 0.0, 3.0])
+    ap.hold()
+    wait_until(lambda: sim.mode != flight_mode and ap.status()["mode"] == sim.mode, "the hold", status=ap.status)
+    sim.mute_heartbeats(5.0)  # nothing corrects the record meanwhile
+    ap.telemetry.mode = flight_mode  # what the late heartbeat wrote
+    fly_to(ap, [0.0, 2.0, 3.0])
+    assert sim.mode == flight_mode and ap.health()[0] == "ok"
+
+
 def test_a_low_battery_is_lost_sends_the_vehicle_home_and_refuses_goals(rig):
     # ArduPilot: SYS_STATUS comes only when asked, so this also shows the link asks for it.
     sim, ap = rig("ardupilot", sim={"rtl_alt": 4.0}, link={"battery_min_percent": 25.0})

@@ -34,9 +34,12 @@ class ArduPilotGuided(FlightMode):
         cfg = link.config
         link._wait_position(generation)
         airborne = link.telemetry.armed and not link.telemetry.on_ground()
-        if link.telemetry.mode != "GUIDED":
-            link._set_detail(generation, "switching to GUIDED")
-            link._command(generation, MAV_CMD_DO_SET_MODE, "GUIDED (DO_SET_MODE 176, mode 4)", [1, ARDUCOPTER_GUIDED])
+        # Always asked, also when the telemetry says GUIDED: a heartbeat sent before our last mode
+        # change (a hold's BRAKE) can arrive after its ACK and make the record say GUIDED while the
+        # vehicle brakes (seen under load: the goal never flown, then called an override). In GUIDED
+        # already, ArduPilot accepts it and changes nothing.
+        link._set_detail(generation, "switching to GUIDED")
+        link._command(generation, MAV_CMD_DO_SET_MODE, "GUIDED (DO_SET_MODE 176, mode 4)", [1, ARDUCOPTER_GUIDED])
         link._expect_mode("GUIDED")
         if not airborne:
             self._wait_ekf(generation)

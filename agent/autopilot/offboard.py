@@ -37,10 +37,12 @@ class Px4Offboard(FlightMode):
             if time.monotonic() > deadline:
                 raise Refused(f"{link._who()}: the setpoint stream did not start (link down?)")
             link._sleep(0.05, generation)
-        if link.telemetry.mode != "OFFBOARD":
-            link._set_detail(generation, "switching to OFFBOARD")
-            link._command(generation, MAV_CMD_DO_SET_MODE, "OFFBOARD (DO_SET_MODE 176, main mode 6)",
-                          [1, *PX4_OFFBOARD], hint="PX4 needs a running setpoint stream and a position estimate")
+        # Always asked, also when the telemetry says OFFBOARD: a heartbeat sent before our last mode
+        # change (a hold) can arrive after its ACK and leave the record at OFFBOARD while the vehicle
+        # loiters (agent/autopilot/guided.py). In OFFBOARD already, PX4 accepts it and changes nothing.
+        link._set_detail(generation, "switching to OFFBOARD")
+        link._command(generation, MAV_CMD_DO_SET_MODE, "OFFBOARD (DO_SET_MODE 176, main mode 6)",
+                      [1, *PX4_OFFBOARD], hint="PX4 needs a running setpoint stream and a position estimate")
         link._expect_mode("OFFBOARD")
         was_on_ground = link.telemetry.on_ground()
         link._arm(generation)
