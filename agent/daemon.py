@@ -396,7 +396,8 @@ class Agent:
         except Exception:  # an error reply: nothing to learn from it
             pass
 
-    def _publish(self, key: str, msg, realtime: bool = True) -> None:
+    def _publish(self, key: str, msg, realtime: bool = True) -> bytes:
+        """Publish `msg` on `key`; returns its payload."""
         import zenoh
 
         payload = wire.encode(msg)
@@ -407,6 +408,7 @@ class Agent:
             self.session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP,
                              priority=zenoh.Priority.DATA_LOW,
                              attachment=None if self.keys is None else self.keys.attach(key, payload))
+        return payload
 
     def _put(self, key: str, payload: bytes, base_sig: bytes | None = None) -> None:
         """Mission traffic: reliable, never dropped on congestion, sent at once; signed when the fleet
@@ -674,8 +676,7 @@ class Agent:
         for mission in sit_out:
             log.info("sitting out mission %s: its goal set did not reach this agent", mission)
             self._sat_out.append(mission)
-            self._rejoin = True  # once the others decided, it offers itself again (a re-plan takes it in)
-            self._rejoin_gate.lost(time.monotonic())
+            self._offer_again_later()  # once the others decided: a re-plan takes it in
             self._publish(wire.join_key(self.cfg.fleet, mission, self.id),
                           wire.Join(self.cfg.fleet, mission, self.id, None, True))
 
@@ -739,6 +740,12 @@ class Agent:
                 or len(goals.ids) <= len(self._standing_participants) or not self._arrived()):
             return
         self._maybe_replan(done=(self.goal_id,), reason=f"done {self.goal_id}")
+
+    def _offer_again_later(self) -> None:
+        """It sat a mission out: offered again by _check_rejoin once its position has been back for
+        the rejoin gate's hold."""
+        self._rejoin = True
+        self._rejoin_gate.lost(time.monotonic())
 
     def _check_rejoin(self) -> None:
         """A robot that sat a mission out without a position, and has one now, withdraws and declares
@@ -1083,8 +1090,7 @@ class Agent:
             if m.refusal:
                 self._hold_here()
             else:
-                self._rejoin = True  # no position yet (a vehicle rebooting): offered again once it has one
-                self._rejoin_gate.lost(time.monotonic())
+                self._offer_again_later()  # no position yet (a vehicle rebooting): offered again once it has one
             return
         while m.result is None:
             deadline = m.deadline()
@@ -1108,14 +1114,12 @@ class Agent:
                 payload = wire.encode(item)  # encoded once, one put per neighbour
                 for n in m.neighbours:
                     self._put(wire.message_key(item, to=n), payload)
-            elif isinstance(item, wire.Done):
-                key, payload = wire.message_key(item), wire.encode(item)
-                self._put(key, payload)
-                self._dones[item.mission] = payload  # served again to whoever missed it (_on_done_query)
-                if len(self._dones) > 16:
-                    self._dones.pop(next(iter(self._dones)))
             else:
-                self._publish(wire.message_key(item), item)
+                payload = self._publish(wire.message_key(item), item)
+                if isinstance(item, wire.Done):  # served again to whoever missed it (_on_done_query)
+                    self._dones[item.mission] = payload
+                    if len(self._dones) > 16:
+                        self._dones.pop(next(iter(self._dones)))
             if isinstance(item, wire.Exchange) and (item.phase, item.round) == self.exit_after:
                 log.warning("fault drill: leaving the fleet after %s %d", item.phase, item.round)
                 time.sleep(0.3)  # what it sent gets out before its liveliness tokens go
