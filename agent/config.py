@@ -119,7 +119,7 @@ class FleetConfig:
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     resend_share: float = 1 / 3  # a waiting robot repeats its messages after this share of round_timeout; 0: never
-    refine_rounds: int = 4  # swap rounds of the refinement after the resolution (fleet.refine); 0: none
+    refine_rounds: int = 8  # swap rounds of the refinement after the resolution (fleet.refine); 0: none
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
     decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)

@@ -37,9 +37,9 @@ def assign(
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
-    refine: int = typer.Option(4, "--refine", help="after the resolution: settle what it left between robots "
+    refine: int = typer.Option(8, "--refine", help="after the resolution: settle what it left between robots "
                                "that do not hear each other, then this many rounds of neighbour goal swaps "
-                               "(fleet/refine.py; the fleet's `refine`, default 4); 0: off"),
+                               "(fleet/refine.py; the fleet's `refine`, default 8); 0: off"),
     exchanges_max: int | None = typer.Option(None, "--exchanges-max",
                                              help="cap on message exchanges of the method and the resolution "
                                                   "(the refinement comes after)"),
@@ -279,7 +279,7 @@ def evaluate(
     out: Path | None = typer.Option(None, "--out", help="folder for the PNG plot and results.json"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes; "
                                   "a model whose message does not fit is refused; 0 or 'none': unlimited"),
-    refine: int = typer.Option(4, "--refine", help="also E % after the refinement that follows the resolution "
+    refine: int = typer.Option(8, "--refine", help="also E % after the refinement that follows the resolution "
                                "in the fleet (this many swap rounds, fleet/refine.py); 0: not measured"),
     as_json: bool = typer.Option(False, "--json", help="print the cells as JSON"),
 ) -> None:

@@ -59,7 +59,7 @@ def sim(
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
                                   "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
     refine: int = typer.Option(0, "--refine", help="swap rounds of a refinement of the start, as the fleet runs "
-                               "it (fleet/refine.py; the fleet and `fleet assign` default to 4); 0: the paper's "
+                               "it (fleet/refine.py; the fleet and `fleet assign` default to 8); 0: the paper's "
                                "start, as its Table II and Fig. 6"),
 ) -> None:
     """Drive the robots for T seconds with each method and score the paths driven (E %, eq. 16)."""

@@ -14,12 +14,18 @@ from there, not from wrong choices. The refinement is two more phases of the sam
    goal is its own in every table of its part of the graph: no two robots that can reach each other
    share a goal. The step is deterministic and exchange-independent, so robots stop at the fixed
    point as the resolution does (`fleet.methods.per_robot.settled`).
-2. **Swap**: `rounds` rounds of D-CAPT's pair-wise goal switching (fleet.methods.dcapt) from the
-   settled goals: two neighbours swap when that lowers the sum of their costs. The total never
-   rises and no goal is duplicated.
+2. **Swap**: `rounds` rounds from the settled goals, alternating two kinds (`round_kind`): D-CAPT's
+   pair-wise goal switching (fleet.methods.dcapt: two neighbours swap when that lowers the sum of
+   their costs) and LH's group re-assignment (fleet.methods.lh: a leader solves the assignment over
+   the goals its group holds, exactly). Pair swaps reach far in a sparse graph, where LH's groups
+   are small; a group re-assignment moves goals along chains of three robots or more (a robot
+   sent across the arena by the settle comes back one group at a time), which pair swaps cannot.
+   The total never rises and no goal is duplicated.
 
-Measured on `generate_varied` instances (bench/bench_refine.py): after the resolution the gaps
-at 50 robots are tens of percent for DGNN-GA and CBAA, after the refinement a few.
+Measured on `generate` and `generate_varied` instances (bench/bench_refine.py): after the
+resolution the gaps at 50 robots are tens of percent for DGNN-GA and CBAA; after the settle and 4
+pair-swap rounds (the refinement of sessions 11-13) a few percent, and at 200 robots still 60-180 %
+(pair swaps stop at chains); with 8 alternating rounds under 1 % at D >= 50 % up to 100 robots.
 
 Costs inside the refinement are compared as float32 (what the table carries), ties to the lower
 robot index, so every robot and the batched form (`refine`) order claims the same way.
@@ -32,13 +38,15 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from fleet.methods._common import fields_bound
 from fleet.methods.dcapt import DCAPTRobot
+from fleet.methods.lh import LHRobot
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
-# What the fleet and `fleet assign` run unless told otherwise: settle, then 4 swap rounds (8
-# exchanges). On generate_varied's N = 50 instances the gaps after 2 / 4 / 8 rounds were, for
-# DGNN-GA at D = 50 %, 4.7 / 2.3 / 2.2 % (21 % without): 4 rounds take nearly all of it.
-DEFAULT_REFINE_ROUNDS = 4
+# What the fleet and `fleet assign` run unless told otherwise: settle, then 8 swap rounds (16
+# exchanges), 4 of each kind. On 60 generate_varied instances at N = 50 (DGNN-GA, D = 20 / 50 /
+# 90 %) E % went 6.3 / 1.9 / 2.0 with 4 pair rounds (8 exchanges) and 3.0 / 0.4 / 0.0 with these.
+DEFAULT_REFINE_ROUNDS = 8
 MAX_REFINE_ROUNDS = 64
 
 NO_ROBOT = 0xFFFF  # the table's robot for a goal nobody is known to claim (<u2)
@@ -191,26 +199,32 @@ class SettleRobot(RobotMethod):
         return self.choice
 
 
-def _swap_base() -> int:
-    """Bytes of a swap message without its row: D-CAPT's, plus the cost of the robot's goal (a
-    float64 scalar and its name)."""
-    from fleet.methods import dcapt
+def swap_base() -> int:
+    """Bytes of a swap message without its row, members and moves: the fields of D-CAPT and LH
+    together, plus the cost of the robot's goal (a float scalar and its name)."""
+    return fields_bound({"row": 0, "cols": 0, "members": 0, "moves": 0}, ("goal", "proposal", "join", "cost"))
 
-    return dcapt._BASE + 16
+
+def round_kind(round_index: int) -> str:
+    """The swap phase's round `round_index` (0-based): "pair", D-CAPT's neighbour swaps, on even
+    rounds; "group", LH's exact re-assignment of a leader's group, on odd ones."""
+    return "pair" if round_index % 2 == 0 else "group"
 
 
 def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rounds: int,
            msg_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Settle, then `rounds` D-CAPT swap rounds: (assignment [B, N], exchanges [B]), as the robots
-    run it apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
-    from fleet.methods import dcapt
-    from fleet.methods._common import check_budget, row_capacity
+    """Settle, then `rounds` swap rounds: (assignment [B, N], exchanges [B]), as the robots run it
+    apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
+    from fleet.methods import dcapt, lh
+    from fleet.methods._common import check_budget
 
-    settled = settle(assignment, costs, adjacency, check_budget(msg_bytes))
+    budget = check_budget(msg_bytes)
+    settled = settle(assignment, costs, adjacency, budget)
     a = settled.assignment
-    cap = row_capacity(check_budget(msg_bytes), costs.shape[2], _swap_base())
+    improve = {"pair": dcapt.budgeted_round(budget, costs.shape[2], swap_base()),
+               "group": lh.budgeted_round(budget, costs.shape[2], swap_base())}
     for r in range(rounds):
-        a = dcapt.improve_round(a, costs, adjacency, r, cap=cap)
+        a = improve[round_kind(r)](a, costs, adjacency, r)
     return a, settled.exchanges + SwapRobot.exchanges_per_round * rounds
 
 
@@ -241,27 +255,57 @@ def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int, d
     return np.array([r.decision() for r in swapping], dtype=np.int64), used
 
 
-class SwapRobot(DCAPTRobot):
-    """One robot's swap phase: D-CAPT from its settled goal, each message with what that goal costs
-    it (`cost`, inf for none), so that its final message is its decision as a claim, as the
-    resolution's is (the agents keep their neighbours' decisions from it)."""
+class SwapRobot(RobotMethod):
+    """One robot's swap phase from its settled goal: round by round (`round_kind`) D-CAPT's pair
+    swaps (`DCAPTRobot`) or LH's group re-assignment (`LHRobot`), each a state and a reply exchange.
+    Every message carries the fields of both (those of the other round kind empty) and the cost of
+    the robot's goal (`cost`, inf for none), so that its final message is its decision as a claim,
+    as the resolution's is (the agents keep their neighbours' decisions from it). Rows and replies
+    are cut to the byte budget with the base of this message (`swap_base`)."""
 
     name = "swap"
-    fields = {**DCAPTRobot.fields, "cost": Field("float")}
+    fields = {**DCAPTRobot.fields, **LHRobot.fields, "cost": Field("float")}
+    exchanges_per_round = 2
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, goal: int):
-        super().__init__(ctx, costs, goal=goal)
+        super().__init__(ctx, costs)
         from fleet.methods._common import check_budget, row_capacity
+        from fleet.methods.lh import move_capacity
 
-        self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _swap_base())
+        budget = check_budget(ctx.msg_bytes)
+        self.goal = int(goal)
+        self.kinds = {"pair": DCAPTRobot(ctx, self.costs, goal=goal), "group": LHRobot(ctx, self.costs, goal=goal)}
+        for robot in self.kinds.values():
+            robot.cap = row_capacity(budget, ctx.goals, swap_base())
+        self.kinds["group"].move_cap = move_capacity(budget, swap_base())
+
+    def _current(self) -> RobotMethod:
+        """The round kind of this exchange, at this robot's goal and exchange (LH's groups follow
+        the round index, exchange // 2)."""
+        robot = self.kinds[round_kind(self.exchange // 2)]
+        robot.goal, robot.exchange = self.goal, self.exchange
+        return robot
 
     def message(self) -> Message:
-        msg = super().message()
+        none = np.zeros(0, dtype="<i4")
+        msg = {"goal": self.goal, "row": np.zeros(0), "cols": none, "proposal": -1, "join": -1,
+               "members": none, "moves": none}
+        msg.update(self._current().message())
         msg["cost"] = float(self.costs[self.goal]) if self.goal >= 0 else float("inf")
         return msg
 
     def check(self, msg: Message) -> None:
-        super().check(msg)
+        for robot in self.kinds.values():
+            robot.check(msg)
         goal, cost = int(msg["goal"]), float(msg["cost"])
         if (goal < 0) != bool(np.isinf(cost)) or cost < 0:
             raise MessageError("range", "a goal's cost is finite and >= 0, none's inf")
+
+    def update(self, received: Mapping[int, Message]) -> bool:
+        robot = self._current()
+        changed = robot.update(received)
+        self.goal = robot.goal
+        return changed
+
+    def decision(self) -> int:
+        return self.goal

@@ -457,12 +457,8 @@ def _method(name: str, checkpoint: str | None = None, msg_bytes: int | None = No
 
 
 def moving_round(method: str, goals: int, msg_bytes: int | None = None) -> ImproveRound:
-    """The per-step round of LH or D-CAPT under a byte budget (their cost rows cut to fit)."""
-    from fleet.methods._common import row_capacity
-
-    module = importlib.import_module(MOVING_METHODS[method])
-    cap = row_capacity(msg_bytes, goals, module._BASE)
-    return module.improve_round if cap is None else functools.partial(module.improve_round, cap=cap)
+    """The per-step round of LH or D-CAPT under a byte budget (their messages cut to fit)."""
+    return importlib.import_module(MOVING_METHODS[method]).budgeted_round(msg_bytes, goals)
 
 
 def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int | None, seed: int,

@@ -282,6 +282,27 @@ def test_lh_hand_checked_complete_graph_solves_in_one_round():
     assert lh.improve_round(new, costs, FULL3[None], round_index=1).tolist() == [[1, 2, 0]]
 
 
+def test_an_lh_reply_that_does_not_fit_moves_whole_cycles_largest_gain_first():
+    # A group of 5 whose optimum rotates 0 -> 1 -> 2 -> 0 (gain 3) and swaps 3 <-> 4 (gain 4).
+    sub = np.full((5, 5), 9.0)
+    np.fill_diagonal(sub, [1, 1, 1, 2, 2])
+    sub[0, 1] = sub[1, 2] = sub[2, 0] = 0.0
+    sub[3, 4] = sub[4, 3] = 0.0
+    cols = np.array([1, 2, 0, 4, 3])
+    assert lh.kept_moves(sub, cols, None).all() and lh.kept_moves(sub, cols, 5).all()
+    assert lh.kept_moves(sub, cols, 4).tolist() == [False, False, False, True, True]  # the swap: more gain
+    assert lh.kept_moves(sub, cols, 3).tolist() == [False, False, False, True, True]
+    assert not lh.kept_moves(sub, cols, 1).any()  # no whole cycle fits
+    sub[0, 1] = sub[1, 2] = sub[2, 0] = -5.0  # now the rotation gains more: it goes first
+    assert lh.kept_moves(sub, cols, 4).tolist() == [True, True, True, False, False]
+    np.testing.assert_array_equal(lh.group_moves(sub, 4), [1, 2, 0, 3, 4])  # the rest stay
+    # Batched, under a budget that lets one reply move 3 members: the same cycle moves.
+    start = np.arange(5)[None]
+    full = ~np.eye(5, dtype=bool)[None]
+    assert lh.improve_round(start, sub[None] + 5.0, full, 0, move_cap=3).tolist() == [[1, 2, 0, 3, 4]]
+    assert lh.improve_round(start, sub[None] + 5.0, full, 0).tolist() == [[1, 2, 0, 4, 3]]
+
+
 def test_lh_hand_checked_path_groups_follow_the_leader():
     # Path 0-1-2. If 1 has the highest priority it leads everyone: the optimum of the team (cost 7).
     # If 0 does, 0 leads {0, 1} (1 + 3 < 8 + 2: they trade) and 2 sits out or leads itself alone.

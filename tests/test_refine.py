@@ -184,6 +184,63 @@ def test_every_refinement_message_fits_the_budget():
     assert swap.outgoing()["row"].size < 200  # the whole row (1,600 B) was cut to fit
 
 
+def test_a_group_reply_that_does_not_fit_the_budget_moves_fewer_robots_apart_as_batched():
+    from fleet.methods._common import message_bytes
+    from fleet.methods.lh import move_capacity
+    from fleet.methods.per_robot import run_exchanges
+    from fleet.refine import refine, swap_base
+
+    n = 60
+    rng = np.random.default_rng(39)
+    costs = rng.uniform(0, 100, (n, n))
+    start = rng.permutation(n)  # far from optimal: one group of all 60 would move nearly everyone
+    full = np.ones((n, n), dtype=bool)
+    budget = swap_base() + 8 * 20
+    assert move_capacity(budget, swap_base()) == 20
+    def run(msg_bytes):
+        robots = [SwapRobot(c, costs[i], int(start[i]))
+                  for i, c in enumerate(contexts(full, n, 2, msg_bytes=msg_bytes))]
+        sent = []
+        for r in robots:
+            r.outgoing = functools.partial(lambda f: sent.append(f()) or sent[-1], r.outgoing)
+        run_exchanges(robots)
+        return np.array([r.decision() for r in robots]), sent
+
+    assert max(msg["members"].size for msg in run(None)[1]) > 40  # what the budget cuts
+    apart, sent = run(budget)
+    assert max(message_bytes(msg) for msg in sent) <= budget
+    assert 10 < max(msg["members"].size for msg in sent) <= 20  # cut to whole cycles, not dropped
+    batched, _ = refine(start[None], costs[None], full[None], 2, msg_bytes=budget)
+    np.testing.assert_array_equal(apart, batched[0])
+    assert sorted(apart.tolist()) == list(range(n))
+    assert costs[np.arange(n), apart].sum() < costs[np.arange(n), start].sum()
+
+
+def test_group_rounds_undo_the_chains_that_pair_swaps_cannot():
+    from fleet.methods import dcapt
+    from fleet.refine import refine, round_kind, swap_base
+
+    # Three robots that hear each other, each on a goal that suits the next: only a rotation helps.
+    costs = np.array([[[1.0, 0, 5], [5, 1, 0], [0, 5, 1]]])
+    full = ~np.eye(3, dtype=bool)[None]
+    start = np.array([[0, 1, 2]])
+    assert [round_kind(r) for r in range(3)] == ["pair", "group", "pair"]
+    assert refine(start, costs, full, 1)[0].tolist() == [[0, 1, 2]]  # a pair round: no swap helps
+    assert refine(start, costs, full, 2)[0].tolist() == [[1, 2, 0]]  # then a group round rotates
+    # 100 robots, D = 50 %: the refinement the fleet runs ends near the optimum, where as many
+    # exchanges of pair swaps alone stop at chains of displacements.
+    inst = generate_varied(4, 100, density=0.5, seed=41)[0]
+    opt = hungarian(inst.costs)
+    method = get_method("cbaa", msg_bytes=1400)
+    plain = method.assign(inst, 3, refine_rounds=0).assignment
+    refined = method.assign(inst, 3, refine_rounds=DEFAULT_REFINE_ROUNDS, msg_bytes=1400).assignment
+    pairs = settle(plain, inst.costs, inst.adjacency, 1400).assignment
+    for r in range(DEFAULT_REFINE_ROUNDS):
+        pairs = dcapt.budgeted_round(1400, inst.goals, swap_base())(pairs, inst.costs, inst.adjacency, r)
+    assert gap_percent(inst.costs, pairs, opt).mean() > 4.0  # what the group rounds are for
+    assert gap_percent(inst.costs, refined, opt).mean() < 1.5
+
+
 def test_settle_and_swap_messages_are_checked():
     ctx = contexts(np.ones((4, 4), dtype=bool), 5, 3)[0]
     robot = SettleRobot(ctx, np.arange(5.0), 2)

@@ -133,6 +133,12 @@ def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarr
     return np.where(partner >= 0, mate_goal, assignment)
 
 
+def budgeted_round(msg_bytes: int | None, goals: int, base: int = _BASE):
+    """`improve_round` under a byte budget: the cost rows cut to fit."""
+    cap = row_capacity(msg_bytes, goals, base)
+    return improve_round if cap is None else functools.partial(improve_round, cap=cap)
+
+
 def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
     """D-CAPT's fixed point, per instance: no two neighbours gain by swapping. Evaluation only."""
     return ~pair_improvable(assignment, costs, adjacency)
@@ -149,9 +155,8 @@ class DCAPTMethod(Method):
         self.msg_bytes = check_budget(msg_bytes)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
-        cap = row_capacity(self.msg_bytes, inst.goals, _BASE)
         assignment, rounds_used, converged = run_improvement(
-            inst.costs, inst.adjacency, rounds, rng, functools.partial(improve_round, cap=cap), stable)
+            inst.costs, inst.adjacency, rounds, rng, budgeted_round(self.msg_bytes, inst.goals), stable)
         return Choice(assignment, rounds_used, converged)
 
 

@@ -26,6 +26,9 @@ one of them solves and answers) reaches two hops, l calls 2l hops, and the tests
 Under a per-message byte budget (`msg_bytes`) a request whose whole cost row does not fit carries
 the cost of the member's own goal and of its cheapest other goals (as D-CAPT's state does); the
 leader never gives a member a goal whose cost it does not know, so no group's cost ever rises.
+A reply names the members that move and their new goals, 8 B each; when more move than fit
+(`move_capacity`), the leader sends whole cycles of its new assignment, largest gain first, as
+many as fit (each cycle of an optimum lowers the group's cost or keeps it, so any set of them does).
 `LHRobot` is the per-robot form the agents run, tested equal to the batched rounds here.
 """
 
@@ -87,14 +90,60 @@ def groups(adjacency: np.ndarray, round_index: int) -> np.ndarray:
 _BASE = fields_bound({"row": 0, "cols": 0, "members": 0, "moves": 0}, ("goal", "join"))
 
 
+def move_capacity(msg_bytes: int | None, base: int = _BASE) -> int | None:
+    """Members a reply may move under a byte budget (member and goal, <i4 each); None: no cap.
+    `base`: the message's bytes without its row, members and moves."""
+    return None if msg_bytes is None else max(0, (msg_bytes - base) // 8)
+
+
+def kept_moves(sub: np.ndarray, cols: np.ndarray, cap: int | None) -> np.ndarray:
+    """Which members of a group move, bool [G]: member i takes member cols[i]'s goal in the group's
+    optimum (sub [G, G]: i's cost of k's goal). All that move when they fit `cap`; else whole cycles
+    of the permutation, largest gain first (ties: the cycle's lowest member), while they fit."""
+    moved = cols != np.arange(cols.size)
+    if cap is None or moved.sum() <= cap:
+        return moved
+    seen = ~moved
+    cycles = []
+    for start in range(cols.size):
+        if seen[start]:
+            continue
+        cycle, k = [], start
+        while not seen[k]:
+            seen[k] = True
+            cycle.append(k)
+            k = int(cols[k])
+        cycle = np.array(cycle)
+        cycles.append((-float((sub[cycle, cycle] - sub[cycle, cols[cycle]]).sum()), start, cycle))
+    keep = np.zeros(cols.size, dtype=bool)
+    room = cap
+    for _, _, cycle in sorted(cycles, key=lambda c: c[:2]):
+        if cycle.size <= room:
+            keep[cycle] = True
+            room -= cycle.size
+    return keep
+
+
+def group_moves(sub: np.ndarray, move_cap: int | None) -> np.ndarray | None:
+    """A leader's solve: cols [G] (member i takes member cols[i]'s goal; i itself where it stays)
+    when that lowers the group's cost by more than float noise, else None."""
+    rows, cols = linear_sum_assignment(sub)
+    keep = kept_moves(sub, cols, move_cap)
+    cols = np.where(keep, cols, rows)
+    if improves(np.trace(sub), sub[rows, cols].sum()):
+        return cols
+    return None
+
+
 def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int,
-                  cap: int | None = None) -> np.ndarray:
+                  cap: int | None = None, move_cap: int | None = None) -> np.ndarray:
     """One LH exchange on the given graph. assignment [B, N] (-1 none) -> new [B, N].
 
     Every group solves the assignment over the goals its members hold and adopts it if it is
     cheaper. The input is not modified. A robot holding no goal takes part with a zero-cost "no goal".
     Under a byte budget (`cap` row entries, see `row_entries`) the leader knows its own row and of
-    each member the entries it sent: a member is never given a goal whose cost the leader does not know.
+    each member the entries it sent: a member is never given a goal whose cost the leader does not know;
+    a reply moves at most `move_cap` members (`kept_moves`).
     """
     assignment = np.asarray(assignment, dtype=np.int64)
     members = groups(adjacency, round_index)
@@ -108,10 +157,19 @@ def improve_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarr
         sub = cross[b][np.ix_(group, group)]
         if cap is not None:
             sub = np.where(known[b][np.ix_(group, group)] | (group == g)[:, None], sub, np.inf)
-        rows, cols = linear_sum_assignment(sub)
-        if improves(np.trace(sub), sub[rows, cols].sum()):
-            new[b, group[rows]] = assignment[b, group[cols]]
+        cols = group_moves(sub, move_cap)
+        if cols is not None:
+            new[b, group] = assignment[b, group[cols]]
     return new
+
+
+def budgeted_round(msg_bytes: int | None, goals: int, base: int = _BASE):
+    """`improve_round` under a byte budget: rows cut to fit, replies to the members that fit."""
+    cap = row_capacity(msg_bytes, goals, base)
+    move_cap = move_capacity(msg_bytes, base)
+    if cap is None and move_cap is None:
+        return improve_round
+    return functools.partial(improve_round, cap=cap, move_cap=move_cap)
 
 
 def stable(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
@@ -151,9 +209,8 @@ class LocalHungarianMethod(Method):
         self.msg_bytes = check_budget(msg_bytes)
 
     def choose(self, inst: Instances, rounds: int, rng: np.random.Generator) -> Choice:
-        cap = row_capacity(self.msg_bytes, inst.goals, _BASE)
         assignment, rounds_used, converged = run_improvement(
-            inst.costs, inst.adjacency, rounds, rng, functools.partial(improve_round, cap=cap), stable)
+            inst.costs, inst.adjacency, rounds, rng, budgeted_round(self.msg_bytes, inst.goals), stable)
         return Choice(assignment, rounds_used, converged)
 
 
@@ -173,8 +230,9 @@ class LHRobot(RobotMethod):
 
     Both exchanges send the same fields: `goal`, `join`, `row` and `cols` (the cost row in the
     request as D-CAPT sends it: whole, or under the byte budget its own goal's and cheapest costs;
-    empty in the reply), `members` and `moves` (a leader's reply: member ids and their new goals,
-    else empty). The groups follow from the topology (`ctx.graph`) and the round's priority hashes.
+    empty in the reply), `members` and `moves` (a leader's reply: the members that move and their
+    new goals, else empty). The groups follow from the topology (`ctx.graph`) and the round's
+    priority hashes.
     """
 
     name = "lh"
@@ -183,11 +241,17 @@ class LHRobot(RobotMethod):
     exchanges_per_round = 2
     needs_start = True
 
-    def __init__(self, ctx: RobotContext, costs: np.ndarray):
+    def __init__(self, ctx: RobotContext, costs: np.ndarray, goal: int | None = None):
+        """`goal`: the goal to start from (the refinement's, fleet.refine); None: the shared random
+        start's."""
         super().__init__(ctx, costs)
-        check_start(ctx, "lh")
+        if goal is None:
+            check_start(ctx, "lh")
+        elif ctx.graph is None:
+            raise ValueError("lh needs the topology (ctx.graph)")
         self.cap = row_capacity(check_budget(ctx.msg_bytes), ctx.goals, _BASE)
-        self.goal = int(ctx.start[ctx.robot])
+        self.move_cap = move_capacity(check_budget(ctx.msg_bytes))
+        self.goal = int(ctx.start[ctx.robot]) if goal is None else int(goal)
         self.plan: tuple[np.ndarray, np.ndarray] | None = None  # a leader's (members, new goals)
 
     def _leader(self) -> int:
@@ -237,9 +301,10 @@ class LHRobot(RobotMethod):
             sub = np.where(goal[None, :] >= 0, rows[:, held], 0.0)
             if self.cap is not None:
                 sub = np.where(known[:, held] | (goal[None, :] < 0) | (group == me)[:, None], sub, np.inf)
-            r, c = linear_sum_assignment(sub)
-            if improves(np.trace(sub), sub[r, c].sum()):
-                self.plan = (group[r], goal[c])
+            cols = group_moves(sub, self.move_cap)
+            if cols is not None:
+                moves = cols != np.arange(group.size)
+                self.plan = (group[moves], goal[cols[moves]])
             return False
         old = self.goal
         leader = self._leader()
