@@ -9,7 +9,7 @@ other L, DGNN-GA with the shipped model for each) on the
 same instances, from seeds no training uses, from two generators: `generate` (the project's) and
 `generate_varied` (arena 2 sqrt(N) + 4 m, half the goals clustered), which no model was trained or
 tuned on. Per cell: E % (eq. 16, conflicts left completed on the way) after the resolution alone,
-then after the refinement with 2, 4 (the fleet's default) and 8 swap rounds, and the exchanges the
+then after the refinement with 4, 8 (the fleet's default) and 16 swap rounds, and the exchanges the
 refinement adds (settle + 2 per swap round).
 
 Targets printed beside the figures:
@@ -38,7 +38,7 @@ from fleet.refine import DEFAULT_REFINE_ROUNDS
 SEED = 93000
 GAP_TARGETS = {10: 3.0, 20: 4.0, 50: 5.0}
 DENSITIES = ((0.15, 0.25), (0.45, 0.55), (0.85, 0.95))
-SWAP_ROUNDS = (2, DEFAULT_REFINE_ROUNDS, 8)
+SWAP_ROUNDS = (4, DEFAULT_REFINE_ROUNDS, 16)
 
 
 def instances(gen_name: str, n: int, density, graphs: int, seed: int):
