@@ -16,7 +16,7 @@ What it prints, per generator:
    resolution at D = 50 %, N = 10 / 20 / 50 (<= 3 / 4 / 5 %), with DGNN-GA's matching decode over
    three hops under the fleet's 1,400 B budget (the default, three exchanges more) and, beside it, over
    one hop (session 6's, one exchange more) and with the paper's argmax; and "E % refined", with the
-   refinement the fleet runs after the resolution (fleet/refine.py, 4 swap rounds), whose figure is
+   refinement the fleet runs after the resolution (fleet/refine.py, its default swap rounds), whose figure is
    what a fleet flies by default.
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
