@@ -14,18 +14,19 @@ from there, not from wrong choices. The refinement is two more phases of the sam
    goal is its own in every table of its part of the graph: no two robots that can reach each other
    share a goal. The step is deterministic and exchange-independent, so robots stop at the fixed
    point as the resolution does (`fleet.methods.per_robot.settled`).
-2. **Swap**: `rounds` rounds from the settled goals, alternating two kinds (`round_kind`): D-CAPT's
-   pair-wise goal switching (fleet.methods.dcapt: two neighbours swap when that lowers the sum of
-   their costs) and LH's group re-assignment (fleet.methods.lh: a leader solves the assignment over
-   the goals its group holds, exactly). Pair swaps reach far in a sparse graph, where LH's groups
-   are small; a group re-assignment moves goals along chains of three robots or more (a robot
-   sent across the arena by the settle comes back one group at a time), which pair swaps cannot.
-   The total never rises and no goal is duplicated.
+2. **Swap**: `rounds` rounds from the settled goals (`swap_round`). In each, the round's leaders
+   (fleet.methods.lh: fixed by the topology and a hash of the round) solve the assignment over
+   the goals their groups hold, exactly, and the robots that no group holds swap goals in pairs
+   among themselves (fleet.methods.dcapt: two neighbours swap when that lowers the sum of their
+   costs). A group moves goals along chains of three robots or more (a robot sent across the
+   arena by the settle comes back one group at a time), which pair swaps cannot; the pairs keep
+   the robots of a sparse graph busy, where few have a leader among their neighbours. The total
+   never rises and no goal is duplicated.
 
 Measured on `generate` and `generate_varied` instances (bench/bench_refine.py): after the
 resolution the gaps at 50 robots are tens of percent for DGNN-GA and CBAA; after the settle and 4
 pair-swap rounds (the refinement of sessions 11-13) a few percent, and at 200 robots still 60-180 %
-(pair swaps stop at chains); with 8 alternating rounds under 1 % at D >= 50 % up to 100 robots.
+(pair swaps stop at chains); with 8 of these rounds 0.0-0.1 % at D >= 50 % up to 200 robots.
 
 Costs inside the refinement are compared as float32 (what the table carries), ties to the lower
 robot index, so every robot and the batched form (`refine`) order claims the same way.
@@ -44,8 +45,8 @@ from fleet.methods.lh import LHRobot
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
 
 # What the fleet and `fleet assign` run unless told otherwise: settle, then 8 swap rounds (16
-# exchanges), 4 of each kind. On 60 generate_varied instances at N = 50 (DGNN-GA, D = 20 / 50 /
-# 90 %) E % went 6.3 / 1.9 / 2.0 with 4 pair rounds (8 exchanges) and 3.0 / 0.4 / 0.0 with these.
+# exchanges). On 100 `generate` instances at N = 50 (DGNN-GA, D = 20 / 50 / 90 %) E % went 6.0 /
+# 1.5 / 1.4 with 4 rounds of pair swaps alone (sessions 11-13) and 3.8 / 0.0 / 0.0 with these.
 DEFAULT_REFINE_ROUNDS = 8
 MAX_REFINE_ROUNDS = 64
 
@@ -205,26 +206,32 @@ def swap_base() -> int:
     return fields_bound({"row": 0, "cols": 0, "members": 0, "moves": 0}, ("goal", "proposal", "join", "cost"))
 
 
-def round_kind(round_index: int) -> str:
-    """The swap phase's round `round_index` (0-based): "pair", D-CAPT's neighbour swaps, on even
-    rounds; "group", LH's exact re-assignment of a leader's group, on odd ones."""
-    return "pair" if round_index % 2 == 0 else "group"
+def swap_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, round_index: int,
+               msg_bytes: int | None = None) -> np.ndarray:
+    """One swap round on a batch: LH's groups of the round (`lh.leaders`) re-assign the goals they
+    hold, exactly, and the robots no group holds swap in pairs among themselves (D-CAPT on the
+    graph of those robots). The two touch disjoint robots, hence disjoint goals."""
+    from fleet.methods import dcapt, lh
+
+    goals = costs.shape[2]
+    out = lh.leaders(adjacency, round_index) < 0
+    grouped = lh.budgeted_round(msg_bytes, goals, swap_base())(assignment, costs, adjacency, round_index)
+    paired = dcapt.budgeted_round(msg_bytes, goals, swap_base())(
+        assignment, costs, adjacency & out[:, :, None] & out[:, None, :], round_index)
+    return np.where(out, paired, grouped)
 
 
 def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rounds: int,
            msg_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Settle, then `rounds` swap rounds: (assignment [B, N], exchanges [B]), as the robots run it
     apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
-    from fleet.methods import dcapt, lh
     from fleet.methods._common import check_budget
 
     budget = check_budget(msg_bytes)
     settled = settle(assignment, costs, adjacency, budget)
     a = settled.assignment
-    improve = {"pair": dcapt.budgeted_round(budget, costs.shape[2], swap_base()),
-               "group": lh.budgeted_round(budget, costs.shape[2], swap_base())}
     for r in range(rounds):
-        a = improve[round_kind(r)](a, costs, adjacency, r)
+        a = swap_round(a, costs, adjacency, r, budget)
     return a, settled.exchanges + SwapRobot.exchanges_per_round * rounds
 
 
@@ -256,12 +263,15 @@ def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int, d
 
 
 class SwapRobot(RobotMethod):
-    """One robot's swap phase from its settled goal: round by round (`round_kind`) D-CAPT's pair
-    swaps (`DCAPTRobot`) or LH's group re-assignment (`LHRobot`), each a state and a reply exchange.
-    Every message carries the fields of both (those of the other round kind empty) and the cost of
-    the robot's goal (`cost`, inf for none), so that its final message is its decision as a claim,
-    as the resolution's is (the agents keep their neighbours' decisions from it). Rows and replies
-    are cut to the byte budget with the base of this message (`swap_base`)."""
+    """One robot's swap phase from its settled goal (`swap_round`): per round a state and a reply.
+
+    The state is LH's request (`LHRobot`): goal, cost row (cut to the budget), the leader it joins
+    (-1: it sits the round's groups out, which every robot knows from the topology). The reply is a
+    leader's plan for its group (`members`, `moves`) or, from a robot that sits out, its D-CAPT
+    proposal (`DCAPTRobot`) among the neighbours that sit out too. Every message carries the fields
+    of both and the cost of the robot's goal (`cost`, inf for none), so that its final message is its
+    decision as a claim, as the resolution's is (the agents keep their neighbours' decisions from
+    it). Rows and replies are cut to the byte budget with the base of this message (`swap_base`)."""
 
     name = "swap"
     fields = {**DCAPTRobot.fields, **LHRobot.fields, "cost": Field("float")}
@@ -274,37 +284,41 @@ class SwapRobot(RobotMethod):
 
         budget = check_budget(ctx.msg_bytes)
         self.goal = int(goal)
-        self.kinds = {"pair": DCAPTRobot(ctx, self.costs, goal=goal), "group": LHRobot(ctx, self.costs, goal=goal)}
-        for robot in self.kinds.values():
-            robot.cap = row_capacity(budget, ctx.goals, swap_base())
-        self.kinds["group"].move_cap = move_capacity(budget, swap_base())
+        self.group = LHRobot(ctx, self.costs, goal=goal)
+        self.pair = DCAPTRobot(ctx, self.costs, goal=goal)
+        self.group.cap = self.pair.cap = row_capacity(budget, ctx.goals, swap_base())
+        self.group.move_cap = move_capacity(budget, swap_base())
 
-    def _current(self) -> RobotMethod:
-        """The round kind of this exchange, at this robot's goal and exchange (LH's groups follow
-        the round index, exchange // 2)."""
-        robot = self.kinds[round_kind(self.exchange // 2)]
-        robot.goal, robot.exchange = self.goal, self.exchange
-        return robot
+    def _sync(self) -> bool:
+        """Both parts at this robot's goal and exchange; True when it sits this round's groups out."""
+        for part in (self.group, self.pair):
+            part.goal, part.exchange = self.goal, self.exchange
+        return self.group._leader() < 0
 
     def message(self) -> Message:
-        none = np.zeros(0, dtype="<i4")
-        msg = {"goal": self.goal, "row": np.zeros(0), "cols": none, "proposal": -1, "join": -1,
-               "members": none, "moves": none}
-        msg.update(self._current().message())
+        out = self._sync()
+        msg = self.group.message()
+        msg["proposal"] = self.pair.proposal if out and self.exchange % 2 == 1 else -1
         msg["cost"] = float(self.costs[self.goal]) if self.goal >= 0 else float("inf")
         return msg
 
     def check(self, msg: Message) -> None:
-        for robot in self.kinds.values():
-            robot.check(msg)
+        self.group.check(msg)
+        self.pair.check(msg)
         goal, cost = int(msg["goal"]), float(msg["cost"])
         if (goal < 0) != bool(np.isinf(cost)) or cost < 0:
             raise MessageError("range", "a goal's cost is finite and >= 0, none's inf")
 
     def update(self, received: Mapping[int, Message]) -> bool:
-        robot = self._current()
-        changed = robot.update(received)
-        self.goal = robot.goal
+        out = self._sync()
+        if self.exchange % 2 == 0:  # the state: leaders solve, robots that sit out choose a partner
+            self.group.update(received)
+            if out:
+                self.pair.update({k: msg for k, msg in received.items() if int(msg["join"]) < 0})
+            return False
+        part = self.pair if out else self.group
+        changed = part.update(received)
+        self.goal = part.goal
         return changed
 
     def decision(self) -> int:

@@ -218,15 +218,14 @@ def test_a_group_reply_that_does_not_fit_the_budget_moves_fewer_robots_apart_as_
 
 def test_group_rounds_undo_the_chains_that_pair_swaps_cannot():
     from fleet.methods import dcapt
-    from fleet.refine import refine, round_kind, swap_base
+    from fleet.refine import refine, swap_base
 
     # Three robots that hear each other, each on a goal that suits the next: only a rotation helps.
     costs = np.array([[[1.0, 0, 5], [5, 1, 0], [0, 5, 1]]])
     full = ~np.eye(3, dtype=bool)[None]
     start = np.array([[0, 1, 2]])
-    assert [round_kind(r) for r in range(3)] == ["pair", "group", "pair"]
-    assert refine(start, costs, full, 1)[0].tolist() == [[0, 1, 2]]  # a pair round: no swap helps
-    assert refine(start, costs, full, 2)[0].tolist() == [[1, 2, 0]]  # then a group round rotates
+    assert dcapt.improve_round(start, costs, full, 0).tolist() == [[0, 1, 2]]  # no pair swap helps
+    assert refine(start, costs, full, 1)[0].tolist() == [[1, 2, 0]]  # one group of the three rotates
     # 100 robots, D = 50 %: the refinement the fleet runs ends near the optimum, where as many
     # exchanges of pair swaps alone stop at chains of displacements.
     inst = generate_varied(4, 100, density=0.5, seed=41)[0]
@@ -239,6 +238,24 @@ def test_group_rounds_undo_the_chains_that_pair_swaps_cannot():
         pairs = dcapt.budgeted_round(1400, inst.goals, swap_base())(pairs, inst.costs, inst.adjacency, r)
     assert gap_percent(inst.costs, pairs, opt).mean() > 4.0  # what the group rounds are for
     assert gap_percent(inst.costs, refined, opt).mean() < 1.5
+
+
+def test_robots_that_sit_a_rounds_groups_out_swap_in_pairs():
+    from fleet.methods import lh
+    from fleet.refine import swap_round
+
+    inst = generate_varied(6, 40, density=0.2, seed=40)[0]  # sparse: many robots have no leader near
+    a = settle(get_method("cbaa", msg_bytes=1400).assign(inst, 3).assignment, inst.costs, inst.adjacency).assignment
+    moved_out = 0
+    for r in range(4):
+        out = lh.leaders(inst.adjacency, r) < 0
+        new = swap_round(a, inst.costs, inst.adjacency, r, 1400)
+        assert out.mean() > 0.1
+        moved_out += int((new != a)[out].sum())
+        assert (assignment_cost(inst.costs, new) <= assignment_cost(inst.costs, a) + 1e-9).all()
+        np.testing.assert_array_equal(np.sort(new, axis=1), np.sort(a, axis=1))  # held goals traded, none new
+        a = new
+    assert moved_out > 0
 
 
 def test_settle_and_swap_messages_are_checked():
