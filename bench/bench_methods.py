@@ -6,11 +6,12 @@
 The fleet's defaults: L = 5 rounds (the shipped model's), 1,400 B per robot per exchange (one
 Wi-Fi / UDP frame), the shared resolution after the method's rounds, then the refinement with
 its default swap rounds (fleet/refine.py; `--refine 0`: the resolution alone, the table of
-before). Instances from the second generator (`fleet.instances.generate_varied`: the arena grows
-as 2 sqrt(N) + 4 m, half the goals clustered, radio disk graphs), which no model was trained on. Per method and cell: E % of the
-paths flown (after the resolution, conflicts left settled on the way), the conflict-free share at
-decision time, and the exchanges used in all (method + resolution + refinement; what the agents' latency is
-made of, one round trip each). The auction and its DGNN-GA warm start need far more than 5
+before). Instances from the second generator (`fleet.instances.generate_varied`: the arena
+grows as 2 sqrt(N) + 4 m, half the goals clustered, radio disk graphs), which no model was
+trained on. Per method and cell: E % of the paths flown (after the resolution, conflicts left
+settled on the way), the conflict-free share at decision time, and the exchanges used in all
+(method + resolution + refinement; what the agents' latency is made of, one round trip each).
+The auction and its DGNN-GA warm start need far more than 5
 rounds: they are also run with a budget of 60 rounds, beside the others at 5.
 """
 
