@@ -1003,7 +1003,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                 # Killed or stopped before they decided, or their decision superseded by a re-plan.
                 out["undecided"] = [r for r in ids if r not in done]
                 assignment = np.array([done[r].goal if r in done else -1 for r in ids], dtype=np.int64)
-                positions = np.array([done[r].position if r in done else gs.states[r].position for r in ids],
+                positions = np.array([_last_position(r, i, done, gs.states, plan) for i, r in enumerate(ids)],
                                      dtype=np.float64)
                 summary, costs, adjacency = _assignment_summary(ids, goal_ids, done, positions, plan.goal_pos,
                                                                 assignment, cfg, report)
@@ -1358,6 +1358,18 @@ def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cf
         "assignment_ms": report.get("assignment_ms"),
     }
     return summary, costs, adjacency
+
+
+def _last_position(robot: str, index: int, done: dict, states: dict, plan: Plan) -> list[float]:
+    """Where a robot was when it decided; for one without a decision (a fault, a re-plan) where its
+    state last put it, or where its vehicle started when no state had a position (a vehicle lost
+    during the assignment reports none)."""
+    if robot in done:
+        return list(done[robot].position)
+    state = states.get(robot)
+    if state is not None and state.position is not None:
+        return list(state.position)
+    return [float(v) for v in plan.robot_pos[index]]
 
 
 def _save_instance(path: Path, costs, adjacency, robot_pos, goal_pos, comm_range: float | None) -> None:

@@ -368,3 +368,20 @@ def test_a_large_demo_writes_a_longer_zenoh_lease_and_waits_past_it(tmp_path):
         assert isinstance(zc, zenoh.Config)
         assert json.loads(zc.get_json("transport/link/tx/lease")) == lease
         assert detect_wait(n) > lease / 1000
+
+
+def test_a_robot_without_a_decision_or_a_position_is_placed_where_its_vehicle_started():
+    """Seen at 50 robots: a vehicle lost during the assignment left its robot without a decision and
+    its last state without a position, and the demo stopped on a numpy traceback building the
+    positions of the instance flown."""
+    import types
+
+    from groundstation.demo import Plan, _last_position
+
+    plan = Plan(3, 10.0, np.arange(12.0).reshape(4, 3), np.zeros((4, 3)), 5.0, 10.0)
+    done = {"r0": types.SimpleNamespace(position=(1.0, 2.0, 0.5))}
+    states = {"r1": types.SimpleNamespace(position=None), "r2": types.SimpleNamespace(position=(3.0, 4.0, 5.0))}
+    assert _last_position("r0", 0, done, states, plan) == [1.0, 2.0, 0.5]
+    assert _last_position("r1", 1, done, states, plan) == plan.robot_pos[1].tolist()  # no position: its start
+    assert _last_position("r2", 2, done, states, plan) == [3.0, 4.0, 5.0]
+    assert _last_position("r3", 3, done, states, plan) == plan.robot_pos[3].tolist()  # no state at all
