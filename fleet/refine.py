@@ -26,7 +26,8 @@ from there, not from wrong choices. The refinement is two more phases of the sam
 Measured on `generate` and `generate_varied` instances (bench/bench_refine.py): after the
 resolution the gaps at 50 robots are tens of percent for DGNN-GA and CBAA; after the settle and 4
 pair-swap rounds (the refinement of sessions 11-13) a few percent, and at 200 robots still 60-180 %
-(pair swaps stop at chains); with 8 of these rounds 0.0-0.1 % at D >= 50 % up to 200 robots.
+(pair swaps stop at chains); with 8 of these rounds 0.0-0.2 % at D >= 50 % up to 100 robots and
+1.4-3.0 % at 200 (bench_learning, DGNN-GA, both generators).
 
 Costs inside the refinement are compared as float32 (what the table carries), ties to the lower
 robot index, so every robot and the batched form (`refine`) order claims the same way.
@@ -39,10 +40,11 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from fleet.methods._common import fields_bound
+from fleet.methods import dcapt, lh
+from fleet.methods._common import check_budget, fields_bound, row_capacity
 from fleet.methods.dcapt import DCAPTRobot
 from fleet.methods.lh import LHRobot
-from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod
+from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, run_exchanges
 
 # What the fleet and `fleet assign` run unless told otherwise: settle, then 8 swap rounds (16
 # exchanges). On 100 `generate` instances at N = 50 (DGNN-GA, D = 20 / 50 / 90 %) E % went 6.0 /
@@ -88,8 +90,6 @@ def check_refine_rounds(rounds) -> int:
 
 def settle_bytes(goals: int) -> int:
     """An upper bound of one settle message's bytes (6 B a goal, the headers, the envelope)."""
-    from fleet.methods._common import fields_bound
-
     return fields_bound({"cost": 4 * goals, "robot": 2 * goals}, ("changed",))
 
 
@@ -211,8 +211,6 @@ def swap_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray,
     """One swap round on a batch: LH's groups of the round (`lh.leaders`) re-assign the goals they
     hold, exactly, and the robots no group holds swap in pairs among themselves (D-CAPT on the
     graph of those robots). The two touch disjoint robots, hence disjoint goals."""
-    from fleet.methods import dcapt, lh
-
     goals = costs.shape[2]
     out = lh.leaders(adjacency, round_index) < 0
     grouped = lh.budgeted_round(msg_bytes, goals, swap_base())(assignment, costs, adjacency, round_index)
@@ -225,8 +223,6 @@ def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rou
            msg_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Settle, then `rounds` swap rounds: (assignment [B, N], exchanges [B]), as the robots run it
     apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
-    from fleet.methods._common import check_budget
-
     budget = check_budget(msg_bytes)
     settled = settle(assignment, costs, adjacency, budget)
     a = settled.assignment
@@ -239,8 +235,6 @@ def phase_contexts(ctx: RobotContext, rounds: int) -> tuple[RobotContext, RobotC
     """A robot's contexts of the two phases, from its mission context: settle to its fixed point
     (at most `settle_budget` exchanges), then `rounds` swap rounds. The refinement is not counted
     against `exchanges_max` (a cap on the method and the resolution)."""
-    from fleet.methods._common import check_budget
-
     return (dataclasses.replace(ctx, rounds=settle_budget(ctx.robots, ctx.goals, check_budget(ctx.msg_bytes)),
                                 exchanges_max=None),
             dataclasses.replace(ctx, rounds=rounds, exchanges_max=None))
@@ -251,8 +245,6 @@ def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int, d
     robots' mission contexts, costs [N, M] (holds included), decisions [N] after the resolution.
     `drop(phase, exchange, sender, receiver)` loses messages ("settle", "swap"). Returns the
     decisions [N] and the exchanges that carried information."""
-    from fleet.methods.per_robot import run_exchanges
-
     settling = [SettleRobot(phase_contexts(c, rounds)[0], costs[i], int(decisions[i])) for i, c in enumerate(ctxs)]
     run_exchanges(settling, drop=None if drop is None else lambda e, k, i: drop("settle", e, k, i))
     swapping = [SwapRobot(phase_contexts(c, rounds)[1], costs[i], r.decision())
@@ -279,15 +271,12 @@ class SwapRobot(RobotMethod):
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, goal: int):
         super().__init__(ctx, costs)
-        from fleet.methods._common import check_budget, row_capacity
-        from fleet.methods.lh import move_capacity
-
         budget = check_budget(ctx.msg_bytes)
         self.goal = int(goal)
         self.group = LHRobot(ctx, self.costs, goal=goal)
         self.pair = DCAPTRobot(ctx, self.costs, goal=goal)
         self.group.cap = self.pair.cap = row_capacity(budget, ctx.goals, swap_base())
-        self.group.move_cap = move_capacity(budget, swap_base())
+        self.group.move_cap = lh.move_capacity(budget, swap_base())
 
     def _sync(self) -> bool:
         """Both parts at this robot's goal and exchange; True when it sits this round's groups out."""
