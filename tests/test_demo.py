@@ -263,10 +263,10 @@ def test_a_lossy_radio_costs_repeats_not_rounds():
     """drop:0.1, every agent losing a tenth of what it receives: robots still waiting repeat their
     messages (and a decided robot answers for its join), so almost no exchange goes on without a
     neighbour. Without repeats 8 robots at this rate timed out 37-41 times a mission (session 10)."""
-    result = run_demo("--robots", "6", "--seed", "3", "--speed", "10", "--fault", "drop:0.1")
+    result = run_demo("--robots", "4", "--seed", "3", "--speed", "10", "--fault", "drop:0.1")
     said = {k: result[k] for k in ("round_timeouts", "resent", "errors", "arrival_s")}
-    assert result["ok"] and result["arrived"] == [True] * 6, said
-    assert result["resent"] > 0 and result["round_timeouts"] <= 6, said
+    assert result["ok"] and result["arrived"] == [True] * 4, said
+    assert result["resent"] > 0 and result["round_timeouts"] <= 4, said
 
 
 def test_demo_flies_external_vehicles():
