@@ -119,7 +119,8 @@ class FleetConfig:
     round_timeout: float = 0.5  # s a round waits for a neighbour before going on without it
     barrier_timeout: float = 2.0  # s the start barrier waits for live robots to join a mission
     resend_share: float = 1 / 3  # a waiting robot repeats its messages after this share of round_timeout; 0: never
-    refine_rounds: int = 8  # swap rounds of the refinement after the resolution (fleet.refine); 0: none
+    refine_rounds: int | str = "auto"  # swap rounds of the refinement after the resolution (fleet.refine),
+    # "auto": by the mission's team size (fleet.refine.swap_rounds); 0: none
     state_period: float = 0.25  # s between state messages
     model: Path | None = None  # None = the model shipped with the package
     decode: str = "match"  # dgnn's decision: "match" (decode_hops more exchanges) or "argmax" (the paper's)
@@ -209,7 +210,7 @@ def _share(data: dict, key: str, default: float, where: str) -> float:
     return value
 
 
-def _refine(data: dict, where: str) -> int:
+def _refine(data: dict, where: str) -> int | str:
     from fleet.refine import DEFAULT_REFINE_ROUNDS, check_refine_rounds
 
     try:

@@ -27,6 +27,7 @@ from fleet.instances import generate_varied, hungarian
 from fleet.methods import ROBOT_REGISTRY, get_method
 from fleet.methods._common import DEFAULT_MSG_BYTES
 from fleet.metrics import complete_on_the_way, gap_percent
+from fleet.refine import parse_refine_rounds
 
 ROBOTS = (10, 20, 50)
 DENSITIES = (0.2, 0.5, 0.9)
@@ -47,7 +48,8 @@ def main() -> None:
     ap.add_argument("--graphs", type=int, default=None)
     ap.add_argument("--methods", default=",".join(ROBOT_REGISTRY))
     ap.add_argument("--json", help="write the figures here too")
-    ap.add_argument("--refine", type=int, default=None, help="swap rounds of the refinement (default: the fleet's)")
+    ap.add_argument("--refine", type=parse_refine_rounds, default=None,
+                    help="swap rounds of the refinement, or auto (default: the fleet's)")
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
     methods = args.methods.split(",")

@@ -42,9 +42,10 @@ round_timeout: 0.5     # s a round waits for a neighbour before going on without
 barrier_timeout: 2.0   # s the start barrier waits for the live robots to join
 resend_share: 0.33     # a robot still waiting repeats its messages after this share of round_timeout
                        # (a lost message costs that, not the link for the exchange); 0: never
-refine: 8              # after the resolution, settle what it left between robots that do not hear
-                       # each other, then this many rounds of goal swaps, alternately between two
-                       # neighbours and within a leader's group (fleet/refine.py); 0: off
+refine: auto           # after the resolution, settle what it left between robots that do not hear
+                       # each other, then this many rounds of goal swaps within leaders' groups and
+                       # between pairs of neighbours (fleet/refine.py); auto: 8 up to 48 robots,
+                       # one per 6 robots beyond (longer chains to undo); 0: off
 state_period: 0.25     # s between state messages
 model: null            # model file; null = the one shipped with the package
 decode: match          # dgnn's decision: match (the best joint choice of the robots within

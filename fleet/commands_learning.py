@@ -37,9 +37,10 @@ def assign(
     seed: int = typer.Option(0, help="seed of the random initial choices (lh, dcapt, random); an agents' mission "
                                      "uses fleet.mission.mission_seed(mission id)"),
     no_resolve: bool = typer.Option(False, "--no-resolve", help="skip the greedy conflict resolution"),
-    refine: int = typer.Option(8, "--refine", help="after the resolution: settle what it left between robots "
-                               "that do not hear each other, then this many rounds of neighbour goal swaps "
-                               "(fleet/refine.py; the fleet's `refine`, default 8); 0: off"),
+    refine: str = typer.Option("auto", "--refine", help="after the resolution: settle what it left between robots "
+                               "that do not hear each other, then this many rounds of goal swaps in groups "
+                               "and pairs of neighbours (fleet/refine.py; the fleet's `refine`); auto: 8 up "
+                               "to 48 robots, one per 6 robots beyond; 0: off"),
     exchanges_max: int | None = typer.Option(None, "--exchanges-max",
                                              help="cap on message exchanges of the method and the resolution "
                                                   "(the refinement comes after)"),
@@ -57,10 +58,10 @@ def assign(
     if exchanges_max is not None and exchanges_max < 0:
         raise FleetError(f"--exchanges-max must be >= 0, got {exchanges_max}")
     budget = cli_msg_bytes(msg_bytes)
-    from fleet.refine import check_refine_rounds
+    from fleet.refine import parse_refine_rounds, swap_rounds
 
     try:
-        refine = check_refine_rounds(refine)
+        refine = parse_refine_rounds(refine)
     except ValueError as exc:
         raise FleetError(f"--{exc}") from None
     inst = load(inp)
@@ -114,6 +115,7 @@ def assign(
     summary = {
         "method": method, "rounds": rounds, "instances": inst.batch, "robots": inst.robots,
         "goals": inst.goals, "msg_bytes": budget, "refine": refine if not no_resolve else 0,
+        "swap_rounds": swap_rounds(refine, inst.robots) if not no_resolve else 0,
         "seconds": round(seconds, 4),
         "conflict_free": float(result.conflict_free.mean()),
         "gap_percent_mean": float(gap.mean()), "exchanges_mean": float(result.exchanges.mean()),
@@ -279,8 +281,9 @@ def evaluate(
     out: Path | None = typer.Option(None, "--out", help="folder for the PNG plot and results.json"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes; "
                                   "a model whose message does not fit is refused; 0 or 'none': unlimited"),
-    refine: int = typer.Option(8, "--refine", help="also E % after the refinement that follows the resolution "
-                               "in the fleet (this many swap rounds, fleet/refine.py); 0: not measured"),
+    refine: str = typer.Option("auto", "--refine", help="also E % after the refinement that follows the "
+                               "resolution in the fleet (this many swap rounds, fleet/refine.py; auto: by team "
+                               "size, as the fleet); 0: not measured"),
     as_json: bool = typer.Option(False, "--json", help="print the cells as JSON"),
 ) -> None:
     """Evaluate DGNN-GA models as the paper does: F1 per team size and density, E %, conflict-free share.
@@ -305,10 +308,10 @@ def evaluate(
     if cost not in ("uniform", "sqdist"):
         raise FleetError(f"--cost must be uniform or sqdist, got {cost!r}")
     budget = cli_msg_bytes(msg_bytes)
-    from fleet.refine import check_refine_rounds
+    from fleet.refine import parse_refine_rounds
 
     try:
-        refine = check_refine_rounds(refine)
+        refine = parse_refine_rounds(refine)
     except ValueError as exc:
         raise FleetError(f"--{exc}") from None
     models = {p.stem: p for p in checkpoint} if checkpoint else {"default": None}

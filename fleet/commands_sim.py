@@ -58,19 +58,19 @@ def sim(
                                                  "ones, one per L (repeat the option)"),
     msg_bytes: str = typer.Option("1400", "--msg-bytes", help="cap on what one robot sends in one exchange, bytes "
                                   "(msgpack of the fields + 100 B envelope); 0 or 'none': unlimited"),
-    refine: int = typer.Option(0, "--refine", help="swap rounds of a refinement of the start, as the fleet runs "
-                               "it (fleet/refine.py; the fleet and `fleet assign` default to 8); 0: the paper's "
-                               "start, as its Table II and Fig. 6"),
+    refine: str = typer.Option("0", "--refine", help="swap rounds of a refinement of the start, as the fleet runs "
+                               "it (fleet/refine.py; auto, the fleet's and `fleet assign`'s default: by team "
+                               "size); 0: the paper's start, as its Table II and Fig. 6"),
 ) -> None:
     """Drive the robots for T seconds with each method and score the paths driven (E %, eq. 16)."""
     from fleet import sim as fsim
     from fleet.commands_learning import cli_msg_bytes
 
     budget = cli_msg_bytes(msg_bytes)
-    from fleet.refine import check_refine_rounds
+    from fleet.refine import parse_refine_rounds
 
     try:
-        refine = check_refine_rounds(refine)
+        refine = parse_refine_rounds(refine)
     except ValueError as exc:
         raise FleetError(f"--{exc}") from None
     motion = fsim.Motion(duration=duration, dt=dt, speed=speed)

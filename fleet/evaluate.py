@@ -102,11 +102,11 @@ class Cell:
         return dataclasses.asdict(self)
 
 
-def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, refine_rounds: int = 0,
+def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, refine_rounds: int | str = 0,
                   msg_bytes: int | None = None):
     """The shared resolution as `Method.assign` runs it: with M < N goals the robots see the hold
     columns (a robot that holds, -1, claims one), and who ends on one holds (-1). `refine_rounds`
-    > 0: the refinement follows (fleet.refine); its exchanges are added to `rounds`."""
+    not 0: the refinement follows (fleet.refine); its exchanges are added to `rounds`."""
     from fleet.methods.per_robot import pad_holds, unpad
     from fleet.resolve import count_conflicts
 
@@ -117,7 +117,7 @@ def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, 
         rank = np.cumsum(choice < 0, axis=1) - 1
         choice = np.where(choice < 0, m + rank % (n - m), choice)
     res = resolve(choice, padded, adjacency)
-    if refine_rounds > 0:
+    if refine_rounds != 0:
         from fleet.refine import refine
 
         res.assignment, extra = refine(res.assignment, padded, adjacency, refine_rounds, msg_bytes)
@@ -128,7 +128,7 @@ def resolve_holds(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, 
 
 
 def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndarray | None,
-                     limit: np.ndarray | None, rounds: int | None = None, refine_rounds: int = 0,
+                     limit: np.ndarray | None, rounds: int | None = None, refine_rounds: int | str = 0,
                      msg_bytes: int | None = None) -> Cell:
     inst = ts.inst
     label = ts.label
@@ -140,7 +140,7 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
                 float((res.conflicts == 0).mean()))
     if rounds is not None:
         cell.exchanges = float(rounds + res.rounds.mean())
-    if refine_rounds > 0:
+    if refine_rounds != 0:
         refined = resolve_holds(choice, inst.costs, inst.adjacency, refine_rounds, msg_bytes)
         cell.refined_gap_percent = float(gap_percent(inst.costs, refined.assignment, ts.optimal).mean())
         if rounds is not None:
@@ -155,7 +155,7 @@ def evaluate_choices(name: str, ts: TestSet, choice: np.ndarray, scores: np.ndar
 
 
 def evaluate_models(models: dict[str, Path | None], sets: Sequence[TestSet], with_limit: bool = True,
-                    progress: Callable[[str], None] | None = None, refine_rounds: int = 0,
+                    progress: Callable[[str], None] | None = None, refine_rounds: int | str = 0,
                     msg_bytes: int | None = None) -> list[Cell]:
     """Evaluate each named model file (None: the shipped default) on every test set."""
     from fleet.methods.dgnn import DGNNMethod

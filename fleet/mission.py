@@ -132,11 +132,11 @@ class Plan:
     exchanges_max: int | None = None
     msg_bytes: int | None = None
     resend_share: float = RESEND_SHARE  # a waiting robot repeats its messages after this share of a timeout; 0: never
-    refine_rounds: int = 0  # > 0: the refinement (fleet.refine) after the resolution, with this many swap rounds
+    refine_rounds: int | str = 0  # the refinement (fleet.refine) after the resolution: swap rounds or "auto"; 0: off
 
     def last_phase(self) -> str:
         """The phase whose final message is a robot's decision (a claim: goal and cost)."""
-        return "swap" if self.refine_rounds > 0 else "resolve"
+        return "swap" if self.refine_rounds != 0 else "resolve"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +204,7 @@ class MissionProtocol:
         self.hear: frozenset[str] | None = None  # neighbours, once the barrier is past
         self.robot: RobotMethod | None = None
         self.resolution: ResolutionRobot | None = None
-        self.settling: SettleRobot | None = None  # the refinement's phases (Plan.refine_rounds > 0)
+        self.settling: SettleRobot | None = None  # the refinement's phases (Plan.refine_rounds != 0)
         self.swapping: SwapRobot | None = None
         self.flight: RobotResolver | None = None  # the decision, as the in-flight resolution goes on from it
         self.position: tuple[float, float, float] | None = None
@@ -537,7 +537,7 @@ class MissionProtocol:
                                               self.choice)
             self._start_phase("resolve", now, out)
             return
-        if self.phase == "resolve" and self.plan.refine_rounds > 0:
+        if self.phase == "resolve" and self.plan.refine_rounds != 0:
             settle_ctx, _ = phase_contexts(self._context(), self.plan.refine_rounds)
             self.settling = SettleRobot(settle_ctx, self.costs, self.resolution.decision())
             self._start_phase("settle", now, out)
@@ -656,7 +656,7 @@ class MissionProtocol:
         return msg
 
     def _class_of(self, phase: str) -> type[RobotMethod] | None:
-        refine = self.plan.refine_rounds > 0
+        refine = self.plan.refine_rounds != 0
         return {"round": self.cls, "resolve": ResolutionRobot, "settle": SettleRobot if refine else None,
                 "swap": SwapRobot if refine else None}[phase]
 

@@ -46,10 +46,15 @@ from fleet.methods.dcapt import DCAPTRobot
 from fleet.methods.lh import LHRobot
 from fleet.methods.per_robot import Field, Message, MessageError, RobotContext, RobotMethod, run_exchanges
 
-# What the fleet and `fleet assign` run unless told otherwise: settle, then 8 swap rounds (16
-# exchanges). On 100 `generate` instances at N = 50 (DGNN-GA, D = 20 / 50 / 90 %) E % went 6.0 /
-# 1.5 / 1.4 with 4 rounds of pair swaps alone (sessions 11-13) and 3.8 / 0.0 / 0.0 with these.
-DEFAULT_REFINE_ROUNDS = 8
+# What the fleet and `fleet assign` run unless told otherwise: settle, then swap rounds by team
+# size ("auto", `swap_rounds`): 8 up to 48 robots, one per 6 robots beyond. Chains of displacements
+# grow with the team: on a sparse graph (D = 20 %, DGNN-GA L = 5, 1,400 B, 20 instances a cell)
+# 8 rounds left E % at 1.2 / 19-31 / 33 % at N = 100 / 150 / 200, where 16 / 24 / 32 reach 0.2-0.6
+# / 0.3-1.3 / 0.2 %; at D >= 50 % 8-12 rounds are enough at every size (session 15's pilot).
+AUTO_REFINE = "auto"
+DEFAULT_REFINE_ROUNDS = AUTO_REFINE
+MIN_AUTO_ROUNDS = 8
+ROBOTS_PER_AUTO_ROUND = 6
 MAX_REFINE_ROUNDS = 64
 
 NO_ROBOT = 0xFFFF  # the table's robot for a goal nobody is known to claim (<u2)
@@ -80,12 +85,30 @@ def fields_keys(cost: np.ndarray, robot: np.ndarray) -> np.ndarray:
     return np.where(none, _NO_CLAIM, keys)
 
 
-def check_refine_rounds(rounds) -> int:
-    """A number of swap rounds as given (0: no refinement); a clear ValueError when it is not one."""
+def check_refine_rounds(rounds) -> int | str:
+    """A refinement setting as given: a number of swap rounds (0: no refinement) or "auto" (by
+    team size, `swap_rounds`); a clear ValueError when it is neither."""
+    if rounds == AUTO_REFINE:
+        return AUTO_REFINE
     if isinstance(rounds, bool) or not isinstance(rounds, int | np.integer) or not 0 <= rounds <= MAX_REFINE_ROUNDS:
         raise ValueError(f"refine must be a whole number of swap rounds from 0 (off) to {MAX_REFINE_ROUNDS}, "
-                         f"got {rounds!r}")
+                         f"or {AUTO_REFINE!r} (by team size), got {rounds!r}")
     return int(rounds)
+
+
+def parse_refine_rounds(text: str) -> int | str:
+    """A refinement setting from the command line ("auto" or a whole number)."""
+    text = text.strip()
+    return check_refine_rounds(int(text) if text.lstrip("-").isdigit() else text)
+
+
+def swap_rounds(setting: int | str, robots: int) -> int:
+    """The swap rounds a mission of `robots` runs: the setting, or for "auto" one per
+    `ROBOTS_PER_AUTO_ROUND` robots, at least `MIN_AUTO_ROUNDS`, at most `MAX_REFINE_ROUNDS`. Every
+    robot of a mission knows its team size, so they all run the same number."""
+    if setting != AUTO_REFINE:
+        return int(setting)
+    return min(MAX_REFINE_ROUNDS, max(MIN_AUTO_ROUNDS, -(-robots // ROBOTS_PER_AUTO_ROUND)))
 
 
 def settle_bytes(goals: int) -> int:
@@ -219,11 +242,13 @@ def swap_round(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray,
     return np.where(out, paired, grouped)
 
 
-def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rounds: int,
+def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rounds: int | str,
            msg_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Settle, then `rounds` swap rounds: (assignment [B, N], exchanges [B]), as the robots run it
-    apart (`run_robots(..., refine_rounds=rounds)`). costs [B, N, M] with holds when M < N."""
+    """Settle, then `rounds` swap rounds ("auto": by team size, `swap_rounds`): (assignment [B, N],
+    exchanges [B]), as the robots run it apart (`run_robots(..., refine_rounds=rounds)`). costs
+    [B, N, M] with holds when M < N."""
     budget = check_budget(msg_bytes)
+    rounds = swap_rounds(rounds, costs.shape[1])
     settled = settle(assignment, costs, adjacency, budget)
     a = settled.assignment
     for r in range(rounds):
@@ -231,16 +256,18 @@ def refine(assignment: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, rou
     return a, settled.exchanges + SwapRobot.exchanges_per_round * rounds
 
 
-def phase_contexts(ctx: RobotContext, rounds: int) -> tuple[RobotContext, RobotContext]:
+def phase_contexts(ctx: RobotContext, rounds: int | str) -> tuple[RobotContext, RobotContext]:
     """A robot's contexts of the two phases, from its mission context: settle to its fixed point
-    (at most `settle_budget` exchanges), then `rounds` swap rounds. The refinement is not counted
-    against `exchanges_max` (a cap on the method and the resolution)."""
+    (at most `settle_budget` exchanges), then `rounds` swap rounds ("auto": by the mission's team
+    size). The refinement is not counted against `exchanges_max` (a cap on the method and the
+    resolution)."""
     return (dataclasses.replace(ctx, rounds=settle_budget(ctx.robots, ctx.goals, check_budget(ctx.msg_bytes)),
                                 exchanges_max=None),
-            dataclasses.replace(ctx, rounds=rounds, exchanges_max=None))
+            dataclasses.replace(ctx, rounds=swap_rounds(rounds, ctx.robots), exchanges_max=None))
 
 
-def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int, drop=None) -> tuple[np.ndarray, int]:
+def refine_robots(ctxs, costs: np.ndarray, decisions: np.ndarray, rounds: int | str,
+                  drop=None) -> tuple[np.ndarray, int]:
     """The refinement of one instance run robot by robot (the reference `refine` equals): ctxs the
     robots' mission contexts, costs [N, M] (holds included), decisions [N] after the resolution.
     `drop(phase, exchange, sender, receiver)` loses messages ("settle", "swap"). Returns the

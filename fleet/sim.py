@@ -463,7 +463,7 @@ def moving_round(method: str, goals: int, msg_bytes: int | None = None) -> Impro
 
 def run_method(inst: Instances, comm_range: np.ndarray, method: str, rounds: int | None, seed: int,
                motion: Motion = Motion(), checkpoint: str | None = None, msg_bytes: int | None = None,
-               refine_rounds: int = 0, **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
+               refine_rounds: int | str = 0, **sim_options) -> tuple[Outcome, dict[str, np.ndarray]]:
     """One method on a batch of instances: its start, then the motion. Also returns what the
     method reported at the start (rounds used, converged) and the message exchanges of each run:
     the method's and the start resolution's, or for LH and D-CAPT their two a time step (request
@@ -504,7 +504,7 @@ class Grid:
     skip: frozenset[tuple[str, int]] = frozenset()  # (method, L) that cannot run here
     checkpoints: tuple[tuple[int, str], ...] = ()  # (L, DGNN-GA model file) instead of the shipped ones
     msg_bytes: int | None = DEFAULT_MSG_BYTES  # cap on one robot's message in one exchange (None: unlimited)
-    refine: int = 0  # swap rounds of the start's refinement (fleet.refine); 0: the paper's start
+    refine: int | str = 0  # swap rounds of the start's refinement (fleet.refine), or "auto"; 0: the paper's start
 
     def __post_init__(self) -> None:
         if not self.methods:
@@ -539,7 +539,7 @@ class Task:
     motion: Motion
     checkpoints: tuple[tuple[int, str], ...] = ()
     msg_bytes: int | None = DEFAULT_MSG_BYTES
-    refine: int = 0
+    refine: int | str = 0
 
 
 def instance_seed(seed: int, robots: int) -> int:

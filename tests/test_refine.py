@@ -22,8 +22,10 @@ from fleet.refine import (
     SettleRobot,
     SwapRobot,
     check_refine_rounds,
+    parse_refine_rounds,
     settle,
     settle_budget,
+    swap_rounds,
 )
 from fleet.resolve import resolve
 
@@ -234,7 +236,7 @@ def test_group_rounds_undo_the_chains_that_pair_swaps_cannot():
     plain = method.assign(inst, 3, refine_rounds=0).assignment
     refined = method.assign(inst, 3, refine_rounds=DEFAULT_REFINE_ROUNDS, msg_bytes=1400).assignment
     pairs = settle(plain, inst.costs, inst.adjacency, 1400).assignment
-    for r in range(DEFAULT_REFINE_ROUNDS):
+    for r in range(swap_rounds(DEFAULT_REFINE_ROUNDS, inst.robots)):
         pairs = dcapt.budgeted_round(1400, inst.goals, swap_base())(pairs, inst.costs, inst.adjacency, r)
     assert gap_percent(inst.costs, pairs, opt).mean() > 4.0  # what the group rounds are for
     assert gap_percent(inst.costs, refined, opt).mean() < 1.5
@@ -350,10 +352,45 @@ def _encoded(msg):
 
 
 def test_the_refinement_rounds_are_checked():
-    assert check_refine_rounds(0) == 0 and check_refine_rounds(4) == 4
-    for bad in (-1, 65, 1.5, True, "4"):
+    assert check_refine_rounds(0) == 0 and check_refine_rounds(4) == 4 and check_refine_rounds("auto") == "auto"
+    for bad in (-1, 65, 1.5, True, "4", "Auto", None):
         with pytest.raises(ValueError, match="refine must be"):
             check_refine_rounds(bad)
+    assert parse_refine_rounds(" 12 ") == 12 and parse_refine_rounds("auto") == "auto"
+    for bad in ("-2", "65", "x", "1.5", ""):
+        with pytest.raises(ValueError, match="refine must be"):
+            parse_refine_rounds(bad)
+
+
+def test_auto_refinement_rounds_grow_with_the_team():
+    assert DEFAULT_REFINE_ROUNDS == "auto"
+    assert [swap_rounds("auto", n) for n in (2, 10, 48, 49, 54, 100, 150, 200, 384, 1000)] == [
+        8, 8, 8, 9, 9, 17, 25, 34, 64, 64]
+    assert swap_rounds(3, 200) == 3 and swap_rounds(0, 200) == 0  # a number is kept as given
+    # 150 robots on a sparse graph: 8 rounds stop at chains that the rounds "auto" gives (25) undo.
+    inst = generate(1, 150, density=(0.15, 0.25), seed=45)[0]
+    opt = hungarian(inst.costs)
+    method = get_method("cbaa", msg_bytes=1400)
+    gap = {r: float(gap_percent(inst.costs, method.assign(inst, 3, refine_rounds=r, msg_bytes=1400).assignment,
+                                opt).mean()) for r in (8, "auto")}
+    assert gap["auto"] < 0.5 * gap[8], gap
+    auto = method.assign(inst, 3, refine_rounds="auto", msg_bytes=1400)
+    fixed = method.assign(inst, 3, refine_rounds=25, msg_bytes=1400)
+    np.testing.assert_array_equal(auto.assignment, fixed.assignment)
+    np.testing.assert_array_equal(auto.refine_exchanges, fixed.refine_exchanges)
+
+
+def test_robots_apart_run_the_auto_rounds_of_their_team_size():
+    """Each robot takes its mission's team size from its context: 54 robots run 9 rounds, as batched."""
+    inst = generate(1, 54, density=0.3, seed=45)[0]
+    batched = get_method("dcapt", msg_bytes=700).assign(inst, 3, seed=5, refine_rounds="auto", msg_bytes=700)
+    start = shared_start(robot_method("dcapt"), 1, 54, 54, 5)
+    robots = run_robots(robot_method("dcapt"), inst.costs, inst.adjacency, 3, start=start, msg_bytes=700,
+                        refine_rounds="auto")
+    np.testing.assert_array_equal(robots.assignment, batched.assignment)
+    np.testing.assert_array_equal(robots.refine_exchanges, batched.refine_exchanges)
+    settled = settle(batched.choice.assignment, inst.costs, inst.adjacency, 700)
+    assert batched.refine_exchanges.tolist() == (settled.exchanges + 2 * 9).tolist()
 
 
 def test_the_fleet_config_sets_the_refinement():
@@ -388,6 +425,7 @@ def test_fleet_assign_refines_by_default_and_says_so(tmp_path):
         assert res.exit_code == 0, res.output
         out[name] = json.loads(res.output)
     assert out["default"]["refine"] == DEFAULT_REFINE_ROUNDS and out["off"]["refine"] == 0
+    assert out["default"]["swap_rounds"] == 8 and out["off"]["swap_rounds"] == 0  # 40 robots: auto is 8
     assert out["default"]["gap_percent_mean"] < 0.5 * out["off"]["gap_percent_mean"]
     assert "refine_exchanges" in np.load(tmp_path / "default.npz").files
     assert "refine_exchanges" not in np.load(tmp_path / "off.npz").files

@@ -114,11 +114,12 @@ class Method:
 
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
                resolution_rounds: int | None = None, exchanges_max: int | None = None,
-               refine_rounds: int = 0, msg_bytes: int | None = None) -> AssignResult:
+               refine_rounds: int | str = 0, msg_bytes: int | None = None) -> AssignResult:
         """Choose with at most `rounds` rounds, then resolve; `exchanges_max` caps both together
         (the method gets min(rounds, cap // exchanges per round) rounds, the resolution the rest).
-        `refine_rounds` > 0: then the refinement (fleet.refine: settle what the resolution left
-        between robots that do not hear each other, then that many rounds of neighbour swaps, whose
+        `refine_rounds` not 0: then the refinement (fleet.refine: settle what the resolution left
+        between robots that do not hear each other, then that many rounds of neighbour swaps, or
+        "auto" by team size, whose
         messages keep to `msg_bytes`), which the cap does not count.
         With M < N goals both run on the costs padded with holds, and a robot on a hold column gets
         -1 (it holds) in the result: the same computation as the robots apart (`run_robots`)."""
@@ -143,7 +144,7 @@ class Method:
                 own = np.broadcast_to(used[:, None], chosen.shape) if own is None else own
                 res = resolve_budgets(chosen, padded.costs, inst.adjacency, np.maximum(exchanges_max - own, 0))
             refined = None
-            if refine_rounds > 0:
+            if refine_rounds != 0:
                 from fleet.refine import refine
 
                 res.assignment, refined = refine(res.assignment, padded.costs, inst.adjacency, refine_rounds,

@@ -86,7 +86,7 @@ class DGNNMethod(Method):
 
     def assign(self, inst: Instances, rounds: int, seed: int = 0, resolve_conflicts: bool = True,
                resolution_rounds: int | None = None, exchanges_max: int | None = None,
-               refine_rounds: int = 0, msg_bytes: int | None = None) -> AssignResult:
+               refine_rounds: int | str = 0, msg_bytes: int | None = None) -> AssignResult:
         """Method.assign, with the decode cut to what a cap on the exchanges leaves after the L rounds
         (`capped_decode`), as each robot apart cuts it."""
         decode, hops = capped_decode(self.decode, self.decode_hops,

@@ -434,21 +434,21 @@ def resolution_budget(robots: int, method_exchanges: int, exchanges_max: int | N
 def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray, rounds: int, *,
                start: np.ndarray | None = None, resolve: bool = True, exchanges_max: int | None = None,
                msg_bytes: int | None = None, drop: Callable[[str, int, int, int], bool] | None = None,
-               refine_rounds: int = 0, **options) -> RobotsResult:
+               refine_rounds: int | str = 0, **options) -> RobotsResult:
     """Every robot of every instance run apart, one RobotMethod each, synchronously on the adjacency.
 
     costs [B, N, M], adjacency [B, N, N]; start [B, N] is the shared random start (LH, D-CAPT).
     `drop(phase, exchange, sender, receiver)` loses messages ("round": the method, "resolve",
     "settle", "swap"). With M < N each robot pads its row with holds (`pad_holds`) as the agents
-    do; a robot that decides a hold column gets -1. `refine_rounds` > 0: the refinement
-    (fleet.refine: settle, then that many swap rounds) follows the resolution."""
+    do; a robot that decides a hold column gets -1. `refine_rounds` not 0: the refinement
+    (fleet.refine: settle, then that many swap rounds, "auto": by team size) follows the resolution."""
     b, n, m = costs.shape
     rounds = effective_rounds(cls, rounds, exchanges_max)
     assignment = np.full((b, n), -1, dtype=np.int64)
     choice = np.full((b, n), -1, dtype=np.int64)
     method_ex = np.zeros(b, dtype=np.int64)
     res_rounds = np.zeros(b, dtype=np.int64)
-    refine_ex = np.zeros(b, dtype=np.int64) if refine_rounds > 0 else None
+    refine_ex = np.zeros(b, dtype=np.int64) if refine_rounds != 0 else None
     scores = None
     for bi in range(b):
         ctxs = contexts(adjacency[bi], m, rounds, None if start is None else start[bi], msg_bytes, exchanges_max)
@@ -471,7 +471,7 @@ def run_robots(cls: type[RobotMethod], costs: np.ndarray, adjacency: np.ndarray,
         run_exchanges(res, drop=None if drop is None else lambda e, k, i: drop("resolve", e, k, i))
         assignment[bi] = [r.decision() for r in res]
         res_rounds[bi] = max(r.exchanges_used() for r in res)
-        if refine_rounds > 0:
+        if refine_rounds != 0:
             from fleet.refine import refine_robots
 
             rows = np.stack([r.costs for r in res])  # the padded rows (holds included)
