@@ -13,7 +13,11 @@ from there, not from wrong choices. The refinement is two more phases of the sam
    only to a better claim on it), so a goal in a table is taken. At the fixed point every robot's
    goal is its own in every table of its part of the graph: no two robots that can reach each other
    share a goal. The step is deterministic and exchange-independent, so robots stop at the fixed
-   point as the resolution does (`fleet.methods.per_robot.settled`).
+   point as the resolution does (`fleet.methods.per_robot.settled`). When the whole table does
+   not fit `msg_bytes` (above ~195 goals at 1,400 B) a robot sends part of it, 8 B a claim with its
+   goal (`sent_claims`): its own claim, the claims it learnt and has not sent yet, then those on
+   its cheapest goals. Every claim learnt is sent on, so the fixed point is the same; it takes a
+   few more exchanges when many claims are learnt at once.
 2. **Swap**: `rounds` rounds from the settled goals (`swap_round`). In each, the round's leaders
    (fleet.methods.lh: fixed by the topology and a hash of the round) solve the assignment over
    the goals their groups hold, exactly, and the robots that no group holds swap goals in pairs
@@ -112,16 +116,47 @@ def swap_rounds(setting: int | str, robots: int) -> int:
 
 
 def settle_bytes(goals: int) -> int:
-    """An upper bound of one settle message's bytes (6 B a goal, the headers, the envelope)."""
-    return fields_bound({"cost": 4 * goals, "robot": 2 * goals}, ("changed",))
+    """An upper bound of one settle message's bytes with the whole table (6 B a goal, the headers,
+    the envelope)."""
+    return fields_bound({"goals": 0, "cost": 4 * goals, "robot": 2 * goals}, ("changed",))
+
+
+def settle_capacity(goals: int, msg_bytes: int | None) -> int | None:
+    """Claims of its table a robot sends: None when the whole table fits (6 B a goal, in goal
+    order); else as many entries (goal <u2, cost <f4, robot <u2: 8 B) as fit, about 145 at 1,400 B."""
+    if msg_bytes is None or settle_bytes(goals) <= msg_bytes:
+        return None
+    return max(0, (msg_bytes - fields_bound({"goals": 0, "cost": 0, "robot": 0}, ("changed",))) // 8)
+
+
+def sent_claims(keys: np.ndarray, pending: np.ndarray, costs: np.ndarray, choice: np.ndarray | int,
+                cap: int | None) -> np.ndarray:
+    """Which entries of its table each robot sends, bool [..., M]: every claim when the table fits
+    (cap None); else, `cap` of them: the claim on its own goal, then the claims it learnt since it
+    last sent them (`pending`), then the others, each part cheapest goal to it first (ties: lower
+    goal). New claims flood the graph as with the whole table, only over more exchanges when many
+    change at once; the cheapest goals' claims are repeated, since a robot's next goal is among
+    them. keys, pending, costs [..., M]; choice [...] (-1: none)."""
+    claimed = keys != _NO_CLAIM
+    if cap is None:
+        return claimed
+    m = keys.shape[-1]
+    own = np.arange(m) == np.expand_dims(np.asarray(choice), -1)
+    part = np.where(~claimed, 3, np.where(own, 0, np.where(pending, 1, 2)))
+    by_cost = np.argsort(np.asarray(costs, dtype=np.float64), axis=-1, kind="stable")
+    order = np.take_along_axis(by_cost, np.argsort(np.take_along_axis(part, by_cost, axis=-1), axis=-1,
+                                                   kind="stable"), axis=-1)
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.broadcast_to(np.arange(m), order.shape), axis=-1)
+    return claimed & (rank < cap)
 
 
 def settle_budget(robots: int, goals: int, msg_bytes: int | None = None) -> int:
     """Exchanges the settle phase may take: enough for any cascade it can run in practice (each
-    exchange of a change reaches one hop further; the fixed point ends it long before). 0 when its
-    table does not fit the per-message budget (above ~200 goals at 1,400 B): the swaps then start
-    from the resolution's goals, and conflicts left are settled on the way, as without it."""
-    if msg_bytes is not None and settle_bytes(goals) > msg_bytes:
+    exchange of a change reaches one hop further; the fixed point ends it long before). 0 when not
+    one claim fits the per-message budget: the swaps then start from the resolution's goals, and
+    conflicts left are settled on the way, as without it."""
+    if settle_capacity(goals, msg_bytes) == 0:
         return 0
     return 2 * robots + 2
 
@@ -138,20 +173,29 @@ def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_byt
     choice = np.asarray(choice, dtype=np.int64)
     b, n, m = costs.shape
     budget = settle_budget(n, m, msg_bytes)
+    cap = settle_capacity(m, msg_bytes)
     out = choice.copy()
     used = np.zeros(b, dtype=np.int64)
     ri = np.arange(n)
     for bi in range(b):
         c = choice[bi].copy()
         own = claim_keys(costs[bi], ri[:, None])  # [N, M]: robot i's key on goal j
-        closed = adjacency[bi] | np.eye(n, dtype=bool)
         table = np.full((n, m), _NO_CLAIM, dtype=np.int64)
         lost = np.zeros((n, m), dtype=bool)
+        pending = np.zeros((n, m), dtype=bool)
+
+        def with_own(t, c, own=own):
+            keys = t.copy()
+            has = c >= 0
+            keys[ri[has], c[has]] = np.minimum(keys[ri[has], c[has]], own[ri[has], c[has]])
+            return keys
+
         for e in range(budget):
             has = c >= 0
-            msg = table.copy()
-            msg[ri[has], c[has]] = np.minimum(msg[ri[has], c[has]], own[ri[has], c[has]])
-            merged = np.where(closed[:, :, None], msg[None, :, :], _NO_CLAIM).min(axis=1)
+            msg = with_own(table, c)
+            sent = sent_claims(msg, pending, costs[bi], c, cap)
+            heard = np.where(sent, msg, _NO_CLAIM)  # a robot keeps its whole table, sends part of it
+            merged = np.minimum(msg, np.where(adjacency[bi][:, :, None], heard[None, :, :], _NO_CLAIM).min(axis=1))
             mine = own[ri, np.maximum(c, 0)]
             loses = has & (merged[ri, np.maximum(c, 0)] != mine)
             lost[ri[loses], c[loses]] = True
@@ -160,7 +204,9 @@ def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_byt
             best = masked.argmin(axis=1)
             pick = np.where(np.isfinite(masked[ri, best]), best, -1)
             new = np.where(needs, pick, c)
-            changed = (new != c).any() or (merged != table).any()
+            left = pending & ~sent
+            changed = (new != c).any() or (merged != table).any() or left.any()
+            pending = left | (with_own(merged, new) != msg)
             c, table = new, merged
             if not changed:
                 break
@@ -173,7 +219,9 @@ class SettleRobot(RobotMethod):
     """One robot's settle phase: its table of the best claim per goal, relayed each exchange."""
 
     name = "settle"
-    fields = {"cost": Field("<f4", ("M",)), "robot": Field("<u2", ("M",))}
+    # The whole table in goal order (`goals` empty) when it fits msg_bytes, else the claims
+    # `sent_claims` picks, each with its goal.
+    fields = {"goals": Field("<u2", ("K",)), "cost": Field("<f4", ("M",)), "robot": Field("<u2", ("M",))}
     fixed_point = True
 
     def __init__(self, ctx: RobotContext, costs: np.ndarray, choice: int):
@@ -182,6 +230,8 @@ class SettleRobot(RobotMethod):
         self.own = claim_keys(self.costs, ctx.robot)
         self.table = np.full(ctx.goals, _NO_CLAIM, dtype=np.int64)
         self.lost = np.zeros(ctx.goals, dtype=bool)
+        self.pending = np.zeros(ctx.goals, dtype=bool)  # claims learnt and not sent yet (a cut table)
+        self.cap = settle_capacity(ctx.goals, check_budget(ctx.msg_bytes))
 
     def _keys(self) -> np.ndarray:
         keys = self.table.copy()
@@ -189,14 +239,35 @@ class SettleRobot(RobotMethod):
             keys[self.choice] = min(keys[self.choice], self.own[self.choice])
         return keys
 
+    def _sent(self, keys: np.ndarray) -> np.ndarray:
+        return sent_claims(keys, self.pending, self.costs, self.choice, self.cap)
+
     def message(self) -> Message:
-        cost, robot = key_fields(self._keys())
-        return {"cost": cost, "robot": robot}
+        keys = self._keys()
+        if self.cap is None:
+            cost, robot = key_fields(keys)
+            return {"goals": np.zeros(0, dtype="<u2"), "cost": cost, "robot": robot}
+        goals = np.flatnonzero(self._sent(keys))
+        cost, robot = key_fields(keys[goals])
+        return {"goals": goals.astype("<u2"), "cost": cost, "robot": robot}
+
+    def _table(self, msg: Message) -> np.ndarray:
+        """A received message as a whole table of keys [M]."""
+        if msg["goals"].size == 0 and msg["cost"].size == self.ctx.goals:
+            return fields_keys(msg["cost"], msg["robot"])
+        table = np.full(self.ctx.goals, _NO_CLAIM, dtype=np.int64)
+        table[msg["goals"].astype(np.int64)] = fields_keys(msg["cost"], msg["robot"])
+        return table
 
     def check(self, msg: Message) -> None:
-        cost, robot = msg["cost"], msg["robot"]
-        if cost.shape != (self.ctx.goals,) or robot.shape != (self.ctx.goals,):
-            raise MessageError("shape", f"a settle table has one entry per goal ({self.ctx.goals})")
+        goals, cost, robot = msg["goals"], msg["cost"], msg["robot"]
+        if goals.size == 0 and cost.shape == (self.ctx.goals,):
+            if robot.shape != (self.ctx.goals,):
+                raise MessageError("shape", f"a settle table has one entry per goal ({self.ctx.goals})")
+        elif not (goals.shape == cost.shape == robot.shape):
+            raise MessageError("shape", "a settle table has one entry per goal, or a goal, cost and robot per claim")
+        elif (goals >= self.ctx.goals).any() or np.unique(goals).size != goals.size:
+            raise MessageError("range", f"a settle claim's goal must be one of the {self.ctx.goals}, each once")
         none = robot == NO_ROBOT
         if (robot[~none] >= self.ctx.robots).any():
             raise MessageError("range", "a claim's robot must be one of this mission")
@@ -204,9 +275,10 @@ class SettleRobot(RobotMethod):
             raise MessageError("range", "a claim costs a finite number >= 0, and no claim inf")
 
     def update(self, received: Mapping[int, Message]) -> bool:
-        merged = self._keys()
+        sent_keys = merged = self._keys()
+        left = self.pending & ~self._sent(sent_keys)
         for msg in received.values():
-            merged = np.minimum(merged, fields_keys(msg["cost"], msg["robot"]))
+            merged = np.minimum(merged, self._table(msg))
         choice = self.choice
         loses = choice >= 0 and merged[choice] != self.own[choice]
         if loses:
@@ -215,8 +287,9 @@ class SettleRobot(RobotMethod):
             masked = np.where(self.lost | (merged != _NO_CLAIM), np.inf, self.costs)
             best = int(masked.argmin())
             choice = best if np.isfinite(masked[best]) else -1
-        changed = choice != self.choice or bool((merged != self.table).any())
+        changed = choice != self.choice or bool((merged != self.table).any()) or bool(left.any())
         self.choice, self.table = choice, merged
+        self.pending = left | (self._keys() != sent_keys)
         return changed
 
     def decision(self) -> int:

@@ -58,6 +58,13 @@ def reach(adjacency: np.ndarray) -> np.ndarray:
     return r
 
 
+def shared_goals(a: np.ndarray, adjacency: np.ndarray) -> int:
+    """Ordered pairs of robots that can reach each other and hold the same goal."""
+    same = (a[:, :, None] == a[:, None, :]) & (a[:, :, None] >= 0) & reach(adjacency)
+    same[:, np.arange(a.shape[1]), np.arange(a.shape[1])] = False
+    return int(same.sum())
+
+
 @functools.cache
 def sparse():
     """Teams whose one-hop resolution leaves conflicts (robots that do not hear each other)."""
@@ -71,9 +78,7 @@ def test_the_resolution_leaves_conflicts_that_settle_removes_within_each_compone
     r = reach(inst.adjacency)
 
     def shared_in_component(a):
-        same = (a[:, :, None] == a[:, None, :]) & (a[:, :, None] >= 0) & r
-        same[:, np.arange(a.shape[1]), np.arange(a.shape[1])] = False
-        return int(same.sum())
+        return shared_goals(a, inst.adjacency)
 
     assert shared_in_component(resolved) > 0  # the test has something to settle
     settled = settle(resolved, inst.costs, inst.adjacency)
@@ -164,14 +169,37 @@ def test_a_swap_row_that_does_not_fit_the_budget_is_cut_robots_apart_as_batched(
     assert 0 < SwapRobot(ctx, inst.costs[0, 0], 0).outgoing()["row"].size < 40
 
 
-def test_the_settle_table_that_does_not_fit_is_skipped_by_every_robot():
-    assert settle_budget(50, 50, 1400) > 0 and settle_budget(50, 200, 1400) > 0
-    assert settle_budget(50, 220, 1400) == 0 and settle_budget(50, 220, None) > 0
-    inst = generate(2, 6, goals=220, density=0.5, seed=37, min_sep=0.1)[0]
-    a = get_method("dhba", msg_bytes=1400).assign(inst, 2).assignment
-    s = settle(a, inst.costs, inst.adjacency, msg_bytes=1400)
-    np.testing.assert_array_equal(s.assignment, a)
-    assert (s.exchanges == 0).all()
+def test_a_settle_table_that_does_not_fit_is_sent_in_parts_and_settles_as_the_whole_one():
+    from fleet.methods._common import message_bytes
+    from fleet.methods.per_robot import run_exchanges
+    from fleet.refine import phase_contexts, settle_bytes, settle_capacity
+
+    assert settle_capacity(50, 1400) is None and settle_capacity(220, None) is None
+    assert settle_capacity(220, 1400) == 146 and settle_budget(50, 220, 1400) > 0
+    assert settle_budget(50, 220, 231) == 0 and settle_budget(50, 220, None) > 0  # not one claim fits: skipped
+    # 40 robots, 40 goals, room for 10 claims a message: robots apart = batched, each message fits.
+    inst = generate_varied(3, 40, density=(0.15, 0.3), seed=37)[0]
+    budget = 230 + 8 * 10
+    assert settle_capacity(40, budget) == 10
+    resolved = resolve(get_method("cbaa").assign(inst, 3, resolve_conflicts=False).assignment, inst.costs,
+                       inst.adjacency).assignment
+    cut = settle(resolved, inst.costs, inst.adjacency, budget)
+    whole = settle(resolved, inst.costs, inst.adjacency)
+    assert (cut.exchanges > whole.exchanges).any()  # the claims learnt at once wait for room: the cut is used
+    for bi in range(inst.batch):
+        ctxs = contexts(inst.adjacency[bi], 40, 3, msg_bytes=budget)
+        robots = [SettleRobot(phase_contexts(c, 1)[0], inst.costs[bi, i], int(resolved[bi, i]))
+                  for i, c in enumerate(ctxs)]
+        sizes = []
+        for r in robots:
+            r.outgoing = (lambda f=r.outgoing, sizes=sizes: sizes.append(message_bytes(f())) or f())
+        run_exchanges(robots)
+        assert [r.decision() for r in robots] == cut.assignment[bi].tolist()
+        assert max(r.exchanges_used() for r in robots) == cut.exchanges[bi]
+        assert 0 < max(sizes) <= budget < settle_bytes(40)
+    # Every claim learnt is sent on, so the fixed point is the whole table's: no two robots that can
+    # reach each other share a goal (after the resolution alone, robots do).
+    assert shared_goals(resolved, inst.adjacency) >= 4 and shared_goals(cut.assignment, inst.adjacency) == 0
 
 
 def test_every_refinement_message_fits_the_budget():
