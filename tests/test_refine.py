@@ -349,6 +349,24 @@ def test_the_mission_protocol_refines_as_the_robots_apart(method):
     assert refined_somewhere
 
 
+def test_the_mission_protocol_sends_a_cut_settle_table_over_the_wire_as_the_robots_apart():
+    from fleet.refine import settle_capacity
+
+    inst = generate_varied(2, 24, density=(0.15, 0.45), seed=46)[0]
+    budget = 340  # room for 13 claims of the 24 goals' table
+    assert settle_capacity(24, budget) == 13
+    cls = robot_method("dcapt")
+    for b in range(inst.batch):
+        plan = instance_plan(inst, b, "dcapt", 3, msg_bytes=budget, refine_rounds="auto")
+        net = SimulatedNetwork(inst, b, plan).run()
+        start = shared_start(cls, 1, inst.robots, inst.goals, mission_seed("m1"))
+        ref = run_robots(cls, inst.costs[b:b + 1], inst.adjacency[b:b + 1], 3, start=start, msg_bytes=budget,
+                         refine_rounds="auto")
+        assert net.assignment().tolist() == ref.assignment[0].tolist()
+        assert max(d.exchanges for d in net.decided.values()) == ref.exchanges[0]
+        assert not [n for n in net.notes if n.level == "warning"]
+
+
 def test_a_lossy_network_refines_with_repeats_and_ends_without_conflicts():
     inst = cases()[0]
     for b in range(inst.batch):
