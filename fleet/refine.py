@@ -123,7 +123,7 @@ def settle_bytes(goals: int) -> int:
 
 def settle_capacity(goals: int, msg_bytes: int | None) -> int | None:
     """Claims of its table a robot sends: None when the whole table fits (6 B a goal, in goal
-    order); else as many entries (goal <u2, cost <f4, robot <u2: 8 B) as fit, about 145 at 1,400 B."""
+    order); else as many entries (goal <u2, cost <f4, robot <u2: 8 B) as fit, 146 at 1,400 B."""
     if msg_bytes is None or settle_bytes(goals) <= msg_bytes:
         return None
     return max(0, (msg_bytes - fields_bound({"goals": 0, "cost": 0, "robot": 0}, ("changed",))) // 8)

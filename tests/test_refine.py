@@ -303,6 +303,15 @@ def test_settle_and_swap_messages_are_checked():
             robot.check(msg)
     with pytest.raises(MessageError):
         check_message(SettleRobot, {**good, "robot": good["robot"].astype("<i4")}, 4, 5)
+    # A table in parts: a goal, a cost and a robot per claim.
+    part = {"goals": np.array([2, 4], dtype="<u2"), "cost": np.array([1.0, 3.0], dtype="<f4"),
+            "robot": np.array([0, 1], dtype="<u2")}
+    robot.check(part)
+    for msg in ({**part, "goals": np.array([2, 5], dtype="<u2")},  # no goal 5 of 5
+                {**part, "goals": np.array([2, 2], dtype="<u2")},  # a goal twice
+                {**part, "goals": np.array([2], dtype="<u2")}):  # one goal for two claims
+        with pytest.raises(MessageError):
+            robot.check(msg)
     swap = SwapRobot(dataclass_graph(ctx), np.arange(5.0), 1)
     msg = swap.outgoing()
     swap.check(msg)
