@@ -31,7 +31,8 @@ Measured on `generate` and `generate_varied` instances (bench/bench_refine.py): 
 resolution the gaps at 50 robots are tens of percent for DGNN-GA and CBAA; after the settle and 4
 pair-swap rounds (the refinement of sessions 11-13) a few percent, and at 200 robots still 60-180 %
 (pair swaps stop at chains); with 8 of these rounds 0.0-0.2 % at D >= 50 % up to 100 robots and
-1.4-3.0 % at 200 (bench_learning, DGNN-GA, both generators).
+1.4-3.0 % at 200, and with the rounds by team size (`swap_rounds`, "auto") 0.0 % at D >= 50 % and
+0.3-1.0 % at D = 20 % at 200 (bench_learning, DGNN-GA, both generators).
 
 Costs inside the refinement are compared as float32 (what the table carries), ties to the lower
 robot index, so every robot and the batched form (`refine`) order claims the same way.
