@@ -27,7 +27,7 @@ from fleet.instances import generate_varied, hungarian
 from fleet.methods import ROBOT_REGISTRY, get_method
 from fleet.methods._common import DEFAULT_MSG_BYTES
 from fleet.metrics import complete_on_the_way, gap_percent
-from fleet.refine import parse_refine_rounds
+from fleet.refine import DEFAULT_REFINE_ROUNDS, parse_refine_rounds
 
 ROBOTS = (10, 20, 50)
 DENSITIES = (0.2, 0.5, 0.9)
@@ -53,8 +53,6 @@ def main() -> None:
     args = ap.parse_args()
     graphs = args.graphs or (100 if args.quick else 1000)
     methods = args.methods.split(",")
-    from fleet.refine import DEFAULT_REFINE_ROUNDS
-
     refine = DEFAULT_REFINE_ROUNDS if args.refine is None else args.refine
     table: dict = {}
     for n in ROBOTS:

@@ -168,6 +168,14 @@ class Settled:
     exchanges: np.ndarray  # int [B]: exchanges to the fixed point (the last that changed something, + 1)
 
 
+def _with_own(table: np.ndarray, own: np.ndarray, choice: np.ndarray) -> np.ndarray:
+    """Each robot's table [N, M] with its own claim on its goal (`SettleRobot._keys`, batched)."""
+    keys = table.copy()
+    ri = np.flatnonzero(choice >= 0)
+    keys[ri, choice[ri]] = np.minimum(keys[ri, choice[ri]], own[ri, choice[ri]])
+    return keys
+
+
 def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_bytes: int | None = None) -> Settled:
     """The settle phase on a batch, as the robots run it apart (`SettleRobot`): choice [B, N] (-1
     none), costs [B, N, M] (holds included when M < N), adjacency [B, N, N]."""
@@ -184,16 +192,9 @@ def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_byt
         table = np.full((n, m), _NO_CLAIM, dtype=np.int64)
         lost = np.zeros((n, m), dtype=bool)
         pending = np.zeros((n, m), dtype=bool)
-
-        def with_own(t, c, own=own):
-            keys = t.copy()
-            has = c >= 0
-            keys[ri[has], c[has]] = np.minimum(keys[ri[has], c[has]], own[ri[has], c[has]])
-            return keys
-
         for e in range(budget):
             has = c >= 0
-            msg = with_own(table, c)
+            msg = _with_own(table, own, c)
             sent = sent_claims(msg, pending, costs[bi], c, cap)
             heard = np.where(sent, msg, _NO_CLAIM)  # a robot keeps its whole table, sends part of it
             merged = np.minimum(msg, np.where(adjacency[bi][:, :, None], heard[None, :, :], _NO_CLAIM).min(axis=1))
@@ -207,7 +208,7 @@ def settle(choice: np.ndarray, costs: np.ndarray, adjacency: np.ndarray, msg_byt
             new = np.where(needs, pick, c)
             left = pending & ~sent
             changed = (new != c).any() or (merged != table).any() or left.any()
-            pending = left | (with_own(merged, new) != msg)
+            pending = left | (_with_own(merged, own, new) != msg)
             c, table = new, merged
             if not changed:
                 break
@@ -252,9 +253,13 @@ class SettleRobot(RobotMethod):
         cost, robot = key_fields(keys[goals])
         return {"goals": goals.astype("<u2"), "cost": cost, "robot": robot}
 
+    def _whole(self, msg: Message) -> bool:
+        """Does the message carry the whole table (in goal order), not claims with their goals?"""
+        return msg["goals"].size == 0 and msg["cost"].shape == (self.ctx.goals,)
+
     def _table(self, msg: Message) -> np.ndarray:
         """A received message as a whole table of keys [M]."""
-        if msg["goals"].size == 0 and msg["cost"].size == self.ctx.goals:
+        if self._whole(msg):
             return fields_keys(msg["cost"], msg["robot"])
         table = np.full(self.ctx.goals, _NO_CLAIM, dtype=np.int64)
         table[msg["goals"].astype(np.int64)] = fields_keys(msg["cost"], msg["robot"])
@@ -262,7 +267,7 @@ class SettleRobot(RobotMethod):
 
     def check(self, msg: Message) -> None:
         goals, cost, robot = msg["goals"], msg["cost"], msg["robot"]
-        if goals.size == 0 and cost.shape == (self.ctx.goals,):
+        if self._whole(msg):
             if robot.shape != (self.ctx.goals,):
                 raise MessageError("shape", f"a settle table has one entry per goal ({self.ctx.goals})")
         elif not (goals.shape == cost.shape == robot.shape):
