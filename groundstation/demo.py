@@ -986,12 +986,8 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
                     return [r for r in ids if r not in done_now and not replanned(r) and r not in hit
                             and r in gs.ready and not (r in joins and joins[r].sit_out)]
 
-                deadline = time.monotonic() + timeout
-                while not gs.wait(lambda: not undecided(), min(10.0, max(0.0, deadline - time.monotonic()))):
-                    if time.monotonic() >= deadline:
-                        break
-                    for robot in sorted(gs.query_done(goals.mission)):  # decisions the subscription missed
-                        typer.echo(f"note: {robot}'s decision found by a query, not by the subscription", err=True)
+                for robot in sorted(gs.await_decisions(goals.mission, undecided, timeout)):
+                    typer.echo(f"note: {robot}'s decision found by a query, not by the subscription", err=True)
                 late = undecided()
                 report = gs.collect(goals, set(gs.done[goals.mission]) & set(ids), 0.0)  # the report of those in
                 seconds["assign"] = time.monotonic() - t_assign

@@ -35,6 +35,13 @@ AFTER_DECISION = ("flying", "waiting_link", "goal_refused", "autopilot_error", "
 REFUSED = ("goal_refused", "autopilot_error")
 COMMAND_STATUS = {"land": "landing", "hold": "holding", "rtl": "returning"}  # the agent's status once done
 RESEND_S = 0.25  # a command not yet confirmed is sent again (a put can be lost; agents treat it as idempotent)
+# The robots of one mission decide within a second or two of each other (the same exchanges), so a
+# decision still missing this long after the first arrived was most likely lost on the way: the
+# station asks that robot's agent for it, and again every QUERY_EVERY_S. Before any decision is in,
+# it asks every QUERY_IDLE_S (a subscription that missed them all).
+QUERY_AFTER_FIRST_S = 2.0
+QUERY_EVERY_S = 3.0
+QUERY_IDLE_S = 10.0
 
 
 def new_mission_id() -> str:
@@ -54,6 +61,7 @@ class GroundStation:
         self.states: dict[str, wire.State] = {}
         self.state_seen: dict[str, float] = {}
         self.done: dict[str, dict[str, wire.Done]] = collections.defaultdict(dict)
+        self.first_done: dict[str, float] = {}  # mission -> when its first decision came in (monotonic)
         self.joins: dict[str, dict[str, wire.Join]] = collections.defaultdict(dict)
         self.invalid = 0
         self.invalid_by_reason: collections.Counter = collections.Counter()
@@ -123,6 +131,7 @@ class GroundStation:
         with self._cond:
             if isinstance(msg, wire.Done):
                 self.done[msg.mission][msg.robot] = msg
+                self.first_done.setdefault(msg.mission, time.monotonic())
             elif isinstance(msg, wire.Join):
                 self.joins[msg.mission][msg.robot] = msg
             elif isinstance(msg, wire.State):
@@ -168,24 +177,52 @@ class GroundStation:
                 self._cond.notify_all()
         return added
 
-    def query_done(self, mission: str, timeout: float = 2.0) -> set[str]:
+    def query_done(self, mission: str, robots=None, timeout: float = 2.0) -> set[str]:
         """Ask the agents for their decisions of `mission` and add those our subscription has not
-        reported; returns the robots added. The replies are the decisions as published, checked as
+        reported; returns the robots added. `robots`: ask only these robots' agents (one query each,
+        all at once), not the whole fleet. The replies are the decisions as published, checked as
         any other (fleet member, signature, schema). At 50 peers on two cores the subscription missed
-        14 decisions of one mission that their agents had logged, and the demo waited for them in vain."""
+        14 decisions of one mission that their agents had logged (links dropped and re-made under
+        load), and the demo waited for them in vain."""
         import zenoh
 
         with self._cond:
             before = set(self.done[mission])
+        who = ["*"] if robots is None else sorted(set(robots) & self._members - before)
         try:
-            for reply in self.session.get(wire.done_key(self.cfg.fleet, mission, "*"), timeout=timeout,
-                                          consolidation=zenoh.ConsolidationMode.NONE):
-                if reply.ok is not None:
-                    self._on_sample(reply.ok)
+            pending = [self.session.get(wire.done_key(self.cfg.fleet, mission, r), timeout=timeout,
+                                        consolidation=zenoh.ConsolidationMode.NONE) for r in who]
+            for replies in pending:
+                for reply in replies:
+                    if reply.ok is not None:
+                        self._on_sample(reply.ok)
         except Exception:  # a session closing under us: nothing found
             pass
         with self._cond:
             return set(self.done[mission]) - before
+
+    def await_decisions(self, mission: str, waiting, timeout: float) -> set[str]:
+        """Wait until `waiting()` (the robots whose decision is still out, called under the lock)
+        is empty, or `timeout` s. Decisions the subscription missed are asked for: from the robots
+        still out QUERY_AFTER_FIRST_S after the mission's first decision came in, then every
+        QUERY_EVERY_S; from the whole fleet every QUERY_IDLE_S while none is in; once more at the
+        end. Returns the robots whose decision came by a query."""
+        start = time.monotonic()
+        deadline, last_query, found = start + timeout, start, set()
+        while True:
+            if self.wait(lambda: not waiting(), max(0.0, min(0.5, deadline - time.monotonic()))):
+                return found
+            now = time.monotonic()
+            with self._cond:
+                first = self.first_done.get(mission)
+                out = set(waiting())
+            if now >= deadline:
+                return found | self.query_done(mission, out)
+            due = (last_query + QUERY_IDLE_S if first is None
+                   else max(first + QUERY_AFTER_FIRST_S, last_query + QUERY_EVERY_S))
+            if now >= due:
+                found |= self.query_done(mission, None if first is None else out)
+                last_query = time.monotonic()
 
     def wait_ready(self, robots: list[str] | None = None, timeout: float = 10.0) -> set[str]:
         """Wait until `robots` (default: the whole fleet) are ready; returns who is."""
@@ -255,12 +292,11 @@ class GroundStation:
         """Wait for the decision of every robot in `robots` (or its departure), then report."""
         mid = goals.mission
 
-        def settled() -> bool:
+        def settled_robot(r: str) -> bool:
             done, joins = self.done[mid], self.joins[mid]
-            return all(r in done or r not in self.ready or (r in joins and joins[r].sit_out) for r in robots)
+            return r in done or r not in self.ready or (r in joins and joins[r].sit_out)
 
-        if not self.wait(settled, timeout):  # our subscription may have missed some: ask the agents
-            self.query_done(mid)
+        self.await_decisions(mid, lambda: [r for r in robots if not settled_robot(r)], timeout)
         members = set(self.cfg.robot_ids)  # a robot of another config on the same key is not ours
         with self._cond:
             done = {r: d for r, d in self.done[mid].items() if r in members}

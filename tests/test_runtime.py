@@ -447,6 +447,16 @@ def test_a_station_that_missed_the_decisions_gets_them_from_the_agents(tmp_path)
             assert late.query_done("m0-nothing") == set()
             rep_late = late.collect(g, {"r0", "r1", "r2"}, 0.0)  # what `fleet goals send` reports
         assert rep_late["decided"] == 3 and rep_late["assignment"] == rep["assignment"]
+        with fl.ground_station(listen=()) as late:
+            # Asked robot by robot; then, once one decision is in, the others still out are asked for
+            # within seconds, not at the end of the wait (at 50 robots that end was a minute away).
+            late.wait_ready()
+            ids = ("r0", "r1", "r2")
+            assert late.query_done(g.mission, {"r1"}) == {"r1"}
+            t0 = time.monotonic()
+            found = late.await_decisions(g.mission, lambda: sorted(set(ids) - set(late.done[g.mission])), 60.0)
+            assert found == {"r0", "r2"} and time.monotonic() - t0 < 15
+            assert {r: wire.encode(d) for r, d in late.done[g.mission].items()} == heard and late.invalid == 0
 
 
 def test_agent_exits_cleanly_on_sigterm_and_footprint(tmp_path, model):
