@@ -482,25 +482,19 @@ def write_demo_config(workdir: Path, opts: DemoOptions, plan: Plan, links: list[
 
 
 def start_sim_vehicles(opts: DemoOptions, plan: Plan, origin) -> list:
-    """One simulated vehicle per robot, its home (EKF origin) where the robot stands, on free ports."""
-    from agent.vehicle_sim import SimVehicle, sim_home
+    """One simulated vehicle per robot, its home (EKF origin) where the robot stands, on free ports,
+    all in a process of their own (agent.vehicle_host: in the demo's they starved its ground station)."""
+    from agent.vehicle_host import VehicleHost
+    from agent.vehicle_sim import sim_home
 
     autopilot = opts.autopilot or "px4"
     scheme = "udpin" if autopilot == "px4" else "tcpin"
-    vehicles = []
     rates = sim_rates(opts.robots)
-    try:
-        for i, pos in enumerate(plan.robot_pos):
-            vehicles.append(SimVehicle(autopilot=autopilot, instance=i, url=f"{scheme}:127.0.0.1:0",
-                                       home=sim_home(origin, pos), speed=opts.speed,
-                                       climb_speed=CLIMB_FRACTION * opts.speed, physics_hz=rates["physics_hz"],
-                                       telemetry_hz=rates["telemetry_hz"],
-                                       offboard_loss_timeout=sim_offboard_loss_timeout(opts.robots)).start())
-    except BaseException:
-        for v in vehicles:
-            v.stop()
-        raise
-    return vehicles
+    configs = [{"autopilot": autopilot, "instance": i, "url": f"{scheme}:127.0.0.1:0", "home": sim_home(origin, pos),
+                "speed": opts.speed, "climb_speed": CLIMB_FRACTION * opts.speed, "physics_hz": rates["physics_hz"],
+                "telemetry_hz": rates["telemetry_hz"], "offboard_loss_timeout": sim_offboard_loss_timeout(opts.robots)}
+               for i, pos in enumerate(plan.robot_pos)]
+    return VehicleHost(configs).vehicles
 
 
 def agent_costs(positions: np.ndarray, goal_pos: np.ndarray) -> np.ndarray:
