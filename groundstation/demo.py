@@ -127,6 +127,18 @@ def demo_state_period(robots: int) -> float:
     return FleetConfig.state_period if robots <= CROWDED_FLEET else 1.0
 
 
+def demo_agent_nice(robots: int) -> int:
+    """The agents' niceness: 0 up to CROWDED_FLEET robots (groundstation.launch), 10 beyond.
+    The vehicles and the ground station stand for hardware of their own; here they share two cores
+    with the agents, and at 50 robots, on an equal footing with 50 busy agent processes, the
+    vehicles' process got so little CPU that it went silent past the agents' link timeout (the robot
+    sat the mission out, the fleet re-planned) and did not answer the demo for 30 s. Niced agents
+    still get every cycle the simulated world leaves."""
+    from groundstation.launch import CROWDED_FLEET
+
+    return 0 if robots <= CROWDED_FLEET else 10
+
+
 def detect_wait(robots: int) -> float:
     """How long after a kill or stop the demo waits to see the robot go: past the agents' Zenoh lease
     (groundstation.launch.loopback_lease_ms: 3 s, 10 s beyond CROWDED_FLEET), with room for a loaded host."""
@@ -924,7 +936,7 @@ def run_demo(opts: DemoOptions, view: QuietView) -> dict:
         config_path = write_demo_config(Path(workdir), opts, plan, links, model, origin)
         cfg = fleet_config.load(config_path)
         with GroundStation(cfg, watch_state=True) as gs, \
-                launch(workdir, config=config_path, wait=False, drop_rate=drop) as fl:
+                launch(workdir, config=config_path, wait=False, drop_rate=drop, nice=demo_agent_nice(n)) as fl:
             seconds["start"] = time.monotonic() - t0
 
             # Ready: every agent declared ready and reports a position from its autopilot.

@@ -210,6 +210,18 @@ def agent_command(config: Path, robot_id: str, log_level: str = "info") -> list[
             "--log-level", log_level]
 
 
+def lower_priority(pid: int, nice: int) -> None:
+    """Give process `pid` (an agent, just started) the niceness `nice`, best effort. Each agent runs in
+    a session of its own, and where Linux groups the scheduling by session (autogroup, the default
+    on desktops and on this machine) a process's own niceness only orders it within its session:
+    every agent's session would weigh as much as the whole demo's, so the session's is set too."""
+    with contextlib.suppress(OSError):  # lowering one's own child's priority is allowed
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+    with contextlib.suppress(OSError):  # no autogroup here: nothing to do
+        with open(f"/proc/{pid}/autogroup", "w") as fh:
+            fh.write(str(nice))
+
+
 @dataclasses.dataclass
 class Fleet:
     config_path: Path
@@ -220,6 +232,7 @@ class Fleet:
     log_level: str = "info"
     agent_args: dict[str, list[str]] = dataclasses.field(default_factory=dict)  # extra options per robot
     drop_rate: float = 0.0  # fault drill: every agent loses this share of its incoming mission messages
+    nice: int = 0  # the agents' niceness (the demo's crowded fleets: its vehicles and station come first)
 
     def start(self, robot_id: str) -> subprocess.Popen:
         old = self.procs.get(robot_id)
@@ -233,6 +246,8 @@ class Fleet:
                 command += ["--drop-rate", repr(float(self.drop_rate))]
             proc = subprocess.Popen(command, stdout=log,
                                     stderr=subprocess.STDOUT, env=agent_env(), start_new_session=True)
+        if self.nice:
+            lower_priority(proc.pid, self.nice)
         self.procs[robot_id] = proc
         self.started[robot_id] = time.monotonic()
         return proc
@@ -290,10 +305,11 @@ class Fleet:
 @contextlib.contextmanager
 def launch(workdir: str | Path, positions=None, *, config: str | Path | None = None, start: list[str] | None = None,
            wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info",
-           agent_args: dict[str, list[str]] | None = None, drop_rate: float = 0.0, **config_options):
+           agent_args: dict[str, list[str]] | None = None, drop_rate: float = 0.0, nice: int = 0, **config_options):
     """Write a fleet config (or use `config`), start the agents (`start`: which ids, default all) and
     wait until they are ready. Yields a Fleet; every agent is stopped on the way out. `drop_rate`:
-    each agent loses that share of its incoming mission messages (`fleet agent start --drop-rate`)."""
+    each agent loses that share of its incoming mission messages (`fleet agent start --drop-rate`);
+    `nice`: the agents' niceness."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     if config is None:
@@ -302,7 +318,7 @@ def launch(workdir: str | Path, positions=None, *, config: str | Path | None = N
         config = write_fleet_config(workdir, positions, **config_options)
     config = Path(config)
     fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, agent_args=agent_args or {},
-               drop_rate=drop_rate)
+               drop_rate=drop_rate, nice=nice)
     try:
         for rid in (start if start is not None else fl.cfg.robot_ids):
             fl.start(rid)

@@ -4,6 +4,7 @@ link flies one over real MAVLink, and the demo reads it as it read an in-process
 from __future__ import annotations
 
 import os
+import subprocess
 import time
 
 import numpy as np
@@ -13,6 +14,7 @@ from mavlink_rig import FAST_LINK, FAST_SIM, wait_until
 from agent.autopilot import MavlinkAutopilot
 from agent.vehicle_host import VehicleHost
 from agent.vehicle_sim import DEFAULT_HOME, SimError, sim_home
+from groundstation.launch import lower_priority
 
 
 def test_a_hosted_vehicle_flies_reboots_and_stops_with_its_process():
@@ -83,3 +85,15 @@ def test_the_host_exits_when_the_demo_goes():
     assert child.wait(20) == 0
     host._stopped = True
     child.stdout.close()
+
+
+def test_lower_priority_sets_the_niceness_and_the_session_group():
+    proc = subprocess.Popen(["sleep", "30"], start_new_session=True)
+    try:
+        lower_priority(proc.pid, 7)
+        assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 7
+        if os.path.exists(f"/proc/{proc.pid}/autogroup"):
+            assert open(f"/proc/{proc.pid}/autogroup").read().split()[-1] == "7"
+    finally:
+        proc.kill()
+        proc.wait()
