@@ -87,8 +87,9 @@ REPLAN_WAIT = 6.0
 def demo_link_timeout(robots: int) -> float:
     """The agents' link_timeout for the built-in vehicles: the autopilot config's default up to
     CROWDED_FLEET robots (groundstation.launch), 10 s beyond.
-    The vehicles are threads of the demo's one process; at 50 on two cores, with 50 agents beside
-    them, a vehicle went silent for 3-7 s now and then (measured while a mission refined). At 3 s
+    The vehicles are threads of one process; at 50 on two cores, with 50 agents beside them, a
+    vehicle went silent for 3-7 s now and then (measured while a mission refined, before the agents
+    were niced: demo_agent_nice). At 3 s
     its agent called the link lost, withdrew its robot and offered it again when a position came:
     every such flap a re-plan of the whole fleet, which loaded the machine more, until the demo
     ended without a decision. A drone with its own autopilot does not go silent for want of CPU."""
@@ -117,8 +118,8 @@ def demo_round_timeout(robots: int) -> float:
 def demo_state_period(robots: int) -> float:
     """How often each agent publishes its state: the fleet config's default (0.25 s) up to
     CROWDED_FLEET robots (groundstation.launch), 1 s beyond.
-    The ground station shares the demo's process with the built-in vehicles; at 50 robots on two
-    cores, 200 states a second reached it faster than it read them, and the decisions queued behind
+    At 50 robots on two cores (when the ground station still shared the demo's process with the
+    built-in vehicles), 200 states a second reached it faster than it read them, and the decisions queued behind
     them arrived up to 3 min late (a demo waited 190 s for decisions the agents had logged after 12 s,
     another ended after 555 s without 14 of them). The demo's view needs no more than one a second."""
     from agent.config import FleetConfig
@@ -441,8 +442,8 @@ def fleet_geofence(plan: Plan, altitude: float) -> tuple[list[float], list[float
 def sim_rates(robots: int) -> dict[str, float]:
     """Physics, telemetry and setpoint rates (Hz) of the built-in vehicles for a fleet of this size.
 
-    Every built-in vehicle is a thread of the demo's one process, so beyond 10 vehicles the rates
-    come down to keep that process at what 10 vehicles at the full rates cost it: at 50, 10 Hz
+    Every built-in vehicle is a thread of one process (agent.vehicle_host), so beyond 10 vehicles the
+    rates come down to keep that process at what 10 vehicles at the full rates cost it: at 50, 10 Hz
     physics and 4 Hz telemetry and setpoints (PX4 needs >= 2 Hz of setpoints). At the full rates
     50 vehicles starve each other: some never send a position and the demo stops at its start."""
     share = min(1.0, 10.0 / robots)
