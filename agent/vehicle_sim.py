@@ -24,7 +24,8 @@ real autopilots make and a companion computer must survive (see ``shared/notes/a
   - ``drop_link(s)``: the radio goes out (a lost link); the vehicle flies on (PX4 runs its
     offboard-loss failsafe when setpoints stop). ``disconnect()``: TCP clients closed (the vehicle
     flies on and accepts the next one; with ``new_link_silent`` that link gets no stream until it asks).
-  - ``mute_heartbeats(s)`` (late heartbeats, telemetry flowing), ``ignore_command(id)`` (a COMMAND_ACK
+  - ``mute_heartbeats(s)`` (late heartbeats, telemetry flowing), ``mute_position(s)`` (no position
+    messages, heartbeats and ACKs flowing), ``ignore_command(id)`` (a COMMAND_ACK
     that never comes), ``refuse_command(id, result)`` (an ACK that says FAILED, UNSUPPORTED, ...),
     ``refuse_mode(name)`` (only DO_SET_MODE to that mode refused), ``pilot_mode(name)`` (a pilot taking
     the mode), ``force_disarm()`` (a disarm in flight), ``set_battery(percent, over=s)`` (the battery,
@@ -252,6 +253,7 @@ class SimVehicle:
         self._ignore: set[int] = set()  # commands dropped without an ACK (tests)
         self._reboot_sockets = False
         self._heartbeat_muted_until = 0.0
+        self._position_muted_until = 0.0
         self._events: list[SimEvent] = []
         self._refuse = dict(config.refuse_commands)
         self._refuse_modes: dict[str, int] = {}  # mode name -> MAV_RESULT for DO_SET_MODE to it (tests)
@@ -515,6 +517,12 @@ class SimVehicle:
                 self._send_gap_max = 0.0
             return gap
 
+    def mute_position(self, seconds: float) -> None:
+        """No LOCAL_POSITION_NED / GLOBAL_POSITION_INT for ``seconds`` while heartbeats and command
+        ACKs go on (a telemetry stream starved on a loaded link)."""
+        with self._lock:
+            self._position_muted_until = time.monotonic() + float(seconds)
+
     def mute_heartbeats(self, seconds: float) -> None:
         """No heartbeat for ``seconds`` while everything else streams on (a loaded PX4 sending late)."""
         with self._lock:
@@ -771,6 +779,8 @@ class SimVehicle:
         return float(lat), float(lon), float(alt)
 
     def _send_message(self, msg_id: int) -> None:
+        if msg_id in (32, 33) and time.monotonic() < self._position_muted_until:
+            return
         t_ms = self._time_boot_ms()
         lat0, lon0, alt0 = self._home
         if msg_id == 32:

@@ -363,3 +363,29 @@ def test_a_frozen_agent_process_reads_its_backlog_instead_of_declaring_the_link_
         proc.send_signal(signal.SIGCONT)
         proc.stdin.close()
         proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_position_stale_when_arming_ends_is_waited_for_not_a_crash(rig, autopilot):
+    """Seen at 50 robots on two cores: the arming took retries, no position came meanwhile, and the
+    link read the missing position as a number (internal error, disarmed, the robot lost). A position
+    older than link_timeout when the vehicle is armed is waited for, and the goal flown."""
+    sim, ap = rig(autopilot)
+    sim.ignore_command(400)  # the first arming attempts go unanswered ...
+    muted = threading.Event()
+
+    def stall():
+        wait_until(lambda: sim.events("command_ignored"), "the first arming attempt")
+        sim.mute_position(3.5)  # ... and no position comes for longer than link_timeout (1.5 s)
+        muted.set()
+        wait_until(lambda: len(sim.events("command_ignored")) >= 2, "a second arming attempt")
+        sim.accept_command(400)
+
+    thread = threading.Thread(target=stall, daemon=True)
+    thread.start()
+    ap.go_to(np.array([2.0, 1.0, 3.0]))
+    thread.join(30)
+    assert muted.is_set()
+    wait_until(state_is(ap, "at_goal"), "at_goal once the position is back", status=ap.status)
+    assert ap.status()["error"] is None
+    np.testing.assert_allclose(sim.position_ned, [1.0, 2.0, -3.0], atol=0.35)

@@ -45,16 +45,17 @@ class ArduPilotGuided(FlightMode):
             self._wait_ekf(generation)
             link._arm(generation)
             link._set_detail(generation, f"taking off to {cfg.takeoff_alt:g} m", state="takeoff")
+            start_z = float(link._position_now(generation)[2])
             with link._lock:
-                start_z = float(link.position_enu()[2])
                 link._takeoff_z = start_z + cfg.takeoff_alt
             link._command(generation, MAV_CMD_NAV_TAKEOFF, "takeoff (NAV_TAKEOFF 22)",
                           [0, 0, 0, 0, 0, 0, cfg.takeoff_alt],
                           hint="ArduPilot takes off only when armed, in GUIDED, landed, and with a ready EKF")
             deadline = time.monotonic() + cfg.takeoff_timeout
+            z = start_z
             while True:
-                with link._lock:
-                    z = float(link.position_enu()[2])
+                position = link.position_enu()  # None while no position comes: not up yet, as far as we know
+                z = z if position is None else float(position[2])
                 if z >= link._takeoff_z - max(0.3, 0.05 * cfg.takeoff_alt):
                     break
                 if time.monotonic() > deadline:

@@ -804,6 +804,13 @@ class MavlinkAutopilot(Autopilot):
             with self._lock:
                 self.telemetry.mode = self._flight.mode_of(params)
 
+    def _position_now(self, generation: int) -> np.ndarray:
+        """Where the vehicle is; when the last position is older than link_timeout (seen: no position
+        through the retries of an arming on a loaded machine), the next fresh one, waited for as
+        _wait_position does (Refused when none comes)."""
+        position = self.position_enu()
+        return position if position is not None else self._wait_position(generation)[0]
+
     def _wait_position(self, generation: int) -> tuple[np.ndarray, VehicleFrame]:
         deadline = time.monotonic() + self.config.ready_timeout
         self._set_detail(generation, "waiting for the vehicle's position and EKF origin")

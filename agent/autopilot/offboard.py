@@ -46,9 +46,9 @@ class Px4Offboard(FlightMode):
         link._expect_mode("OFFBOARD")
         was_on_ground = link.telemetry.on_ground()
         link._arm(generation)
+        position = link._position_now(generation)
         with link._lock:
             link._check(generation)
-            position = link.position_enu()
             if was_on_ground:
                 link._takeoff_z = float(position[2]) + cfg.takeoff_alt
                 link._carrot_target = np.array([position[0], position[1], link._takeoff_z])
