@@ -92,7 +92,8 @@ def test_lower_priority_sets_the_niceness_and_the_session_group():
     try:
         lower_priority(proc.pid, 7)
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 7
-        if os.path.exists(f"/proc/{proc.pid}/autogroup"):
+        enabled = "/proc/sys/kernel/sched_autogroup_enabled"
+        if os.path.exists(enabled) and open(enabled).read().strip() == "1":  # where sessions are weighed alike
             assert open(f"/proc/{proc.pid}/autogroup").read().split()[-1] == "7"
     finally:
         proc.kill()
