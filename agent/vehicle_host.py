@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -122,8 +123,6 @@ class HostedVehicle:
 
 def _read_line(proc: subprocess.Popen, timeout: float) -> str:
     """The child's next line, or ValueError after `timeout` s (a child that hangs must not hang us)."""
-    import select
-
     if not select.select([proc.stdout], [], [], timeout)[0]:
         raise ValueError(f"no answer within {timeout:.0f} s")
     line = proc.stdout.readline()
@@ -132,16 +131,13 @@ def _read_line(proc: subprocess.Popen, timeout: float) -> str:
     return line
 
 
-def _json_safe(value):
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+def _plain(value):
+    """json.dumps's fallback for what an event's detail may hold: numpy arrays and scalars."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
-    return value
+    raise TypeError(f"{type(value).__name__} is not JSON")
 
 
 def _serve(vehicles: list[SimVehicle], request: dict):
@@ -157,7 +153,7 @@ def _serve(vehicles: list[SimVehicle], request: dict):
         vehicle.reboot(float(request["seconds"]))
         return None
     if op == "events":
-        return [{"t": e.t, "kind": e.kind, "detail": _json_safe(e.detail)} for e in vehicle.events(request["kind"])]
+        return [{"t": e.t, "kind": e.kind, "detail": e.detail} for e in vehicle.events(request["kind"])]
     if op == "setpoint_times":
         return vehicle.setpoint_times()
     raise SimError(f"unknown request {op!r}")
@@ -178,7 +174,7 @@ def main() -> None:
                 answer = {"result": _serve(vehicles, request)}
             except Exception as exc:  # a vehicle that cannot start (port in use), a bad index: said, not raised
                 answer = {"error": str(exc) or type(exc).__name__}
-            out.write(json.dumps(answer) + "\n")
+            out.write(json.dumps(answer, default=_plain) + "\n")
             out.flush()
     finally:
         for v in vehicles:

@@ -119,8 +119,8 @@ def demo_state_period(robots: int) -> float:
     """How often each agent publishes its state: the fleet config's default (0.25 s) up to
     CROWDED_FLEET robots (groundstation.launch), 1 s beyond.
     At 50 robots on two cores (when the ground station still shared the demo's process with the
-    built-in vehicles), 200 states a second reached it faster than it read them, and the decisions queued behind
-    them arrived up to 3 min late (a demo waited 190 s for decisions the agents had logged after 12 s,
+    built-in vehicles), 200 states a second reached it faster than it read them, and the decisions
+    queued behind them arrived up to 3 min late (a demo waited 190 s for decisions the agents had logged after 12 s,
     another ended after 555 s without 14 of them). The demo's view needs no more than one a second."""
     from agent.config import FleetConfig
     from groundstation.launch import CROWDED_FLEET
