@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import logging
 import os
 import sys
 from pathlib import Path
 
 import typer
 
-from agent.run import parse_exit_after
+from agent.run import daemon_command
 from fleet.errors import FleetError
 
 agent_app = typer.Typer(help="The agent daemon that runs on each drone.", no_args_is_help=True)
@@ -46,18 +45,12 @@ def start(
     """Run this robot's agent: join every mission the ground station starts, until SIGTERM."""
     from agent import config as fleet_config
 
-    level = getattr(logging, log_level.upper(), None)
-    if not isinstance(level, int):
-        raise FleetError(f"unknown log level {log_level!r}")
-    if not 0.0 <= drop_rate < 1.0:
-        raise FleetError(f"--drop-rate must be in [0, 1), got {drop_rate}")
-    parse_exit_after(exit_after)
     cfg = fleet_config.load(config)
     rid = _robot_id(cfg, robot_id)
     # The daemon runs for hours in a fresh interpreter (same pid: signals and supervisors still
     # reach it) without the command line's imports: typer brings pydantic, 10 MB of memory in
     # every agent process, 500 MB for 50 simulated drones on one machine.
-    argv = [sys.executable, "-m", "agent.run", str(config), rid, log_level, exit_after or "", repr(drop_rate)]
+    argv = daemon_command(config, rid, log_level, exit_after, drop_rate)
     sys.stdout.flush()
     sys.stderr.flush()
     os.execv(sys.executable, argv)

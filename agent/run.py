@@ -1,6 +1,9 @@
 """The agent daemon's process: what `fleet agent start` executes once it has checked its options.
 
-A module of its own, without typer, so that the daemon's interpreter loads only what it runs.
+A module of its own, without typer, so that the daemon's interpreter loads only what it runs. The
+ground station's launcher (groundstation.launch, the demo and the tests) checks the same options
+(`daemon_command`) and starts this module directly: the command line's interpreter costs half of an
+agent's start-up CPU (0.5 of 1.1 s measured), which ten or fifty agents on one machine pay at once.
 """
 
 from __future__ import annotations
@@ -31,6 +34,19 @@ def run(config: Path, rid: str, log_level: str, exit_after: str | None, drop_rat
         serve(cfg, rid, zc, autopilot, plan, parse_exit_after(exit_after), drop_rate)
     except zenoh.ZError as exc:  # the session did not open: a port in use, an address of another machine
         raise listen_error(cfg, rid, exc) from None
+
+
+def daemon_command(config: Path, rid: str, log_level: str = "info", exit_after: str | None = None,
+                   drop_rate: float = 0.0) -> list[str]:
+    """The daemon's command line for robot `rid` of the fleet config `config`, its options checked
+    (a clear error for each): what `fleet agent start` executes and what the launcher starts."""
+    level = getattr(logging, log_level.upper(), None)
+    if not isinstance(level, int):
+        raise FleetError(f"unknown log level {log_level!r}")
+    if not 0.0 <= drop_rate < 1.0:
+        raise FleetError(f"--drop-rate must be in [0, 1), got {drop_rate}")
+    parse_exit_after(exit_after)
+    return [sys.executable, "-m", "agent.run", str(config), rid, log_level, exit_after or "", repr(float(drop_rate))]
 
 
 def parse_exit_after(text: str | None) -> tuple[str, int] | None:

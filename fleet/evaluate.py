@@ -15,9 +15,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fleet.instances import Instances, generate, hops, hungarian, one_hot
+from fleet.lsap import linear_sum_assignment
 from fleet.metrics import f1_score, gap_percent
 from fleet.resolve import resolve
 

@@ -167,9 +167,7 @@ def load(path: str | Path) -> Instances:
 def hungarian(costs: np.ndarray) -> np.ndarray:
     """Optimal assignment per instance: goal index per robot, int [B, N]; with M < N goals the
     rectangular optimum (which M robots serve, at least total cost), -1 for the robots that hold."""
-    # Imported here: scipy.optimize costs an agent ~45 MB and a second at start, and most methods
-    # the fleet flies never need it.
-    from scipy.optimize import linear_sum_assignment
+    from fleet.lsap import linear_sum_assignment  # scipy's, without scipy.optimize's package init
 
     costs = np.asarray(costs)
     out = np.full(costs.shape[:2], -1, dtype=np.int64)

@@ -1294,7 +1294,7 @@ def _flown_summary(out: dict, costs: np.ndarray, assignment, ids, goal_ids) -> N
 
 def optimal_assignment(costs: np.ndarray) -> np.ndarray:
     """The Hungarian optimum, goal per robot (-1: none, when goals are fewer than robots)."""
-    from scipy.optimize import linear_sum_assignment
+    from fleet.lsap import linear_sum_assignment
 
     rows, cols = linear_sum_assignment(costs)
     out = np.full(costs.shape[0], -1, dtype=np.int64)

@@ -6,9 +6,10 @@
             goals = gs.publish_goals(ids, goal_positions)
             result = gs.collect(goals, gs.ready, timeout=10)
 
-Each agent is a real `fleet agent start` subprocess (never a fork: a process forked after
-zenoh.open hangs) with its own loopback port; the fleet config, Zenoh file and logs are written
-in `workdir`. Leaving the block stops every agent with SIGTERM (SIGKILL after a grace period).
+Each agent is a real daemon process, what `fleet agent start` executes once its options are
+checked (`agent.run`; never a fork: a process forked after zenoh.open hangs), with its own loopback
+port; the fleet config, Zenoh file and logs are written in `workdir`. Leaving the block stops every
+agent with SIGTERM (SIGKILL after a grace period).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 import yaml
 
 from agent import config as fleet_config
+from agent.run import daemon_command
 from fleet.errors import FleetError
 
 REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -205,9 +207,6 @@ def agent_env() -> dict:
     return env
 
 
-def agent_command(config: Path, robot_id: str, log_level: str = "info") -> list[str]:
-    return [sys.executable, "-m", "fleet.cli", "agent", "start", "--config", str(config), "--id", robot_id,
-            "--log-level", log_level]
 
 
 def lower_priority(pid: int, nice: int) -> None:
@@ -230,7 +229,7 @@ class Fleet:
     procs: dict[str, subprocess.Popen] = dataclasses.field(default_factory=dict)
     started: dict[str, float] = dataclasses.field(default_factory=dict)
     log_level: str = "info"
-    agent_args: dict[str, list[str]] = dataclasses.field(default_factory=dict)  # extra options per robot
+    exit_after: dict[str, str] = dataclasses.field(default_factory=dict)  # fault drill per robot (PHASE:K)
     drop_rate: float = 0.0  # fault drill: every agent loses this share of its incoming mission messages
     nice: int = 0  # the agents' niceness (the demo's crowded fleets: its vehicles and station come first)
 
@@ -241,9 +240,10 @@ class Fleet:
         logs = self.workdir / "logs"
         logs.mkdir(exist_ok=True)
         with open(logs / f"{robot_id}.log", "ab") as log:
-            command = agent_command(self.config_path, robot_id, self.log_level) + self.agent_args.get(robot_id, [])
-            if self.drop_rate:  # also for an agent started again: the radio stays as lossy
-                command += ["--drop-rate", repr(float(self.drop_rate))]
+            # What `fleet agent start` executes, without its interpreter (agent.run); the drop rate also
+            # for an agent started again: the radio stays as lossy.
+            command = daemon_command(self.config_path, robot_id, self.log_level, self.exit_after.get(robot_id),
+                                     self.drop_rate)
             proc = subprocess.Popen(command, stdout=log,
                                     stderr=subprocess.STDOUT, env=agent_env(), start_new_session=True)
         if self.nice:
@@ -305,9 +305,10 @@ class Fleet:
 @contextlib.contextmanager
 def launch(workdir: str | Path, positions=None, *, config: str | Path | None = None, start: list[str] | None = None,
            wait: bool = True, ready_timeout: float = 30.0, log_level: str = "info",
-           agent_args: dict[str, list[str]] | None = None, drop_rate: float = 0.0, nice: int = 0, **config_options):
+           exit_after: dict[str, str] | None = None, drop_rate: float = 0.0, nice: int = 0, **config_options):
     """Write a fleet config (or use `config`), start the agents (`start`: which ids, default all) and
-    wait until they are ready. Yields a Fleet; every agent is stopped on the way out. `drop_rate`:
+    wait until they are ready. Yields a Fleet; every agent is stopped on the way out. `exit_after`:
+    robots that leave right after publishing PHASE:K (`fleet agent start --exit-after`); `drop_rate`:
     each agent loses that share of its incoming mission messages (`fleet agent start --drop-rate`);
     `nice`: the agents' niceness."""
     workdir = Path(workdir)
@@ -317,7 +318,7 @@ def launch(workdir: str | Path, positions=None, *, config: str | Path | None = N
             raise FleetError("launch needs robot positions or a fleet config")
         config = write_fleet_config(workdir, positions, **config_options)
     config = Path(config)
-    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, agent_args=agent_args or {},
+    fl = Fleet(config, fleet_config.load(config), workdir, log_level=log_level, exit_after=exit_after or {},
                drop_rate=drop_rate, nice=nice)
     try:
         for rid in (start if start is not None else fl.cfg.robot_ids):

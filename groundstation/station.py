@@ -564,7 +564,7 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
 def _costs_and_optimum(positions: np.ndarray, goal_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the agents priced (fleet.mission.sq_distances) and the Hungarian optimum, goal per robot
     (-1 for the robots it leaves holding when they outnumber the goals)."""
-    from scipy.optimize import linear_sum_assignment
+    from fleet.lsap import linear_sum_assignment
 
     costs = np.stack([sq_distances(p, goal_pos) for p in positions])
     r_idx, c_idx = linear_sum_assignment(costs)

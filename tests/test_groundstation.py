@@ -72,7 +72,14 @@ def test_goals_send_status_and_commands_against_running_agents(tmp_path):
     model = random_model(tmp_path / "model.npz")
     positions = [[-10, -10, 0], [-5, -10, 0], [0, -10, 0], [5, -10, 0], [10, -10, 0]]
     geofence = {"min": [-50, -50, 0], "max": [50, 50, 30]}
-    with launch(tmp_path / "fleet", positions, model=model, geofence=geofence, round_timeout=2.0) as fl:
+    with launch(tmp_path / "fleet", positions, model=model, geofence=geofence, round_timeout=2.0,
+                start=["r0", "r1", "r2", "r3"], wait=False) as fl:
+        # r4 as a drone starts it, through the command line (the launcher starts the daemon directly).
+        with open(tmp_path / "r4.log", "wb") as log:
+            fl.procs["r4"] = subprocess.Popen([sys.executable, "-m", "fleet.cli", "agent", "start", "--config",
+                                               str(fl.config_path), "--id", "r4"], stdout=log,
+                                              stderr=subprocess.STDOUT, start_new_session=True)
+        fl.wait_ready()
         out = fleet_cli("goals", "send", CONFIGS / "goals" / "square.yaml", "--config", fl.config_path, "--json")
         assert out.returncode == 0, out.stderr
         result = json.loads(out.stdout)

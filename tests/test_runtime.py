@@ -1,6 +1,6 @@
 """The agents as real processes over real Zenoh on loopback (2 cores, other work alongside).
 
-Every test starts `fleet agent start` subprocesses through groundstation.launch and talks to them
+Every test starts agent daemons (what `fleet agent start` executes) through groundstation.launch and talks to them
 as the ground station does. Timeouts are generous and every wait polls against a deadline; a
 test that checks the outcome of a fault-free mission gives rounds 2 s, so that a loaded machine
 cannot turn a slow neighbour into a dropped one.
@@ -159,7 +159,7 @@ def test_a_participant_that_dies_mid_mission(tmp_path, method, phase, exchange):
     adjacency = disk_graph(inst.robot_pos, np.array([comm_range]))
     with launch(tmp_path / "fleet", positions3(inst.robot_pos[0]).tolist(), round_timeout=2.0, method=method,
                 rounds=rounds, neighbours={"mode": "range", "range": comm_range},
-                agent_args={f"r{victim}": ["--exit-after", f"{phase}:{exchange}"]}) as fl:
+                exit_after={f"r{victim}": f"{phase}:{exchange}"}) as fl:
         with fl.ground_station() as gs:
             gs.wait_ready()
             g, rep = run_mission(gs, positions3(inst.goal_pos[0]), fl.cfg.robot_ids)

@@ -1,6 +1,6 @@
 """Issue 10: every message has a verifiable sender, and no message can stop the fleet.
 
-Each attack of the issue is a test here, against real agents (`fleet agent start` processes via
+Each attack of the issue is a test here, against real agents (the daemons of `fleet agent start`, via
 groundstation.launch) on loopback: in the plain configuration those that need no key (a goal set
 dated 2100, a replayed command, decisions and replies from ids outside the fleet, a goal beyond
 every bound), and in the secured one (mTLS, access control, signed messages) those made with a
