@@ -21,8 +21,9 @@ What it prints, per generator:
 2. Uniform costs, L = 5 (the paper's family): Table I's minimum F1 over the density bins per N_E
    (target >= min(paper's N_T = 10 value, 0.95 x the limit's minimum)) and the mean F1 at N = 10
    (>= 85 %).
-Then one robot's round at N = 200 (<= 0.2 ms) and its message size, and the training time of each
-shipped model (<= 30 min on 2 cores).
+Then one robot's round at N = 200 (<= 0.2 ms) and its message size, the training time of each
+shipped model (<= 30 min on 2 cores), and (`--parts paper-training`, not by default: it trains) the
+paper's configuration trained here from the command to the written model (<= 6 min).
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -244,6 +248,19 @@ def main() -> None:
                 f" + {meta['init']['total_seconds'] / 60:.1f} min warm start" if "init" in meta else "")
             row(f"{name} ({how})", f"{minutes:.1f} min", "<= 30 min", minutes <= 30)
             results.setdefault("training_minutes", {})[name] = minutes
+    if "paper-training" in parts:
+        print("\n5. The paper's configuration (`fleet train --variant paper`: 22,000 graphs x 40 epochs, N = 10, "
+              "batch 200, uniform costs, 2 torch threads), from the command to the written model")
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "fleet.cli", "train", "--variant", "paper", "--threads", "2",
+                            "--out", str(Path(tmp) / "paper.npz"), "--json"], check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            meta = read_model_file(Path(tmp) / "paper.npz").meta
+        row(f"paper's configuration (data {meta['data_seconds']:.0f} s, epochs {meta['train_seconds']:.0f} s, "
+            f"validation F1 {meta['final'].get('val_f1_n10', float('nan')):.3f})", f"{wall / 60:.2f} min",
+            "<= 6 min", wall <= 360)
+        results["paper_training_minutes"] = wall / 60
     print(f"\n(benchmark wall time {(time.perf_counter() - t_all) / 60:.1f} min)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
