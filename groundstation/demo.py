@@ -1,7 +1,7 @@
 """`fleet demo`: a whole fleet on this machine, from a random goal set to drones at their goals.
 
 One command starts N simulated multicopters (agent.vehicle_sim: real MAVLink 2 on loopback, free
-ports), N real `fleet agent start` processes whose MavlinkAutopilot links point at them, and a
+ports), N real agent daemons (what `fleet agent start` runs) whose MavlinkAutopilot links point at them, and a
 ground station. It sends a random goal set, shows live who goes where and how far each drone still
 has to fly, and ends with the assignment, E % against the optimum (Hungarian on the same costs)
 and the time to arrive.
