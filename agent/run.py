@@ -2,8 +2,9 @@
 
 A module of its own, without typer, so that the daemon's interpreter loads only what it runs. The
 ground station's launcher (groundstation.launch, the demo and the tests) checks the same options
-(`daemon_command`) and starts this module directly: the command line's interpreter costs half of an
-agent's start-up CPU (0.5 of 1.1 s measured), which ten or fifty agents on one machine pay at once.
+(`daemon_command`) and starts this module directly: the command line's interpreter was most of an
+agent's start-up CPU (1.1 s with it, 0.35-0.45 s without, measured), which ten or fifty agents on
+one machine pay at once.
 """
 
 from __future__ import annotations

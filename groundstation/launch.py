@@ -207,8 +207,6 @@ def agent_env() -> dict:
     return env
 
 
-
-
 def lower_priority(pid: int, nice: int) -> None:
     """Give process `pid` (an agent, just started) the niceness `nice`, best effort. Each agent runs in
     a session of its own, and where Linux groups the scheduling by session (autogroup, the default
