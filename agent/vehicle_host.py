@@ -118,6 +118,7 @@ class HostedVehicle:
         return self._host.call("setpoint_times", index=self._index)
 
     def stop(self) -> None:
+        """Stops the whole host: the demo stops its vehicles together (the host's stop is idempotent)."""
         self._host.stop()
 
 

@@ -1292,16 +1292,6 @@ def _flown_summary(out: dict, costs: np.ndarray, assignment, ids, goal_ids) -> N
         out["gap_note"] = note
 
 
-def optimal_assignment(costs: np.ndarray) -> np.ndarray:
-    """The Hungarian optimum, goal per robot (-1: none, when goals are fewer than robots)."""
-    from fleet.lsap import linear_sum_assignment
-
-    rows, cols = linear_sum_assignment(costs)
-    out = np.full(costs.shape[0], -1, dtype=np.int64)
-    out[rows] = cols
-    return out
-
-
 def _decision_gap(costs: np.ndarray, assignment: np.ndarray, optimal: np.ndarray) -> float | None:
     """E % at decision time, conflicts left over settled greedily as `fleet assign` does; with fewer
     goals than robots over the robots that took one, None unless every goal ends with a robot of its own."""
@@ -1325,11 +1315,13 @@ def _decision_gap(costs: np.ndarray, assignment: np.ndarray, optimal: np.ndarray
 def _assignment_summary(ids, goal_ids, done, positions, goal_pos, assignment, cfg, report):
     """The JSON part about the decision, and the costs and graph of the saved instance. A robot
     that did not decide (killed or stopped before) counts as taking no goal."""
+    from fleet.instances import hungarian
+
     reported = [(i, int(done[r].goal), float(done[r].cost)) for i, r in enumerate(ids)
                 if r in done and done[r].goal >= 0]
     costs = agent_costs(positions, goal_pos)
     adjacency = adjacency_of(ids, positions, cfg.neighbours)
-    optimal = optimal_assignment(costs)
+    optimal = hungarian(costs[None])[0]  # goal per robot, -1 when goals are fewer than robots
     by_goal: dict[int, list[str]] = {}
     for r, g in zip(ids, assignment.tolist(), strict=True):
         if g >= 0:

@@ -564,13 +564,10 @@ def report(cfg: FleetConfig, goals: wire.GoalSet, robots: set[str], done: dict, 
 def _costs_and_optimum(positions: np.ndarray, goal_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the agents priced (fleet.mission.sq_distances) and the Hungarian optimum, goal per robot
     (-1 for the robots it leaves holding when they outnumber the goals)."""
-    from fleet.lsap import linear_sum_assignment
+    from fleet.instances import hungarian
 
     costs = np.stack([sq_distances(p, goal_pos) for p in positions])
-    r_idx, c_idx = linear_sum_assignment(costs)
-    optimal = np.full(len(positions), -1, dtype=np.int64)
-    optimal[r_idx] = c_idx
-    return costs, optimal
+    return costs, hungarian(costs[None])[0]
 
 
 def _served_cost(costs: np.ndarray, goals) -> float:
